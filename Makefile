@@ -1,0 +1,47 @@
+# instlod: `make demo` bakes and shows the bundled tower; `make test` runs the tests.
+# Both install what is missing first (the shared `setup` target), so either works as the first
+# command on a fresh Debian/Ubuntu machine.
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+INSTLOD = $(VENV)/bin/instlod
+STAMP   = $(VENV)/.instlod-setup
+OUT    ?= build
+
+.PHONY: setup demo test bench assets bake-assets clean
+
+setup: $(STAMP)
+
+# System library: software OpenGL (OSMesa) for headless imposter rendering; libGL for pymeshlab.
+# Python: a virtual environment with the runtime, the bake extra, the tests and the benchmarks.
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then \
+	  echo "installing libosmesa6 (software OpenGL)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && $$SUDO env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libosmesa6 libgl1 libopengl0 >/dev/null; \
+	fi
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[bake,test,benchmarks]"
+	@touch $(STAMP)
+
+demo: setup
+	mkdir -p $(OUT)
+	$(INSTLOD) bake assets/tower.glb -o $(OUT)/tower.lodpack
+	$(INSTLOD) info $(OUT)/tower.lodpack
+	@if $(INSTLOD) preview --help >/dev/null 2>&1; then \
+	  $(INSTLOD) preview $(OUT)/tower.lodpack -o $(OUT)/tower-sheet.png && echo "contact sheet: $(OUT)/tower-sheet.png"; fi
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) benchmarks/bench_bake.py
+
+# Regenerate the bundled meshes from code.
+assets: setup
+	$(PY) assets/make_assets.py --out assets
+
+clean:
+	rm -rf $(OUT) .pytest_cache

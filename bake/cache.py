@@ -1,0 +1,212 @@
+"""The batch bake's content cache: a key per asset, a sidecar record per pack, the hit test.
+
+Key (a SHA-256 hex string) = hash of the canonical JSON of::
+
+    {"cache_format": 1, "instlod": <instlod version>, "settings": <BakeSettings.to_json()>,
+     "files": [[<relative name>, <sha256 of its bytes>], ...]}
+
+where ``files`` is the source itself and every file it uses (:func:`instlod.bake.load.source_dependencies`:
+a .gltf's .bin and images, an .obj's .mtl and its maps), named relative to the source's folder (so moving
+the whole asset folder keeps the key), sorted.  A dependency that does not exist hashes as ``"missing"``
+(the bake then fails and reports it; creating the file later changes the key).
+
+The record of a baked pack is a small JSON sidecar ``OUT/.instlod-cache/<pack path>.json``, written
+atomically *after* the pack.  A hit needs all of: the record's key equals the new key, the pack exists
+and is the file the record describes (same inode, size and mtime, or failing that the same SHA-256, for
+folders restored by a copy), and the pack opens with :func:`instlod.runtime.load_pack`.  A bake killed
+between pack and record leaves the old record, whose pack identity no longer matches: a miss, never a
+stale hit.
+
+The key is computed before the bake starts, so a source edited during its bake is baked again next run.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+from instlod.runtime import __version__ as INSTLOD_VERSION
+from instlod.runtime.errors import InstlodError
+from instlod.runtime.pack import load_pack
+
+CACHE_FORMAT = 1
+#: Folder (inside the output folder) holding the sidecar records and the batch's work folders.
+CACHE_DIR = ".instlod-cache"
+
+
+def canonical_json(obj: Any) -> bytes:
+    """Sorted keys, no whitespace, ASCII, no NaN: the same value always gives the same bytes."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False).encode("ascii")
+
+
+def file_sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def settings_json(settings: Any) -> dict:
+    """The canonical settings dict: ``settings.to_json()``, or a mapping as is."""
+    if isinstance(settings, Mapping):
+        return dict(settings)
+    return settings.to_json()
+
+
+def source_files(src: Path) -> list[tuple[str, Path]]:
+    """(relative name, path) of the source and every file it uses, sorted by name.
+
+    Raises :class:`InputError` (from ``source_dependencies``) for a reference outside the source's folder.
+    """
+    from instlod.bake.load import source_dependencies  # noqa: PLC0415 (the loader's rules, in one place)
+
+    folder = src.resolve().parent
+    out = {src.name: src}
+    for dep in source_dependencies(src):
+        dep = Path(dep)
+        try:
+            rel = dep.resolve().relative_to(folder).as_posix()
+        except ValueError:  # source_dependencies refuses these; be safe anyway
+            rel = dep.as_posix()
+        out[rel] = dep
+    return sorted(out.items())
+
+
+@dataclass(frozen=True)
+class CacheKey:
+    """The key of one asset and what went into it (kept in the record to explain a miss)."""
+
+    key: str
+    instlod: str
+    settings: dict
+    files: tuple[tuple[str, str], ...]  # (relative name, sha256 or "missing")
+
+    def record_fields(self) -> dict:
+        return {"key": self.key, "instlod": self.instlod, "settings": self.settings,
+                "files": [list(f) for f in self.files]}
+
+
+def compute_key(src: Path, settings: Any, *, version: str = INSTLOD_VERSION) -> CacheKey:
+    """Hash the source, its dependencies, the settings and the instlod version (see module doc)."""
+    files = []
+    for rel, path in source_files(Path(src)):
+        try:
+            digest = file_sha256(path)
+        except FileNotFoundError:
+            digest = "missing"
+        except OSError as err:
+            from instlod.runtime.errors import InputError  # noqa: PLC0415
+
+            raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
+        files.append((rel, digest))
+    sj = settings_json(settings)
+    body = {"cache_format": CACHE_FORMAT, "instlod": version, "settings": sj, "files": [list(f) for f in files]}
+    return CacheKey(hashlib.sha256(canonical_json(body)).hexdigest(), version, sj, tuple(files))
+
+
+# ----------------------------------------------------------------------------------------------
+# Records
+# ----------------------------------------------------------------------------------------------
+
+def record_path(out_dir: Path, rel_out: str) -> Path:
+    return out_dir / CACHE_DIR / (rel_out + ".json")
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Temporary file in the same folder, fsync, rename: readers see the old file or the new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def pack_identity(st: os.stat_result, sha256: str) -> dict:
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "inode": st.st_ino, "sha256": sha256}
+
+
+def write_record(out_dir: Path, rel_out: str, key: CacheKey, identity: dict, *, source: str,
+                 levels: list[dict]) -> None:
+    rec = {"cache_format": CACHE_FORMAT, **key.record_fields(), "pack": identity, "source": source,
+           "levels": levels}
+    write_atomic(record_path(out_dir, rel_out), canonical_json(rec) + b"\n")
+
+
+def read_record(out_dir: Path, rel_out: str) -> dict | None:
+    """The record, or None if absent or unreadable (a damaged record is a miss, not an error)."""
+    p = record_path(out_dir, rel_out)
+    try:
+        if p.stat().st_size > 1 << 20:
+            return None
+        rec = json.loads(p.read_bytes())
+    except (OSError, ValueError, RecursionError):
+        return None
+    if not isinstance(rec, dict) or rec.get("cache_format") != CACHE_FORMAT:
+        return None
+    if not isinstance(rec.get("key"), str) or not isinstance(rec.get("pack"), dict):
+        return None
+    return rec
+
+
+def _why_keys_differ(rec: dict, key: CacheKey) -> str:
+    if rec.get("instlod") != key.instlod:
+        return f"instlod version changed ({rec.get('instlod')} -> {key.instlod})"
+    if rec.get("settings") != key.settings:
+        old = rec.get("settings") if isinstance(rec.get("settings"), dict) else {}
+        changed = sorted(k for k in set(old) | set(key.settings) if old.get(k) != key.settings.get(k))
+        return "settings changed (" + ", ".join(changed) + ")" if changed else "settings changed"
+    try:
+        old_files = {str(n): str(h) for n, h in rec.get("files", [])}
+    except (TypeError, ValueError):
+        old_files = {}
+    new_files = dict(key.files)
+    for name in sorted(set(old_files) | set(new_files)):
+        if name not in old_files:
+            return f"{name} is new"
+        if name not in new_files:
+            return f"{name} is no longer used"
+        if old_files[name] != new_files[name]:
+            return f"{name} changed"
+    return "cache key changed"
+
+
+def check_hit(out_dir: Path, rel_out: str, key: CacheKey) -> tuple[bool, str, dict | None]:
+    """(hit, reason, record).  ``reason`` says why it is a miss ("" for a hit)."""
+    rec = read_record(out_dir, rel_out)
+    if rec is None:
+        return False, "not baked before", None
+    if rec["key"] != key.key:
+        return False, _why_keys_differ(rec, key), rec
+    pack = out_dir / rel_out
+    try:
+        st = os.stat(pack)
+    except OSError:
+        return False, "pack is missing", rec
+    ident = rec["pack"]
+    if st.st_size != ident.get("size"):
+        return False, "pack changed since it was baked", rec
+    if (st.st_ino, st.st_mtime_ns) != (ident.get("inode"), ident.get("mtime_ns")):
+        # A copied or restored folder: same bytes are still a hit.
+        try:
+            if file_sha256(pack) != ident.get("sha256"):
+                return False, "pack changed since it was baked", rec
+        except OSError:
+            return False, "pack is unreadable", rec
+    try:
+        load_pack(pack)
+    except InstlodError as err:
+        return False, f"pack does not open ({err})", rec
+    return True, "", rec

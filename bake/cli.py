@@ -1,0 +1,49 @@
+"""The ``instlod`` command: one thin module per subcommand (``cmd_*.py``), registered here.
+
+Subcommands import their heavy libraries when they run, not at start-up.  An :class:`InstlodError`
+becomes one line on stderr and its ``exit_code``; nothing else is caught, so a bug still shows its
+traceback.
+"""
+from __future__ import annotations
+
+import sys
+
+import click
+
+from instlod.runtime import __version__
+from instlod.runtime.errors import InstlodError
+
+
+class InstlodGroup(click.Group):
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except InstlodError as err:
+            click.echo(f"instlod: error: {err}", err=True)
+            sys.exit(err.exit_code)
+
+
+@click.group(cls=InstlodGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="instlod")
+def main():
+    """instlod: bake measured LOD packs and imposters; select and ray-trace them per instance."""
+
+
+def _register():
+    from instlod.bake import cmd_bake, cmd_info  # noqa: PLC0415
+
+    main.add_command(cmd_bake.command)
+    main.add_command(cmd_info.command)
+    import importlib  # noqa: PLC0415
+
+    for name in ("cmd_preview", "cmd_render", "cmd_bench"):
+        try:
+            mod = importlib.import_module(f"instlod.bake.{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"instlod.bake.{name}":
+                raise
+            continue
+        main.add_command(mod.command)
+
+
+_register()

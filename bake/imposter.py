@@ -1,0 +1,334 @@
+"""Bake the imposter atlas: orthographic views of LOD0 (albedo, normal, depth), dilated, packed.
+
+The view convention, encodings and layout are documented in ``docs/imposters.md`` and implemented
+for the reader in :mod:`instlod.runtime.imposter` (whose functions this module uses, so that baker and
+reader cannot disagree).  Stages, called in order by :func:`bake_imposter`:
+
+1. :func:`frame` -- the orthographic half-extent that holds the bounding sphere plus a margin;
+2. :func:`render_views` -- two pyrender passes per view (albedo, normal) through
+   :mod:`instlod.bake.render`; premultiplied RGBA and eye depth;
+3. :func:`straighten` -- premultiplied -> straight colour and unit normals, eye depth -> depth from
+   the centre plane (+inf where alpha == 0);
+4. :func:`dilate` -- push colour and normals into transparent texels (4 exact rings, then
+   pull-push), per tile;
+5. :func:`to_atlas` -- 16 tiles -> one image per channel; :func:`alpha_bounds` per view.
+
+Runs in the calling thread and process; OSMesa is not thread-safe, so parallel bakes use processes.
+Deterministic: the same input gives byte-identical arrays.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from instlod.bake.mesh import LevelData, MaterialData
+from instlod.runtime.imposter import IMPOSTER_VERSION, view_directions
+
+#: Elevations of the two view rings, degrees above the horizon: 10 serves ground-level cameras
+#: (which see a distant object from -5 to +20 degrees), 45 serves elevated ones (30 to 60+).
+ELEVATIONS_DEG = (10.0, 45.0)
+#: Eight azimuths every 45 degrees, offset 22.5 so no view looks along a symmetry plane of a
+#: four-fold object (a lattice mast's legs would hide each other).
+AZIMUTHS_DEG = tuple(22.5 + 45.0 * k for k in range(8))
+#: Texels left empty (at least) between the bounding sphere's outline and the tile border.
+MARGIN_TEXELS = 2
+
+BLOB_NAMES = {"albedo": "imposter/albedo", "normal": "imposter/normal", "depth": "imposter/depth"}
+
+
+# ----------------------------------------------------------------------------------------------
+# Stages
+# ----------------------------------------------------------------------------------------------
+
+def frame(positions: np.ndarray, center: np.ndarray, radius: float, tile: int) -> tuple[float, float]:
+    """(sphere radius actually used, orthographic half-extent), object units.
+
+    The sphere is centred on ``center`` with radius ``max(radius, farthest vertex)`` (so a loose
+    ``radius`` never clips the silhouette); the half-extent adds :data:`MARGIN_TEXELS` texels.
+    """
+    d = np.asarray(positions, dtype=np.float64) - center
+    far = float(np.sqrt((d * d).sum(axis=1).max())) if len(d) else 0.0
+    sphere = max(float(radius), far)
+    if not sphere > 0:
+        sphere = 1.0  # a single point: any window shows it
+    return sphere, sphere * tile / (tile - 2 * MARGIN_TEXELS)
+
+
+def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.ndarray, *,
+                 center: np.ndarray, sphere: float, half_extent: float, tile: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Render every view.  Returns premultiplied albedo (V, T, T, 4) uint8, premultiplied encoded
+    normals (V, T, T, 4) uint8 and the depth from the centre plane along f (V, T, T) float64
+    (+inf where nothing was drawn)."""
+    from instlod.bake import render  # noqa: PLC0415 (pyrender/OpenGL: imported only when baking)
+
+    distance = 3.0 * sphere
+    znear, zfar = distance - 2.0 * sphere, distance + 2.0 * sphere
+    n = len(views)
+    albedo = np.empty((n, tile, tile, 4), np.uint8)
+    normal = np.empty((n, tile, tile, 4), np.uint8)
+    depth = np.empty((n, tile, tile), np.float64)
+    with render.Renderer(tile, tile) as r:
+        scene = render.build_scene(lod0, materials, origin=center)
+        for k, v in enumerate(views):
+            pose = render.camera_pose(v, distance)
+            kw = dict(half_width=half_extent, half_height=half_extent, znear=znear, zfar=zfar)
+            albedo[k], eye = r.render_ortho(scene, pose, mode=render.MODE_ALBEDO, **kw)
+            normal[k], _ = r.render_ortho(scene, pose, mode=render.MODE_NORMAL, **kw)
+            depth[k] = eye - distance
+    return albedo, normal, depth
+
+
+def straighten(albedo_pm: np.ndarray, normal_pm: np.ndarray, depth: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Premultiplied passes -> (straight colour (V,T,T,3) float64 in [0,1], alpha (V,T,T) uint8,
+    unit normals (V,T,T,3) float64 (0 where alpha == 0), depth (V,T,T) float64).
+
+    Depth is +inf where alpha == 0.  Where alpha > 0 but the depth buffer's single resolved sample
+    missed the surface (an MSAA edge texel), depth takes the smallest (nearest the camera) depth
+    of its 8 neighbours.
+    """
+    a = albedo_pm[..., 3]
+    af = a.astype(np.float64)[..., None]
+    has = af > 0
+    color = np.divide(albedo_pm[..., :3].astype(np.float64), af, out=np.zeros(af.shape[:-1] + (3,)),
+                      where=has)
+    color = np.clip(color, 0.0, 1.0)
+    na = normal_pm[..., 3].astype(np.float64)[..., None]
+    enc = np.divide(normal_pm[..., :3].astype(np.float64), na, out=np.zeros(na.shape[:-1] + (3,)),
+                    where=na > 0)
+    n = enc * 2.0 - 1.0
+    ln = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.divide(n, ln, out=np.zeros_like(n), where=(ln > 1e-6) & has)
+    depth = np.where(a > 0, depth, np.inf)
+    for _ in range(4):  # MSAA edges: a texel's covered samples are never far from a depth sample
+        missing = (a > 0) & ~np.isfinite(depth)
+        if not missing.any():
+            break
+        depth = np.where(missing, _neighbour_min(depth), depth)
+    depth = np.where((a > 0) & ~np.isfinite(depth), 0.0, depth)  # isolated specks: the centre plane
+    return color, a.copy(), n, depth
+
+
+def _neighbour_min(d: np.ndarray) -> np.ndarray:
+    """Minimum over the 8 neighbours within each tile (V, T, T) (borders padded with +inf)."""
+    t = d.shape[1]
+    p = np.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
+    out = np.full_like(d, np.inf)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                np.minimum(out, p[:, 1 + dy:1 + dy + t, 1 + dx:1 + dx + t], out=out)
+    return out
+
+
+def dilate(values: np.ndarray, filled: np.ndarray, *, rings: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Fill every unfilled texel of each tile from the filled ones: exact rings first, then pull-push.
+
+    values : (V, T, T, C) float; filled : (V, T, T) bool.  Tiles are independent.
+
+    1. ``rings`` passes of ring dilation: every unfilled texel touching (8-neighbourhood) a filled one
+       gets the mean of those neighbours and becomes filled.  So a transparent texel next to an opaque
+       one carries the opaque colour and bilinear filtering (and the first mip levels) never reach a
+       background value.
+    2. The texels still unfilled take the value of a pull-push pyramid (the mean of the filled texels
+       of the smallest enclosing 2^k block that has any, upsampled), which fills a tile in O(T^2).
+
+    Returns (values float32, filled); a tile with nothing filled stays unfilled (values 0).
+    """
+    vals = np.where(filled[..., None], values, 0.0).astype(np.float32)
+    filled = filled.copy()
+    has_any = filled.any(axis=(1, 2))
+    t = values.shape[1]
+    for _ in range(rings):
+        live = np.flatnonzero(has_any & ~filled.all(axis=(1, 2)))
+        if not live.size:
+            break
+        v, f = vals[live], filled[live]
+        vp = np.pad(v, ((0, 0), (1, 1), (1, 1), (0, 0)))
+        fp = np.pad(f, ((0, 0), (1, 1), (1, 1))).astype(np.float32)
+        total = np.zeros_like(v)
+        count = np.zeros(f.shape, np.float32)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    total += vp[:, 1 + dy:1 + dy + t, 1 + dx:1 + dx + t]
+                    count += fp[:, 1 + dy:1 + dy + t, 1 + dx:1 + dx + t]
+        new = ~f & (count > 0)
+        v[new] = total[new] / count[new][:, None]
+        f |= new
+        vals[live], filled[live] = v, f
+    live = np.flatnonzero(has_any & ~filled.all(axis=(1, 2)))
+    if live.size:
+        f = filled[live]
+        coarse = _pull_push(vals[live] * f[..., None], f.astype(np.float32))
+        vals[live] = np.where(f[..., None], vals[live], coarse)
+        filled[live] = True
+    return vals, filled
+
+
+def _pull_push(weighted: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """(V, H, W, C) weight-multiplied values, (V, H, W) weights -> (V, H, W, C) values defined
+    everywhere a tile has any weight: the mean over the smallest enclosing 2^k block with weight."""
+    v, h, w = weight.shape
+    out = np.divide(weighted, weight[..., None], out=np.zeros_like(weighted), where=weight[..., None] > 0)
+    if h == 1 and w == 1 or (weight > 0).all():
+        return out
+    ph, pw = h + h % 2, w + w % 2
+    sw = np.zeros((v, ph, pw, weighted.shape[-1]), weighted.dtype)
+    ww = np.zeros((v, ph, pw), weight.dtype)
+    sw[:, :h, :w], ww[:, :h, :w] = weighted, weight
+    sw = sw.reshape(v, ph // 2, 2, pw // 2, 2, -1).sum(axis=(2, 4))
+    ww = ww.reshape(v, ph // 2, 2, pw // 2, 2).sum(axis=(2, 4))
+    coarse = _pull_push(sw, ww)
+    up = coarse.repeat(2, axis=1).repeat(2, axis=2)[:, :h, :w]
+    return np.where(weight[..., None] > 0, out, up)
+
+
+def encode(color: np.ndarray, alpha: np.ndarray, normals: np.ndarray, views: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Dilate and quantise: albedo (V,T,T,4) uint8 straight alpha, normals (V,T,T,3) uint8 n*0.5+0.5.
+
+    A view with nothing in it gets colour 0 and the normal +v (facing its camera)."""
+    filled = alpha > 0
+    vals, done = dilate(np.concatenate([color, normals], axis=-1), filled)
+    rgb = np.where(done[..., None], vals[..., :3], 0.0)
+    n = vals[..., 3:]
+    ln = np.linalg.norm(n, axis=-1, keepdims=True)
+    fallback = np.broadcast_to(views[:, None, None, :], n.shape)
+    n = np.where((ln > 1e-6) & done[..., None], n / np.maximum(ln, 1e-300), fallback)
+    albedo = np.empty(alpha.shape + (4,), np.uint8)
+    albedo[..., :3] = np.round(rgb * 255.0).astype(np.uint8)
+    albedo[..., 3] = alpha
+    normal = np.round((n * 0.5 + 0.5) * 255.0).clip(0, 255).astype(np.uint8)
+    return albedo, normal
+
+
+def to_atlas(tiles: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(rows * cols, T, T, ...) -> (rows T, cols T, ...): tile k at tile row k // cols, column k % cols."""
+    t = tiles.shape[1]
+    rest = tiles.shape[3:]
+    return np.ascontiguousarray(tiles.reshape(rows, cols, t, t, *rest).swapaxes(1, 2)
+                                .reshape(rows * t, cols * t, *rest))
+
+
+def alpha_bounds(alpha: np.ndarray) -> np.ndarray:
+    """(V, 4) int32 [row0, col0, row1, col1) tight boxes of alpha > 0 per tile; zeros when empty."""
+    out = np.zeros((alpha.shape[0], 4), np.int32)
+    for k, a in enumerate(alpha > 0):
+        rows, cols = np.flatnonzero(a.any(axis=1)), np.flatnonzero(a.any(axis=0))
+        if rows.size:
+            out[k] = rows[0], cols[0], rows[-1] + 1, cols[-1] + 1
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The driver
+# ----------------------------------------------------------------------------------------------
+
+def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.ndarray, radius: float,
+                  tile: int = 128) -> tuple[dict, dict[str, np.ndarray], dict[str, bool]]:
+    """Bake the imposter of ``lod0``: 2 elevations x 8 azimuths, orthographic, three channels.
+
+    Parameters
+    ----------
+    lod0 : the full-detail level (object space, +Y up, object units).
+    materials : its materials (``lod0.groups`` index them); alpha modes are honoured.
+    center : (3,) float64 object-space centre of the bounding sphere (the pack's ``bounds.center``).
+    radius : bounding-sphere radius, object units; enlarged to the farthest vertex if that is farther.
+    tile : texels on a side of each view, 8 to 4096 (default 128).
+
+    Returns
+    -------
+    (entry, arrays, compress): ``entry`` is JSON-serialisable and goes verbatim into
+    ``manifest["imposter"]``; ``arrays`` maps the blob names in ``entry["blobs"]`` to the atlases;
+    ``compress`` marks them all for zlib.  See docs/imposters.md.
+    """
+    if type(tile) is not int or not 8 <= tile <= 4096:
+        raise ValueError(f"tile must be an integer in [8, 4096], not {tile!r}")
+    center = np.asarray(center, dtype=np.float64).reshape(-1)
+    if center.shape != (3,) or not np.isfinite(center).all():
+        raise ValueError(f"center must be 3 finite numbers, not {center!r}")
+    if not (np.isfinite(radius) and radius >= 0):
+        raise ValueError(f"radius must be a finite number >= 0, not {radius!r}")
+    if lod0.triangles == 0:
+        raise ValueError("lod0 has no triangles: nothing to bake an imposter of")
+
+    views = view_directions(ELEVATIONS_DEG, AZIMUTHS_DEG)
+    sphere, half_extent = frame(lod0.positions, center, radius, tile)
+    albedo_pm, normal_pm, eye_depth = render_views(lod0, materials, views, center=center, sphere=sphere,
+                                                   half_extent=half_extent, tile=tile)
+    color, alpha, normals, depth = straighten(albedo_pm, normal_pm, eye_depth)
+    albedo, normal = encode(color, alpha, normals, views)
+    rows, cols = len(ELEVATIONS_DEG), len(AZIMUTHS_DEG)
+    arrays = {BLOB_NAMES["albedo"]: to_atlas(albedo, rows, cols),
+              BLOB_NAMES["normal"]: to_atlas(normal, rows, cols),
+              BLOB_NAMES["depth"]: to_atlas(depth.astype(np.float32), rows, cols)}
+    entry: dict[str, Any] = {
+        "version": IMPOSTER_VERSION,
+        "tile": tile,
+        "elevations_deg": [float(e) for e in ELEVATIONS_DEG],
+        "azimuths_deg": [float(a) for a in AZIMUTHS_DEG],
+        "center": [float(c) for c in center],
+        "half_extent": float(half_extent),
+        "sphere_radius": float(sphere),
+        "margin_texels": MARGIN_TEXELS,
+        "layout": {"rows": rows, "cols": cols, "order": "view = elevation_index * cols + azimuth_index"},
+        "albedo_encoding": "rgba8 srgb straight_alpha",
+        "normal_encoding": "rgb8 object_space n*0.5+0.5",
+        "depth_reference": "center_plane",
+        "alpha_bounds": alpha_bounds(alpha).tolist(),
+        "blobs": dict(BLOB_NAMES),
+    }
+    return entry, arrays, {name: True for name in arrays}
+
+
+# ----------------------------------------------------------------------------------------------
+# Image files
+# ----------------------------------------------------------------------------------------------
+
+def write_image(path: str | os.PathLike, pixels: np.ndarray) -> None:
+    """Write ``pixels`` (H, W[, C]) uint8 or float32 with OpenImageIO; RGBA is written as straight
+    alpha (``oiio:UnassociatedAlpha``), so PNG bytes equal the array's."""
+    import OpenImageIO as oiio  # noqa: PLC0415
+
+    px = np.ascontiguousarray(pixels)
+    h, w = px.shape[:2]
+    c = 1 if px.ndim == 2 else px.shape[2]
+    fmt = oiio.UINT8 if px.dtype == np.uint8 else oiio.FLOAT
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if c == 4:
+        spec.attribute("oiio:UnassociatedAlpha", 1)
+    if c == 1 and fmt == oiio.FLOAT:
+        spec.channelnames = ("Z",)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise OSError(f"{path}: OpenImageIO cannot write this format ({oiio.geterror()})")
+    try:
+        if not out.open(str(path), spec):
+            raise OSError(f"{path}: cannot open for writing ({out.geterror()})")
+        if not out.write_image(px):
+            raise OSError(f"{path}: cannot write ({out.geterror()})")
+    finally:
+        out.close()
+
+
+def write_atlas_images(pack: Any, outdir: str | os.PathLike) -> dict[str, Path]:
+    """Write a pack's imposter atlases as image files: ``albedo.png`` (RGBA8, straight alpha),
+    ``normal.png`` (RGB8, n * 0.5 + 0.5) and ``depth.exr`` (float32 Z, +inf where empty).
+
+    ``pack``: an opened :class:`instlod.runtime.Pack` with an imposter.  Returns {channel: path}.
+    """
+    imp = pack.imposter
+    if imp is None:
+        raise ValueError(f"{pack.path}: the pack has no imposter")
+    outdir = Path(outdir)
+    outdir.mkdir(parents=True, exist_ok=True)
+    paths = {"albedo": outdir / "albedo.png", "normal": outdir / "normal.png", "depth": outdir / "depth.exr"}
+    write_image(paths["albedo"], imp.albedo_atlas)
+    write_image(paths["normal"], imp.normal_atlas)
+    write_image(paths["depth"], imp.depth_atlas)
+    return paths

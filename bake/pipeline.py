@@ -1,0 +1,278 @@
+"""The single-asset bake: source file -> .lodpack.
+
+One driver (:func:`bake_file`) calls the stages in order and states each exit condition:
+load (:mod:`instlod.bake.load`) -> levels (:func:`build_levels`: decimate + measure, stopping when a
+level would not reduce or would exceed ``max_error``) -> imposter (:mod:`instlod.bake.imposter`) ->
+write (:func:`write_source_pack`, atomic and deterministic).
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from instlod.bake.decimate import LevelError, decimate_group, measure_error
+from instlod.bake.load import Group, groups_to_level, load_groups
+from instlod.bake.mesh import LevelData, MaterialData
+from instlod.runtime import __version__
+from instlod.runtime.errors import InputError
+from instlod.runtime.pack import write_pack
+
+#: A level must have at most this fraction of the previous level's triangles, or the chain stops:
+#: a mesh too small to reduce gets fewer levels, never copies.
+MIN_REDUCTION = 0.9
+#: No level is planned below this many triangles (a box): smaller targets end the chain.
+MIN_TRIANGLES = 12
+
+
+@dataclass(frozen=True)
+class BakeSettings:
+    """Everything that changes a pack's bytes (and so the cache key).
+
+    ratios : triangle fractions of LOD0 for LOD1, LOD2, ... (strictly decreasing, in (0, 1)).
+    max_error : if set, ignore ``ratios``: halve the triangle count level after level while the measured
+        error_max stays <= max_error * bounding-sphere radius (a relative, unitless number).
+    imposter, imposter_tile : bake the 8x2-view atlas, tiles of ``imposter_tile`` texels a side.
+    hausdorff_samples : face samples each way for the measured error (vertices and edges are added).
+    """
+
+    ratios: tuple[float, ...] = (0.5, 0.1)
+    max_error: float | None = None
+    imposter: bool = True
+    imposter_tile: int = 128
+    hausdorff_samples: int = 50_000
+
+    def __post_init__(self):
+        r = tuple(float(x) for x in self.ratios)
+        object.__setattr__(self, "ratios", r)
+        if any(not (0.0 < x < 1.0) for x in r) or any(b >= a for a, b in zip(r, r[1:])):
+            raise InputError(f"--ratios must be strictly decreasing numbers in (0, 1), not {list(r)}")
+        if self.max_error is not None and not (0.0 < self.max_error < 10.0 and math.isfinite(self.max_error)):
+            raise InputError(f"--max-error must be a number in (0, 10) (relative to the bounding-sphere "
+                             f"radius), not {self.max_error}")
+        if not (8 <= self.imposter_tile <= 2048):
+            raise InputError(f"--imposter-tile must be between 8 and 2048 texels, not {self.imposter_tile}")
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["ratios"] = list(self.ratios)
+        return d
+
+
+@dataclass
+class BuiltLevel:
+    groups: list[Group]
+    data: LevelData
+    error: LevelError
+    ratio: float
+    seconds_decimate: float = 0.0
+    seconds_measure: float = 0.0
+
+
+Progress = Callable[[str, float, str], None]
+
+
+def _decimate(groups: list[Group], ratio: float) -> list[Group]:
+    out = []
+    for g in groups:
+        d = decimate_group(g, round(ratio * len(g.faces)))
+        if len(d.faces):
+            out.append(d)
+    return out
+
+
+def _triangles(groups: list[Group]) -> int:
+    return sum(len(g.faces) for g in groups)
+
+
+def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
+                 progress: Progress | None = None) -> list[BuiltLevel]:
+    """LOD0 plus the reduced levels, each measured against LOD0.
+
+    Exit conditions, in order: the target is below MIN_TRIANGLES; a level would keep more than MIN_REDUCTION of the previous level's
+    triangles (nothing left to reduce); in max-error mode, a level's measured error exceeds the target
+    (it is discarded) or the count falls below MIN_TRIANGLES; otherwise the ratios run out.
+    """
+    lod0_data = groups_to_level(groups, "source")
+    levels = [BuiltLevel(groups, lod0_data, LevelError(0.0, 0.0, 0), 1.0)]
+    n0 = _triangles(groups)
+    if settings.max_error is not None:
+        ladder = []
+        r = 0.5
+        while r * n0 >= MIN_TRIANGLES and len(ladder) < 30:
+            ladder.append(r)
+            r /= 2
+        limit = settings.max_error * radius
+    else:
+        ladder = list(settings.ratios)
+        limit = math.inf
+    for ratio in ladder:
+        if ratio * n0 < MIN_TRIANGLES:
+            break
+        t = time.perf_counter()
+        reduced = _decimate(groups, ratio)
+        t_dec = time.perf_counter() - t
+        n_prev = levels[-1].data.triangles
+        if not reduced or _triangles(reduced) > MIN_REDUCTION * n_prev:
+            break
+        t = time.perf_counter()
+        err = measure_error(groups, reduced, samples=settings.hausdorff_samples)
+        t_meas = time.perf_counter() - t
+        if err.max > limit:
+            break
+        uv_source = "decimated" if any(g.wedge_uvs is not None for g in reduced) else "none"
+        data = groups_to_level(reduced, uv_source)
+        levels.append(BuiltLevel(reduced, data, err, ratio, t_dec, t_meas))
+        if progress:
+            progress(f"LOD{len(levels) - 1}", t_dec + t_meas,
+                     f"{data.triangles} triangles, error_max {err.max:.4g} ({err.max / radius:.2%} of radius)")
+    return levels
+
+
+def bounds_of(positions: np.ndarray) -> dict:
+    """Axis-aligned box and bounding sphere (box centre, farthest vertex), object units."""
+    lo, hi = positions.min(axis=0), positions.max(axis=0)
+    center = (lo + hi) / 2.0
+    radius = float(np.sqrt(((positions - center) ** 2).sum(axis=1).max()))
+    return {"center": [float(x) for x in center], "radius": radius,
+            "min": [float(x) for x in lo], "max": [float(x) for x in hi]}
+
+
+def _level_arrays(i: int, lv: LevelData) -> tuple[dict, dict]:
+    names = {"positions": f"levels/{i}/positions", "indices": f"levels/{i}/indices"}
+    arrays = {names["positions"]: lv.positions.astype(np.float32),
+              names["indices"]: lv.indices.astype(np.uint32)}
+    if lv.normals is not None:
+        names["normals"] = f"levels/{i}/normals"
+        arrays[names["normals"]] = lv.normals.astype(np.float32)
+    if lv.uvs is not None:
+        names["uvs"] = f"levels/{i}/uvs"
+        arrays[names["uvs"]] = lv.uvs.astype(np.float32)
+    return names, arrays
+
+
+def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds: dict,
+                      materials: list[MaterialData], levels: list[BuiltLevel], hygiene: dict,
+                      imposter: tuple[dict, dict, dict] | None) -> int:
+    """Assemble the manifest and write the pack (atomic, deterministic).  Returns the file size."""
+    arrays: dict[str, np.ndarray] = {}
+    compress: dict[str, bool] = {}
+    mats = []
+    for k, m in enumerate(materials):
+        tex = None
+        if m.texture is not None:
+            tex = f"textures/{k}"
+            arrays[tex] = np.ascontiguousarray(m.texture, dtype=np.uint8)
+            compress[tex] = True
+        mats.append({"name": m.name, "base_color_factor": [float(x) for x in m.base_color_factor],
+                     "alpha_mode": m.alpha_mode, "alpha_cutoff": float(m.alpha_cutoff),
+                     "double_sided": bool(m.double_sided), "base_color_texture": tex})
+    entries = []
+    for i, lv in enumerate(levels):
+        names, arr = _level_arrays(i, lv.data)
+        arrays.update(arr)
+        entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
+                        "error_max": lv.error.max, "error_rms": lv.error.rms,
+                        "error_samples": lv.error.samples, "ratio": lv.ratio,
+                        "uv_source": lv.data.uv_source, "arrays": names,
+                        "groups": [{"material": m, "first": f, "count": c} for m, f, c in lv.data.groups]})
+    manifest = {"generator": f"instlod {__version__}", "source": source, "settings": settings.to_json(),
+                "units": "source units (glTF: metres)", "up_axis": "+Y", "bounds": bounds,
+                "materials": mats, "levels": entries, "hygiene": hygiene, "imposter": None}
+    if imposter is not None:
+        entry, imp_arrays, imp_compress = imposter
+        manifest["imposter"] = entry
+        arrays.update(imp_arrays)
+        compress.update(imp_compress)
+    write_pack(out, manifest, arrays, compress=compress)
+    return out.stat().st_size
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@dataclass
+class BakeResult:
+    source: str
+    output: str
+    levels: list[dict]
+    imposter: bool
+    bytes: int
+    seconds: dict = field(default_factory=dict)
+    hygiene: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+#: A level whose measured error exceeds this fraction of the radius gets a warning: something (often
+#: a thin strut) collapsed.
+WARN_ERROR_REL = 0.05
+
+
+def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSettings(), *,
+              progress: Progress | None = None) -> dict:
+    """Bake ``src`` into the pack ``out``.  Returns the JSON-able summary (see :class:`BakeResult`).
+
+    Raises :class:`InputError` (one line naming the file) for bad input; nothing is written then.
+    """
+    src, out = Path(src), Path(out)
+    seconds: dict[str, float] = {}
+    say = progress or (lambda stage, s, detail: None)
+
+    t = time.perf_counter()
+    groups, materials, hygiene = load_groups(src)
+    lod0_tris = _triangles(groups)
+    seconds["load"] = time.perf_counter() - t
+    say("load", seconds["load"], f"{lod0_tris} triangles, {len(materials)} materials")
+
+    positions = np.concatenate([g.positions for g in groups])
+    bounds = bounds_of(positions)
+    if not bounds["radius"] > 0:
+        raise InputError(f"{src}: all vertices coincide (zero-size mesh)")
+
+    t = time.perf_counter()
+    levels = build_levels(groups, settings, bounds["radius"], progress)
+    seconds["decimate"] = sum(lv.seconds_decimate for lv in levels)
+    seconds["measure"] = sum(lv.seconds_measure for lv in levels)
+    seconds["levels"] = time.perf_counter() - t
+
+    imposter = None
+    if settings.imposter:
+        from instlod.bake.imposter import bake_imposter  # noqa: PLC0415 (pyrender/OSMesa)
+
+        t = time.perf_counter()
+        imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),
+                                 radius=bounds["radius"], tile=settings.imposter_tile)
+        seconds["imposter"] = time.perf_counter() - t
+        say("imposter", seconds["imposter"], f"16 views, {settings.imposter_tile} px tiles")
+
+    t = time.perf_counter()
+    source = {"name": src.name, "sha256": file_sha256(src)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
+                               levels=levels, hygiene=hygiene, imposter=imposter)
+    seconds["write"] = time.perf_counter() - t
+    say("write", seconds["write"], f"{out} ({nbytes / 1e6:.2f} MB)")
+    seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "imposter", "write"))
+
+    warnings = [f"LOD{i}: error_max is {lv.error.max / bounds['radius']:.1%} of the radius; thin parts "
+                f"may have collapsed" for i, lv in enumerate(levels) if lv.error.max > WARN_ERROR_REL * bounds["radius"]]
+    result = BakeResult(
+        source=str(src), output=str(out),
+        levels=[{"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
+                 "error_max": lv.error.max, "error_rms": lv.error.rms, "ratio": lv.ratio,
+                 "uv_source": lv.data.uv_source} for i, lv in enumerate(levels)],
+        imposter=imposter is not None, bytes=nbytes, seconds=seconds, hygiene=hygiene, warnings=warnings)
+    return result.to_json()

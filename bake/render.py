@@ -1,0 +1,431 @@
+"""Headless rendering for the bake side: pyrender on OSMesa, set up once, used by the imposter baker
+and ``instlod preview``.
+
+Importing this module sets ``PYOPENGL_PLATFORM=osmesa`` (unless it is already set) before OpenGL is
+imported, and fixes the two measured defects of pyrender on OSMesa (see /work/shared/ENVIRONMENT.md):
+
+* the OSMesa platform reports no framebuffer support, so pyrender silently drops RGBA and MSAA:
+  :func:`_enable_framebuffers` makes ``OSMesaPlatform.supports_framebuffers`` return True;
+* pyrender linearises an orthographic depth buffer with the perspective formula:
+  :func:`ortho_depth` undoes it.
+
+pyrender's own shaders know nothing of alpha cut-outs (no ``discard``) and write depth for
+fully transparent fragments, so every draw here goes through one small shader of ours (installed as
+the renderer's program cache, used with ``RenderFlags.FLAT``).  The shader's mode and the material's
+alpha mode travel in ``material.emissive_factor`` = (mode, alpha mode code, alpha cutoff), a uniform
+pyrender sets for every primitive.  The shader writes PREMULTIPLIED colour; BLEND materials are
+composited with premultiplied "over" (``glBlendFuncSeparate(ONE, ONE_MINUS_SRC_ALPHA, ONE,
+ONE_MINUS_SRC_ALPHA)``, patched in for the duration of a render), so the MSAA resolve and blending
+both yield premultiplied pixels: :func:`unpremultiply` turns them straight.
+
+Modes (:data:`MODE_ALBEDO`, :data:`MODE_NORMAL`, :data:`MODE_LIT`):
+
+* albedo: unlit base colour = factor x texture, sRGB-encoded bytes as in glTF (the linear factor is
+  folded into a copy of the texture on the CPU, exactly, per texel: :func:`bake_base_color`);
+* normal: object-space unit normal, encoded RGB = n * 0.5 + 0.5, facing the camera on the back side of
+  a double-sided material; the geometric normal when the level has no normals;
+* lit: albedo x (0.3 + 0.7 max(n.l, 0)) with a light above and behind the camera, for previews.
+
+Alpha: OPAQUE -> 1; MASK -> fragments with alpha < cutoff are discarded, others get 1; BLEND -> alpha
+as is (fragments below 0.5/255 are discarded, so they write no depth).
+
+Everything runs in the calling thread; OSMesa contexts are not thread-safe, so parallel baking must use
+processes.  Always ``delete()`` a :class:`Renderer` (or use it as a context manager).
+"""
+from __future__ import annotations
+
+import os
+import re
+
+if os.environ.get("PYOPENGL_PLATFORM") is None:
+    os.environ["PYOPENGL_PLATFORM"] = "osmesa"
+
+from contextlib import contextmanager  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from typing import Iterator, Sequence  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pyrender  # noqa: E402
+import pyrender.renderer  # noqa: E402
+from OpenGL import GL  # noqa: E402
+from pyrender.platforms import osmesa as _osmesa  # noqa: E402
+from pyrender.shader_program import ShaderProgram, ShaderProgramCache  # noqa: E402
+
+from instlod.bake.mesh import LevelData, MaterialData  # noqa: E402
+
+MODE_ALBEDO = 0
+MODE_NORMAL = 1
+MODE_LIT = 2
+_ALPHA_CODES = {"OPAQUE": 0, "MASK": 1, "BLEND": 2}
+
+
+# ----------------------------------------------------------------------------------------------
+# pyrender / OSMesa fixes
+# ----------------------------------------------------------------------------------------------
+
+def _enable_framebuffers() -> None:
+    """Make pyrender use its multisampled RGBA framebuffer under OSMesa (idempotent)."""
+    _osmesa.OSMesaPlatform.supports_framebuffers = lambda self: True
+
+
+_enable_framebuffers()
+
+
+def ortho_depth(depth: np.ndarray, znear: float, zfar: float) -> np.ndarray:
+    """Distance along the view axis from pyrender's depth image of an orthographic camera.
+
+    pyrender returns ``2 n f / (f + n - z_ndc (f - n))`` (its perspective formula) and 0 where nothing
+    was drawn.  The true eye-space distance is ``n + f - n f / d`` for d > 0.  Returns float64, +inf
+    where nothing was drawn.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    out = np.full(d.shape, np.inf)
+    hit = d > 0
+    out[hit] = znear + zfar - znear * zfar / d[hit]
+    return out
+
+
+_VERT = """#version 330 core
+layout(location = 0) in vec3 position;
+#ifdef NORMAL_LOC
+layout(location = NORMAL_LOC) in vec3 normal;
+#endif
+#ifdef TEXCOORD_0_LOC
+layout(location = TEXCOORD_0_LOC) in vec2 texcoord_0;
+#endif
+layout(location = INST_M_LOC) in mat4 inst_m;
+uniform mat4 M;
+uniform mat4 V;
+uniform mat4 P;
+out vec3 frag_position;
+#ifdef NORMAL_LOC
+out vec3 frag_normal;
+#endif
+#ifdef TEXCOORD_0_LOC
+out vec2 uv_0;
+#endif
+void main()
+{
+    gl_Position = P * V * M * inst_m * vec4(position, 1.0);
+    frag_position = vec3(M * inst_m * vec4(position, 1.0));
+#ifdef NORMAL_LOC
+    frag_normal = mat3(transpose(inverse(M * inst_m))) * normal;
+#endif
+#ifdef TEXCOORD_0_LOC
+    uv_0 = texcoord_0;
+#endif
+}
+"""
+
+_FRAG = """#version 330 core
+struct Material {
+    vec3 emissive_factor;
+    vec4 base_color_factor;
+    float metallic_factor;
+    float roughness_factor;
+#ifdef HAS_BASE_COLOR_TEX
+    sampler2D base_color_texture;
+#endif
+};
+uniform Material material;
+uniform vec3 cam_pos;
+in vec3 frag_position;
+#ifdef NORMAL_LOC
+in vec3 frag_normal;
+#endif
+#ifdef TEXCOORD_0_LOC
+in vec2 uv_0;
+#endif
+out vec4 frag_color;
+void main()
+{
+    vec4 c = material.base_color_factor;
+#ifdef HAS_BASE_COLOR_TEX
+#ifdef TEXCOORD_0_LOC
+    c = c * texture(material.base_color_texture, uv_0);
+#endif
+#endif
+    int mode = int(material.emissive_factor.x + 0.5);
+    int amode = int(material.emissive_factor.y + 0.5);
+    float cutoff = material.emissive_factor.z;
+    if (amode == 1) {
+        if (c.a < cutoff) discard;
+        c.a = 1.0;
+    } else if (amode == 2) {
+        if (c.a < 0.5 / 255.0) discard;
+    } else {
+        c.a = 1.0;
+    }
+#ifdef NORMAL_LOC
+    vec3 n = normalize(frag_normal);
+    if (!gl_FrontFacing) n = -n;
+#else
+    vec3 n = normalize(cross(dFdx(frag_position), dFdy(frag_position)));
+#endif
+    vec3 rgb;
+    if (mode == 0) {
+        rgb = c.rgb;
+    } else if (mode == 1) {
+        rgb = n * 0.5 + 0.5;
+    } else {
+        vec3 to_cam = normalize(cam_pos - frag_position);
+        vec3 l = normalize(to_cam + vec3(0.0, 0.8, 0.0));
+        rgb = c.rgb * (0.3 + 0.7 * max(dot(n, l), 0.0));
+    }
+    rgb = clamp(rgb, 0.0, 1.0);
+    frag_color = vec4(rgb * c.a, c.a);
+}
+"""
+
+_SOURCES = {"instlod.vert": _VERT, "instlod.frag": _FRAG}
+
+
+class _StringShaderProgram(ShaderProgram):
+    """A pyrender ShaderProgram whose sources are the strings above, not files."""
+
+    def _load(self, shader_filename):
+        text = _SOURCES[shader_filename]
+
+        def ifdef(m):
+            return "#if 1" if m.group(1) in self.defines else "#if 0"
+
+        def ifndef(m):
+            return "#if 0" if m.group(1) in self.defines else "#if 1"
+
+        text = re.sub(r"#ifdef\s+([a-zA-Z_][a-zA-Z_0-9]*)\s*$", ifdef, text, flags=re.MULTILINE)
+        text = re.sub(r"#ifndef\s+([a-zA-Z_][a-zA-Z_0-9]*)\s*$", ifndef, text, flags=re.MULTILINE)
+        for name, value in self.defines.items():
+            text = text.replace(name, str(value))
+        return text
+
+
+class _ShaderCache(ShaderProgramCache):
+    """Replaces the renderer's program cache: every program is ours, whatever pyrender asks for."""
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        import OpenGL.contextdata  # noqa: PLC0415
+
+        defines = dict(defines or {})
+        key = (OpenGL.contextdata.getContext(),) + tuple(sorted(defines.items()))
+        if key not in self._program_cache:
+            self._program_cache[key] = _StringShaderProgram("instlod.vert", "instlod.frag", None, defines)
+        return self._program_cache[key]
+
+
+@contextmanager
+def _premultiplied_blending() -> Iterator[None]:
+    """Within the block, pyrender's BLEND state becomes premultiplied 'over' for colour AND alpha."""
+    original = pyrender.renderer.glBlendFunc
+
+    def blend_func(sfactor, dfactor):
+        if sfactor == GL.GL_SRC_ALPHA and dfactor == GL.GL_ONE_MINUS_SRC_ALPHA:
+            GL.glBlendFuncSeparate(GL.GL_ONE, GL.GL_ONE_MINUS_SRC_ALPHA, GL.GL_ONE, GL.GL_ONE_MINUS_SRC_ALPHA)
+        else:
+            original(sfactor, dfactor)
+
+    pyrender.renderer.glBlendFunc = blend_func
+    try:
+        yield
+    finally:
+        pyrender.renderer.glBlendFunc = original
+
+
+# ----------------------------------------------------------------------------------------------
+# Colour helpers
+# ----------------------------------------------------------------------------------------------
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    c = np.clip(np.asarray(c, dtype=np.float64), 0.0, 1.0)
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1.0 / 2.4) - 0.055)
+
+
+def bake_base_color(material: MaterialData, has_uvs: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """The pyrender base colour factor and texture that render ``material``'s base colour as sRGB bytes.
+
+    glTF: base colour = factor (linear) x texture (sRGB-decoded).  The result is stored sRGB-encoded.
+    Returns (factor (4,) float32, texture (H, W, 4) uint8 or None); the linear factor is folded into
+    the texture per texel (exact up to the 8-bit rounding), or sRGB-encoded when there is no texture.
+    """
+    f = np.clip(np.asarray(material.base_color_factor, dtype=np.float64), 0.0, 1.0)
+    tex = material.texture if has_uvs else None
+    if tex is None:
+        rgb = linear_to_srgb(f[:3])
+        return np.array([*rgb, f[3]], dtype=np.float32), None
+    tex = np.asarray(tex)
+    if tex.ndim != 3 or tex.shape[2] != 4 or tex.dtype != np.uint8:
+        raise ValueError(f"material {material.name!r}: texture must be (H, W, 4) uint8, "
+                         f"not {tex.shape} {tex.dtype}")
+    if np.all(f == 1.0):
+        return np.ones(4, np.float32), np.ascontiguousarray(tex)
+    lut = np.round(linear_to_srgb(srgb_to_linear(np.arange(256) / 255.0)[None, :] * f[:3, None]) * 255.0)
+    out = np.empty_like(tex)
+    for k in range(3):
+        out[..., k] = lut[k].astype(np.uint8)[tex[..., k]]
+    out[..., 3] = np.round(tex[..., 3] * f[3]).astype(np.uint8)
+    return np.ones(4, np.float32), out
+
+
+def unpremultiply(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 4) premultiplied uint8 -> (straight colour (H, W, 3) float64 in [0, 1], alpha (H, W) float64).
+
+    Colour is 0 where alpha is 0.
+    """
+    a = rgba[..., 3].astype(np.float64) / 255.0
+    c = rgba[..., :3].astype(np.float64) / 255.0
+    straight = np.divide(c, a[..., None], out=np.zeros_like(c), where=a[..., None] > 0)
+    return np.clip(straight, 0.0, 1.0), a
+
+
+# ----------------------------------------------------------------------------------------------
+# Scenes, cameras, the renderer
+# ----------------------------------------------------------------------------------------------
+
+@dataclass
+class SceneData:
+    """A pyrender scene of one level, positions rebased on ``origin`` (float64, object space).
+
+    The scene's coordinates are ``object - origin``: cameras must be placed in that frame
+    (:func:`camera_pose`).  ``materials`` are the pyrender materials whose ``emissiveFactor`` carries
+    the shader mode (:meth:`set_mode`).
+    """
+
+    scene: "pyrender.Scene"
+    origin: np.ndarray
+    materials: list
+    camera_node: "pyrender.Node"
+    alpha_codes: list
+
+    def set_mode(self, mode: int) -> None:
+        for m, (code, cutoff) in zip(self.materials, self.alpha_codes):
+            m.emissiveFactor = np.array([float(mode), float(code), float(cutoff)], np.float32)
+
+
+def build_scene(level: LevelData, materials: Sequence[MaterialData], *,
+                origin: np.ndarray | None = None) -> SceneData:
+    """Build a pyrender scene of ``level`` (one mesh node per material group).
+
+    Parameters
+    ----------
+    level : the geometry; ``normals`` optional (the shader then uses geometric normals), ``uvs``
+      optional (textures are then ignored).
+    materials : indexed by ``level.groups``' material numbers.
+    origin : (3,) float64 object-space point subtracted (in float64) from the positions before they
+      become float32, so that far-off-origin objects keep their precision.  Default: the bbox centre.
+    """
+    pos = np.asarray(level.positions, dtype=np.float64)
+    idx = np.asarray(level.indices)
+    if pos.ndim != 2 or pos.shape[1] != 3 or idx.ndim != 2 or idx.shape[1] != 3:
+        raise ValueError(f"level positions/indices must be (n, 3)/(m, 3), not {pos.shape}/{idx.shape}")
+    if origin is None:
+        origin = (pos.min(axis=0) + pos.max(axis=0)) / 2 if len(pos) else np.zeros(3)
+    origin = np.asarray(origin, dtype=np.float64).reshape(3)
+    local = (pos - origin).astype(np.float32)
+    normals = None if level.normals is None else np.asarray(level.normals, np.float32)
+    uvs = None if level.uvs is None else np.asarray(level.uvs, np.float32)
+    groups = level.groups or [(0, 0, len(idx))]
+    if not materials:
+        materials = [MaterialData()]
+
+    scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.zeros(3))
+    py_materials, codes = [], []
+    for mat_index, first, count in groups:
+        if count == 0:
+            continue
+        if not 0 <= mat_index < len(materials):
+            raise ValueError(f"group names material {mat_index}, level has {len(materials)} materials")
+        m = materials[mat_index]
+        if m.alpha_mode not in _ALPHA_CODES:
+            raise ValueError(f"material {m.name!r}: alpha_mode must be OPAQUE, MASK or BLEND, "
+                             f"not {m.alpha_mode!r}")
+        factor, tex = bake_base_color(m, uvs is not None)
+        texture = None if tex is None else pyrender.Texture(source=tex, source_channels="RGBA")
+        pm = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=factor, baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=1.0,
+            alphaMode=m.alpha_mode, alphaCutoff=float(np.clip(m.alpha_cutoff, 0.0, 1.0)),
+            doubleSided=bool(m.double_sided))
+        # One primitive per group, with the vertices it uses, so groups draw in their own state.
+        tri = idx[first:first + count]
+        used, inverse = np.unique(tri.reshape(-1), return_inverse=True)
+        prim = pyrender.Primitive(
+            positions=local[used],
+            normals=None if normals is None else normals[used],
+            texcoord_0=None if (uvs is None or tex is None) else uvs[used],
+            indices=inverse.reshape(-1, 3).astype(np.uint32), material=pm, mode=pyrender.GLTF.TRIANGLES)
+        scene.add(pyrender.Mesh([prim]))
+        py_materials.append(pm)
+        codes.append((_ALPHA_CODES[m.alpha_mode], float(np.clip(m.alpha_cutoff, 0.0, 1.0))))
+    cam = pyrender.OrthographicCamera(xmag=1.0, ymag=1.0, znear=0.1, zfar=10.0)
+    cam_node = scene.add(cam, pose=np.eye(4))
+    data = SceneData(scene, origin, py_materials, cam_node, codes)
+    data.set_mode(MODE_ALBEDO)
+    return data
+
+
+def camera_pose(view: np.ndarray, distance: float, *, up: np.ndarray = np.array([0.0, 1.0, 0.0]),
+                target: np.ndarray = np.zeros(3)) -> np.ndarray:
+    """(4, 4) float64 camera-to-scene pose of a camera at ``target + distance * view`` looking at
+    ``target``: columns right r = normalize(cross(f, up)), up u = cross(r, f), and -f, with f = -view.
+
+    This is exactly the imposter's view basis (docs/imposters.md).  ``view`` must not be parallel
+    to ``up``.
+    """
+    v = np.asarray(view, dtype=np.float64)
+    v = v / np.linalg.norm(v)
+    f = -v
+    r = np.cross(f, up)
+    n = np.linalg.norm(r)
+    if n < 1e-12:
+        raise ValueError(f"view {view!r} is parallel to the up axis")
+    r = r / n
+    u = np.cross(r, f)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = r, u, v
+    pose[:3, 3] = np.asarray(target, dtype=np.float64) + distance * v
+    return pose
+
+
+class Renderer:
+    """An OSMesa offscreen renderer of ``width`` x ``height`` pixels (4x MSAA, RGBA) with our shader.
+
+    Use as a context manager, or call :meth:`delete`; one per thread at most, baking uses processes.
+    """
+
+    def __init__(self, width: int, height: int):
+        if os.environ.get("PYOPENGL_PLATFORM") != "osmesa":
+            raise RuntimeError(f"instlod renders with OSMesa; PYOPENGL_PLATFORM is "
+                               f"{os.environ.get('PYOPENGL_PLATFORM')!r}")
+        self.width, self.height = int(width), int(height)
+        self._r = pyrender.OffscreenRenderer(self.width, self.height)
+        self._r._renderer._program_cache = _ShaderCache()
+
+    def render_ortho(self, data: SceneData, pose: np.ndarray, *, half_width: float, half_height: float,
+                     znear: float, zfar: float, mode: int) -> tuple[np.ndarray, np.ndarray]:
+        """Render through an orthographic camera at ``pose`` (scene frame, see :class:`SceneData`).
+
+        Returns (premultiplied RGBA (H, W, 4) uint8, row 0 = top; eye-space distance from the camera
+        (H, W) float64, +inf where nothing was drawn).
+        """
+        cam = data.camera_node.camera
+        cam.xmag, cam.ymag, cam.znear, cam.zfar = float(half_width), float(half_height), float(znear), float(zfar)
+        data.scene.set_pose(data.camera_node, pose)
+        data.set_mode(mode)
+        flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
+        with _premultiplied_blending():
+            color, depth = self._r.render(data.scene, flags=flags)
+        return np.ascontiguousarray(color), ortho_depth(depth, znear, zfar)
+
+    def delete(self) -> None:
+        if self._r is not None:
+            self._r.delete()
+            self._r = None
+
+    def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.delete()

@@ -1,0 +1,545 @@
+"""The .lodpack format: one module, both reader and writer (numpy only).
+
+The byte layout and the manifest are documented in ``docs/pack-format.md``; this module is its
+reference implementation.  Summary::
+
+    offset  size  field
+    0       8     magic  b"LODPACK\\0"
+    8       2     major version (uint16 little endian)
+    10      2     minor version (uint16 little endian)
+    12      4     flags (uint32, 0)
+    16      8     manifest length in bytes (uint64)
+    24      32    SHA-256 of the manifest bytes
+    56      n     manifest: UTF-8 JSON, keys sorted, no whitespace
+    ...           blobs, each starting on a 64-byte boundary, in manifest order
+
+The reader never unpickles.  Opening a pack reads the header and the manifest only; a blob (a level's
+array, a texture) is read, checksummed and validated the first time it is used.  The writer is atomic
+(temporary file in the same folder, fsync, rename) and deterministic (no time stamps; the manifest is
+canonical JSON), so the same content gives byte-identical files.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import struct
+import tempfile
+import threading
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from instlod.runtime.errors import PackFormatError
+
+FORMAT_NAME = "instlod-pack"
+#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.
+FORMAT_VERSION = (1, 1)
+MAGIC = b"LODPACK\x00"
+HEADER = struct.Struct("<8sHHIQ32s")  # magic, major, minor, flags, manifest length, manifest sha256
+ALIGN = 64
+
+#: Limits that keep a hostile file from costing unbounded memory or time.
+MAX_MANIFEST_BYTES = 16 << 20
+MAX_BLOB_BYTES = 4 << 30
+MAX_BLOBS = 100_000
+MAX_LEVELS = 64
+MAX_DIM = 1 << 31
+
+_NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
+_DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
+           "<f8": np.float64, "<u2": np.uint16}
+_ENCODINGS = ("raw", "zlib")
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing
+# ----------------------------------------------------------------------------------------------
+
+def _canonical_json(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
+                      allow_nan=False).encode("utf-8")
+
+
+def _dtype_code(arr: np.ndarray) -> str:
+    code = arr.dtype.newbyteorder("<").str if arr.dtype.byteorder not in "<=|" else arr.dtype.str
+    code = code.replace("|", "<")
+    if code not in _DTYPES:
+        raise TypeError(f"unsupported array dtype {arr.dtype} for a pack blob")
+    return code
+
+
+def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
+               arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, bool] | None = None,
+               version: tuple[int, int] = FORMAT_VERSION) -> None:
+    """Write a pack atomically and deterministically.
+
+    Parameters
+    ----------
+    path : output file; written as ``<path>.tmp-*`` in the same folder, fsynced, then renamed.
+    manifest : JSON-serialisable dict (without ``format``, ``version`` and ``blobs``, which this adds).
+      Blob names referenced from it must be keys of ``arrays``.
+    arrays : blob name -> numpy array (C-contiguous copy made here, little endian).
+    compress : blob name -> True to store it zlib-compressed (level 6, deterministic).
+    """
+    compress = compress or {}
+    blobs: dict[str, dict[str, Any]] = {}
+    payloads: list[bytes] = []
+    offset = 0
+    for name in sorted(arrays):
+        if not _NAME_RE.match(name):
+            raise ValueError(f"bad blob name {name!r}")
+        arr = np.ascontiguousarray(arrays[name])
+        code = _dtype_code(arr)
+        arr = arr.astype(np.dtype(code), copy=False)
+        raw = arr.tobytes()
+        encoding = "zlib" if compress.get(name) else "raw"
+        data = zlib.compress(raw, 6) if encoding == "zlib" else raw
+        blobs[name] = {"offset": offset, "nbytes": len(data), "raw_nbytes": len(raw), "dtype": code,
+                       "shape": list(arr.shape), "encoding": encoding,
+                       "sha256": hashlib.sha256(data).hexdigest()}
+        pad = (-len(data)) % ALIGN
+        payloads.append(data + b"\x00" * pad)
+        offset += len(data) + pad
+    full = dict(manifest)
+    full["format"] = FORMAT_NAME
+    full["version"] = f"{version[0]}.{version[1]}"
+    full["blobs"] = blobs
+    mbytes = _canonical_json(full)
+    header = HEADER.pack(MAGIC, version[0], version[1], 0, len(mbytes), hashlib.sha256(mbytes).digest())
+    head = header + mbytes
+    head += b"\x00" * ((-len(head)) % ALIGN)
+
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(head)
+            for p in payloads:
+                f.write(p)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading
+# ----------------------------------------------------------------------------------------------
+
+def _fail(path: Path, problem: str) -> PackFormatError:
+    return PackFormatError(f"{path}: {problem}")
+
+
+class _BlobReader:
+    """Reads, checks and caches named blobs of one pack file.  Thread-safe."""
+
+    def __init__(self, path: Path, data_start: int, file_size: int, blobs: Mapping[str, Any]):
+        self.path = path
+        self.data_start = data_start
+        self.file_size = file_size
+        self.meta = blobs
+        self._cache: dict[str, np.ndarray] = {}
+        self._lock = threading.Lock()
+        self.bytes_read = 0
+
+    def loaded_bytes(self) -> int:
+        return sum(a.nbytes for a in self._cache.values())
+
+    def is_loaded(self, name: str) -> bool:
+        return name in self._cache
+
+    def get(self, name: str) -> np.ndarray:
+        arr = self._cache.get(name)
+        if arr is not None:
+            return arr
+        with self._lock:
+            arr = self._cache.get(name)
+            if arr is None:
+                arr = self._read(name)
+                self._cache[name] = arr
+        return arr
+
+    def _read(self, name: str) -> np.ndarray:
+        meta = self.meta.get(name)
+        if meta is None:
+            raise _fail(self.path, f"manifest refers to a missing blob {name!r}")
+        start = self.data_start + meta["offset"]
+        with open(self.path, "rb") as f:
+            f.seek(start)
+            data = f.read(meta["nbytes"])
+        if len(data) != meta["nbytes"]:
+            raise _fail(self.path, f"blob {name!r} is truncated")
+        self.bytes_read += len(data)
+        if hashlib.sha256(data).hexdigest() != meta["sha256"]:
+            raise _fail(self.path, f"blob {name!r} fails its checksum (corrupt file)")
+        if meta["encoding"] == "zlib":
+            try:
+                d = zlib.decompressobj()
+                raw = d.decompress(data, meta["raw_nbytes"])
+                if d.unconsumed_tail or not d.eof:
+                    raise zlib.error("length mismatch")
+            except zlib.error as err:
+                raise _fail(self.path, f"blob {name!r} does not decompress ({err})") from err
+        else:
+            raw = data
+        if len(raw) != meta["raw_nbytes"]:
+            raise _fail(self.path, f"blob {name!r} has {len(raw)} bytes, manifest says {meta['raw_nbytes']}")
+        arr = np.frombuffer(raw, dtype=np.dtype(meta["dtype"])).reshape(meta["shape"])
+        arr.flags.writeable = False
+        return arr
+
+
+def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -> None:
+    if not isinstance(blobs, dict):
+        raise _fail(path, "manifest 'blobs' is not an object")
+    if len(blobs) > MAX_BLOBS:
+        raise _fail(path, f"manifest lists {len(blobs)} blobs (limit {MAX_BLOBS})")
+    for name, m in blobs.items():
+        if not isinstance(name, str) or not _NAME_RE.match(name):
+            raise _fail(path, f"bad blob name {name!r}")
+        if not isinstance(m, dict):
+            raise _fail(path, f"blob {name!r}: entry is not an object")
+        try:
+            offset, nbytes, raw_nbytes = m["offset"], m["nbytes"], m["raw_nbytes"]
+            dtype, shape, encoding, digest = m["dtype"], m["shape"], m["encoding"], m["sha256"]
+        except KeyError as err:
+            raise _fail(path, f"blob {name!r}: missing field {err.args[0]!r}") from None
+        for key, v in (("offset", offset), ("nbytes", nbytes), ("raw_nbytes", raw_nbytes)):
+            if type(v) is not int or v < 0:
+                raise _fail(path, f"blob {name!r}: {key} must be a non-negative integer, not {v!r}")
+        if dtype not in _DTYPES:
+            raise _fail(path, f"blob {name!r}: unsupported dtype {dtype!r}")
+        if encoding not in _ENCODINGS:
+            raise _fail(path, f"blob {name!r}: unknown encoding {encoding!r}")
+        if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
+            raise _fail(path, f"blob {name!r}: bad sha256")
+        if (not isinstance(shape, list) or len(shape) > 4
+                or not all(type(s) is int and 0 <= s < MAX_DIM for s in shape)):
+            raise _fail(path, f"blob {name!r}: bad shape {shape!r}")
+        count = 1
+        for s in shape:
+            count *= s
+        if count * np.dtype(dtype).itemsize != raw_nbytes:
+            raise _fail(path, f"blob {name!r}: shape {shape} and dtype {dtype} need "
+                              f"{count * np.dtype(dtype).itemsize} bytes, manifest says {raw_nbytes}")
+        if raw_nbytes > MAX_BLOB_BYTES or nbytes > MAX_BLOB_BYTES:
+            raise _fail(path, f"blob {name!r}: {raw_nbytes} bytes exceeds the limit {MAX_BLOB_BYTES}")
+        if encoding == "raw" and nbytes != raw_nbytes:
+            raise _fail(path, f"blob {name!r}: raw blob with nbytes != raw_nbytes")
+        if data_start + offset + nbytes > file_size:
+            raise _fail(path, f"blob {name!r} lies beyond the end of the file (truncated?)")
+
+
+def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(HEADER.size)
+            if head[:len(MAGIC)] != MAGIC:
+                raise _fail(path, "not a .lodpack file (bad magic bytes)")
+            if len(head) < HEADER.size:
+                raise _fail(path, f"truncated .lodpack file ({len(head)} bytes, the header alone is {HEADER.size})")
+            magic, major, minor, flags, mlen, mdigest = HEADER.unpack(head)
+            if major > FORMAT_VERSION[0]:
+                raise _fail(path, f"pack format version {major}.{minor} is newer than this reader "
+                                  f"({FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}); upgrade instlod")
+            if major < 1:
+                raise _fail(path, f"unknown pack format version {major}.{minor}")
+            if mlen > MAX_MANIFEST_BYTES or HEADER.size + mlen > size:
+                raise _fail(path, f"manifest length {mlen} does not fit the file of {size} bytes")
+            mbytes = f.read(mlen)
+    except OSError as err:
+        raise PackFormatError(f"{path}: cannot read ({err.strerror or err})") from err
+    if len(mbytes) != mlen:
+        raise _fail(path, "manifest is truncated")
+    if hashlib.sha256(mbytes).digest() != mdigest:
+        raise _fail(path, "manifest fails its checksum (corrupt file)")
+    try:
+        manifest = json.loads(mbytes.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        raise _fail(path, f"manifest is not valid JSON ({err})") from err
+    if not isinstance(manifest, dict):
+        raise _fail(path, "manifest is not a JSON object")
+    if manifest.get("format") != FORMAT_NAME:
+        raise _fail(path, f"format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
+    if manifest.get("version") != f"{major}.{minor}":
+        raise _fail(path, f"manifest version {manifest.get('version')!r} disagrees with header {major}.{minor}")
+    data_start = HEADER.size + mlen
+    data_start += (-data_start) % ALIGN
+    return manifest, data_start, size, (major, minor)
+
+
+@dataclass(frozen=True)
+class Material:
+    """A material of the pack (glTF metallic-roughness subset, unlit use).
+
+    ``base_color_factor``: (4,) float RGBA in [0, 1], linear.  ``alpha_mode``: "OPAQUE", "MASK" or
+    "BLEND"; ``alpha_cutoff`` applies to MASK.  ``base_color_texture`` is read lazily: (H, W, 4) uint8
+    RGBA, row 0 the top of the image (see docs/conventions.md for the UV origin), or None.
+    """
+
+    name: str
+    base_color_factor: tuple[float, float, float, float]
+    alpha_mode: str
+    alpha_cutoff: float
+    double_sided: bool
+    texture_blob: str | None
+    _reader: Any = None
+
+    @property
+    def base_color_texture(self) -> np.ndarray | None:
+        return None if self.texture_blob is None else self._reader.get(self.texture_blob)
+
+
+class Level:
+    """One level of detail.  Arrays are read from the file the first time they are used.
+
+    Attributes
+    ----------
+    index : int, 0 = the original mesh.
+    triangles, vertices : counts (from the manifest, without reading arrays).
+    error_max, error_rms : float, symmetric Hausdorff distance to LOD0 in object units (0 for LOD0).
+    groups : list of (material index, first triangle, triangle count); the groups tile ``indices``.
+    positions : (n, 3) float32, object space, object units.
+    indices : (m, 3) uint32 into positions, counter-clockwise front faces, all groups together.
+    normals : (n, 3) float32 unit vectors, object space, or None.
+    uvs : (n, 2) float32 texture coordinates (origin bottom-left), or None.
+    """
+
+    def __init__(self, pack: "Pack", entry: Mapping[str, Any]):
+        self._pack = pack
+        self._entry = entry
+        self.index: int = entry["index"]
+        self.triangles: int = entry["triangles"]
+        self.vertices: int = entry["vertices"]
+        self.error_max: float = float(entry["error_max"])
+        self.error_rms: float = float(entry["error_rms"])
+        self.uv_source: str = entry.get("uv_source", "none")
+        self.groups: list[tuple[int, int, int]] = [(g["material"], g["first"], g["count"])
+                                                  for g in entry["groups"]]
+        self._checked = False
+
+    def _get(self, key: str) -> np.ndarray | None:
+        name = self._entry["arrays"].get(key)
+        if name is None:
+            return None
+        if not self._checked:
+            self._validate()
+        return self._pack._reader.get(name)
+
+    def _validate(self) -> None:
+        """Check shapes, dtypes and index ranges once, when the level is first used."""
+        r = self._pack._reader
+        path = self._pack.path
+        arrays = self._entry["arrays"]
+        pos = r.get(arrays["positions"])
+        idx = r.get(arrays["indices"])
+        if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] != self.vertices:
+            raise _fail(path, f"level {self.index}: positions must be ({self.vertices}, 3) float32, "
+                              f"found {pos.shape} {pos.dtype}")
+        if idx.dtype != np.uint32 or idx.ndim != 2 or idx.shape[1] != 3 or idx.shape[0] != self.triangles:
+            raise _fail(path, f"level {self.index}: indices must be ({self.triangles}, 3) uint32, "
+                              f"found {idx.shape} {idx.dtype}")
+        if idx.size and int(idx.max()) >= pos.shape[0]:
+            raise _fail(path, f"level {self.index}: index {int(idx.max())} out of range for "
+                              f"{pos.shape[0]} vertices")
+        if not np.isfinite(pos).all():
+            raise _fail(path, f"level {self.index}: positions are not all finite")
+        for key, width in (("normals", 3), ("uvs", 2)):
+            name = arrays.get(key)
+            if name is not None:
+                a = r.get(name)
+                if a.dtype != np.float32 or a.shape != (self.vertices, width):
+                    raise _fail(path, f"level {self.index}: {key} must be ({self.vertices}, {width}) "
+                                      f"float32, found {a.shape} {a.dtype}")
+        self._checked = True
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self._get("positions")
+
+    @property
+    def indices(self) -> np.ndarray:
+        return self._get("indices")
+
+    @property
+    def normals(self) -> np.ndarray | None:
+        return self._get("normals")
+
+    @property
+    def uvs(self) -> np.ndarray | None:
+        return self._get("uvs")
+
+    @property
+    def loaded(self) -> bool:
+        """True once this level's arrays have been read from the file."""
+        return self._pack._reader.is_loaded(self._entry["arrays"]["positions"])
+
+    def group_indices(self, group: int) -> np.ndarray:
+        """(k, 3) uint32 triangles of group number ``group`` (a view into ``indices``)."""
+        _, first, count = self.groups[group]
+        return self.indices[first:first + count]
+
+    def face_materials(self) -> np.ndarray:
+        """(m,) int32: the material index of every triangle."""
+        out = np.empty(self.triangles, np.int32)
+        for mat, first, count in self.groups:
+            out[first:first + count] = mat
+        return out
+
+    def __repr__(self) -> str:
+        return (f"Level({self.index}, triangles={self.triangles}, vertices={self.vertices}, "
+                f"error_max={self.error_max:.4g}, error_rms={self.error_rms:.4g})")
+
+
+class Pack:
+    """An opened .lodpack.  Only the manifest is read at open; see :class:`Level`."""
+
+    def __init__(self, path: Path, manifest: dict, data_start: int, file_size: int,
+                 version: tuple[int, int]):
+        self.path = path
+        self.manifest = manifest
+        self.version = version
+        self._reader = _BlobReader(path, data_start, file_size, manifest["blobs"])
+        b = manifest["bounds"]
+        self.center = np.asarray(b["center"], dtype=np.float64)
+        self.radius = float(b["radius"])
+        self.bbox_min = np.asarray(b["min"], dtype=np.float64)
+        self.bbox_max = np.asarray(b["max"], dtype=np.float64)
+        self.up_axis: str = manifest.get("up_axis", "+Y")
+        self.source: dict = manifest.get("source", {})
+        self.materials = [Material(m["name"], tuple(m["base_color_factor"]), m["alpha_mode"],
+                                   float(m["alpha_cutoff"]), bool(m["double_sided"]),
+                                   m.get("base_color_texture"), self._reader)
+                          for m in manifest["materials"]]
+        self.levels = [Level(self, e) for e in manifest["levels"]]
+        self._imposter = None
+
+    @property
+    def imposter(self):
+        """The imposter atlas (see ``instlod.runtime.imposter``), or None if the pack has none."""
+        if self.manifest.get("imposter") is None:
+            return None
+        if self._imposter is None:
+            from instlod.runtime.imposter import Imposter  # noqa: PLC0415 (optional part of the format)
+            self._imposter = Imposter(self, self.manifest["imposter"])
+        return self._imposter
+
+    def blob(self, name: str) -> np.ndarray:
+        """Read (and cache) a named blob; for modules that extend the format."""
+        return self._reader.get(name)
+
+    @property
+    def loaded_bytes(self) -> int:
+        """Bytes of arrays read from this pack and held in memory so far."""
+        return self._reader.loaded_bytes()
+
+    def info(self) -> dict:
+        """The summary that ``instlod info --json`` prints."""
+        imp = self.manifest.get("imposter")
+        return {
+            "path": str(self.path),
+            "format": self.manifest["format"],
+            "version": self.manifest["version"],
+            "generator": self.manifest.get("generator"),
+            "source": self.source,
+            "up_axis": self.up_axis,
+            "bounds": {"center": self.center.tolist(), "radius": self.radius,
+                       "min": self.bbox_min.tolist(), "max": self.bbox_max.tolist()},
+            "materials": [{"name": m.name, "alpha_mode": m.alpha_mode, "textured": m.texture_blob is not None}
+                          for m in self.materials],
+            "levels": [{"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
+                        "error_max": lv.error_max, "error_rms": lv.error_rms,
+                        "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
+                        "uv_source": lv.uv_source, **({"ratio": self.manifest["levels"][i].get("ratio")})}
+                       for i, lv in enumerate(self.levels)],
+            "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
+            "file_bytes": self._reader.file_size,
+        }
+
+    def __repr__(self) -> str:
+        return f"Pack({str(self.path)!r}, levels={len(self.levels)}, version={self.manifest['version']})"
+
+
+def _check_manifest(path: Path, m: dict) -> None:
+    """Structural checks on the manifest, so that later code can index it without surprises."""
+    def need(cond: bool, problem: str) -> None:
+        if not cond:
+            raise _fail(path, problem)
+
+    blobs = m["blobs"]
+    b = m.get("bounds")
+    need(isinstance(b, dict), "manifest has no 'bounds'")
+    for key, n in (("center", 3), ("min", 3), ("max", 3)):
+        v = b.get(key)
+        need(isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) for x in v),
+             f"bounds.{key} must be {n} numbers")
+    need(isinstance(b.get("radius"), (int, float)) and b["radius"] >= 0, "bounds.radius must be >= 0")
+    mats = m.get("materials")
+    need(isinstance(mats, list) and len(mats) <= 4096, "manifest 'materials' must be a list")
+    for i, mat in enumerate(mats):
+        need(isinstance(mat, dict), f"material {i} is not an object")
+        for key in ("name", "base_color_factor", "alpha_mode", "alpha_cutoff", "double_sided"):
+            need(key in mat, f"material {i} lacks {key!r}")
+        need(mat["alpha_mode"] in ("OPAQUE", "MASK", "BLEND"), f"material {i}: bad alpha_mode")
+        need(isinstance(mat["base_color_factor"], list) and len(mat["base_color_factor"]) == 4,
+             f"material {i}: base_color_factor must be 4 numbers")
+        tex = mat.get("base_color_texture")
+        need(tex is None or tex in blobs, f"material {i}: texture blob {tex!r} missing")
+    levels = m.get("levels")
+    need(isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS,
+         f"manifest must list 1 to {MAX_LEVELS} levels")
+    for i, e in enumerate(levels):
+        need(isinstance(e, dict), f"level {i} is not an object")
+        need(e.get("index") == i, f"level {i} has index {e.get('index')!r}")
+        for key in ("triangles", "vertices"):
+            need(type(e.get(key)) is int and 0 <= e[key] < MAX_DIM, f"level {i}: bad {key!r}")
+        for key in ("error_max", "error_rms"):
+            need(isinstance(e.get(key), (int, float)) and e[key] >= 0, f"level {i}: bad {key!r}")
+        arrays = e.get("arrays")
+        need(isinstance(arrays, dict) and "positions" in arrays and "indices" in arrays,
+             f"level {i}: arrays must name positions and indices")
+        for key, name in arrays.items():
+            need(key in ("positions", "indices", "normals", "uvs"), f"level {i}: unknown array {key!r}")
+            need(name in blobs, f"level {i}: blob {name!r} missing")
+        groups = e.get("groups")
+        need(isinstance(groups, list), f"level {i}: groups must be a list")
+        expect = 0
+        for g in groups:
+            need(isinstance(g, dict) and type(g.get("material")) is int and 0 <= g["material"] < len(mats),
+                 f"level {i}: group names a material out of range")
+            need(g.get("first") == expect and type(g.get("count")) is int and g["count"] >= 0,
+                 f"level {i}: groups must tile the triangles in order")
+            expect += g["count"]
+        need(expect == e["triangles"], f"level {i}: groups cover {expect} of {e['triangles']} triangles")
+        if i > 0:
+            need(e["triangles"] <= levels[i - 1]["triangles"], f"level {i} has more triangles than level {i - 1}")
+
+
+def load_pack(path: str | os.PathLike) -> Pack:
+    """Open a .lodpack: read and check its header and manifest; arrays are read when first used.
+
+    Raises :class:`PackFormatError` (one line naming the file) for anything that is not a valid pack
+    of a known major version.
+    """
+    path = Path(path)
+    manifest, data_start, size, version = _read_manifest(path)
+    _check_blob_table(path, manifest.get("blobs"), data_start, size)
+    try:
+        _check_manifest(path, manifest)
+        return Pack(path, manifest, data_start, size, version)
+    except PackFormatError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+        raise _fail(path, f"malformed manifest ({type(err).__name__}: {err})") from err
