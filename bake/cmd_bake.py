@@ -33,18 +33,25 @@ def _ratios(ctx, param, value):
 @click.option("--imposter-tile", type=int, default=128, show_default=True, help="Imposter tile size, texels a side.")
 @click.option("--samples", "hausdorff_samples", type=int, default=50_000, show_default=True,
               help="Face samples each way for the measured Hausdorff error.")
+@click.option("--reunwrap", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
+              help="Re-unwrap reduced levels with xatlas and bake LOD0's colour onto them: where their UVs "
+                   "are unusable (auto), always, or never.")
+@click.option("--hull", is_flag=True, help="Add a convex-hull far level (colour baked from LOD0).")
+@click.option("--baked-texture-px", type=int, default=512, show_default=True,
+              help="Texture size for re-unwrapped levels, texels a side.")
 @click.option("-j", "--jobs", type=int, default=None, help="Worker processes for a batch [default: the cores].")
 @click.option("--force", is_flag=True, help="Bake even when the content cache says the pack is current.")
 @click.option("--scheduler", default=None, help="Run the batch on a Dask cluster, e.g. tcp://HOST:PORT.")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress lines.")
-def command(inputs, output, ratios, max_error, imposter, imposter_tile, hausdorff_samples, jobs, force,
-            scheduler, as_json, quiet):
+def command(inputs, output, ratios, max_error, imposter, imposter_tile, hausdorff_samples, reunwrap, hull,
+            baked_texture_px, jobs, force, scheduler, as_json, quiet):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
     from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
 
     kwargs = dict(max_error=max_error, imposter=imposter, imposter_tile=imposter_tile,
-                  hausdorff_samples=hausdorff_samples)
+                  hausdorff_samples=hausdorff_samples, reunwrap=reunwrap, hull=hull,
+                  baked_texture_px=baked_texture_px)
     if ratios is not None:
         kwargs["ratios"] = ratios
     settings = BakeSettings(**kwargs)

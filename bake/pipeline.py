@@ -39,6 +39,11 @@ class BakeSettings:
         error_max stays <= max_error * bounding-sphere radius (a relative, unitless number).
     imposter, imposter_tile : bake the 8x2-view atlas, tiles of ``imposter_tile`` texels a side.
     hausdorff_samples : face samples each way for the measured error (vertices and edges are added).
+    reunwrap : "auto" (re-unwrap with xatlas and bake LOD0's colour where a reduced level's UVs are
+        unusable, see ``appearance.uv_problem``), "always" (every reduced level), "never".
+    hull : add a convex-hull far level (re-unwrapped, colour baked from LOD0) when it has fewer
+        triangles than the last level.
+    baked_texture_px : side of the texture baked for a re-unwrapped level, texels.
     """
 
     ratios: tuple[float, ...] = (0.5, 0.1)
@@ -46,6 +51,9 @@ class BakeSettings:
     imposter: bool = True
     imposter_tile: int = 128
     hausdorff_samples: int = 50_000
+    reunwrap: str = "auto"
+    hull: bool = False
+    baked_texture_px: int = 512
 
     def __post_init__(self):
         r = tuple(float(x) for x in self.ratios)
@@ -55,6 +63,10 @@ class BakeSettings:
         if self.max_error is not None and not (0.0 < self.max_error < 10.0 and math.isfinite(self.max_error)):
             raise InputError(f"--max-error must be a number in (0, 10) (relative to the bounding-sphere "
                              f"radius), not {self.max_error}")
+        if self.reunwrap not in ("auto", "always", "never"):
+            raise InputError(f"--reunwrap must be auto, always or never, not {self.reunwrap!r}")
+        if not (16 <= self.baked_texture_px <= 8192):
+            raise InputError(f"--baked-texture-px must be between 16 and 8192, not {self.baked_texture_px}")
         if not (8 <= self.imposter_tile <= 2048):
             raise InputError(f"--imposter-tile must be between 8 and 2048 texels, not {self.imposter_tile}")
 
@@ -90,9 +102,51 @@ def _triangles(groups: list[Group]) -> int:
     return sum(len(g.faces) for g in groups)
 
 
+def _with_appearance(data: LevelData, err: LevelError, lod0: LevelData, materials: list[MaterialData],
+                     settings: BakeSettings, radius: float, force: bool) -> LevelData:
+    """Re-unwrap and bake colour where the level's UVs are unusable (or ``force``); appends the baked
+    material to ``materials``."""
+    from instlod.bake import appearance  # noqa: PLC0415 (xatlas, embreex)
+
+    textured = any(m.texture is not None for m in materials)
+    if not force:
+        if settings.reunwrap == "never" or not textured:
+            return data
+        if settings.reunwrap == "auto" and appearance.uv_problem(data, lod0) <= appearance.UV_BAD_AREA_FRACTION:
+            return data
+    offset = max(2.0 * err.max, 1e-3 * radius)
+    new, mat = appearance.bake_level_appearance(data, lod0, materials, size=settings.baked_texture_px,
+                                                offset=offset)
+    mat.name = f"baked_lod_{len(materials)}"
+    materials.append(mat)
+    new.groups = [(len(materials) - 1, 0, new.triangles)]
+    return new
+
+
+def _hull_level(groups: list[Group], lod0: LevelData, materials: list[MaterialData], settings: BakeSettings,
+                radius: float, n_last: int) -> BuiltLevel | None:
+    from instlod.bake import appearance  # noqa: PLC0415
+
+    t = time.perf_counter()
+    pos, faces = appearance.convex_hull(np.concatenate([g.positions for g in groups]))
+    if len(faces) > MIN_REDUCTION * n_last:
+        return None
+    hull = [Group(0, pos, faces, None, None)]
+    t_dec = time.perf_counter() - t
+    t = time.perf_counter()
+    err = measure_error(groups, hull, samples=settings.hausdorff_samples)
+    t_meas = time.perf_counter() - t
+    data = groups_to_level(hull, "none")
+    data = _with_appearance(data, err, lod0, materials, settings, radius, force=True)
+    return BuiltLevel(hull, data, err, len(faces) / _triangles(groups), t_dec, t_meas)
+
+
 def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
-                 progress: Progress | None = None) -> list[BuiltLevel]:
+                 progress: Progress | None = None,
+                 materials: list[MaterialData] | None = None) -> list[BuiltLevel]:
     """LOD0 plus the reduced levels, each measured against LOD0.
+
+    ``materials`` (the source's) gains one baked material per re-unwrapped level.
 
     Exit conditions, in order: the target is below MIN_TRIANGLES; a level would keep more than MIN_REDUCTION of the previous level's
     triangles (nothing left to reduce); in max-error mode, a level's measured error exceeds the target
@@ -127,10 +181,21 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
             break
         uv_source = "decimated" if any(g.wedge_uvs is not None for g in reduced) else "none"
         data = groups_to_level(reduced, uv_source)
+        if materials is not None:
+            data = _with_appearance(data, err, lod0_data, materials, settings, radius,
+                                    force=settings.reunwrap == "always")
         levels.append(BuiltLevel(reduced, data, err, ratio, t_dec, t_meas))
         if progress:
             progress(f"LOD{len(levels) - 1}", t_dec + t_meas,
                      f"{data.triangles} triangles, error_max {err.max:.4g} ({err.max / radius:.2%} of radius)")
+    if settings.hull and materials is not None:
+        hull = _hull_level(groups, lod0_data, materials, settings, radius, levels[-1].data.triangles)
+        if hull is not None:
+            levels.append(hull)
+            if progress:
+                progress(f"LOD{len(levels) - 1}", hull.seconds_decimate + hull.seconds_measure,
+                         f"convex hull, {hull.data.triangles} triangles, error_max {hull.error.max:.4g} "
+                         f"({hull.error.max / radius:.2%} of radius)")
     return levels
 
 
@@ -243,7 +308,7 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
         raise InputError(f"{src}: all vertices coincide (zero-size mesh)")
 
     t = time.perf_counter()
-    levels = build_levels(groups, settings, bounds["radius"], progress)
+    levels = build_levels(groups, settings, bounds["radius"], progress, materials)
     seconds["decimate"] = sum(lv.seconds_decimate for lv in levels)
     seconds["measure"] = sum(lv.seconds_measure for lv in levels)
     seconds["levels"] = time.perf_counter() - t
