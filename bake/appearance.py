@@ -28,22 +28,35 @@ def _uv_signed_area(uvs: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
 
 
-def uv_problem(level: LevelData, lod0: LevelData) -> float:
-    """Fraction of ``level``'s area whose UVs are flipped or collapsed relative to LOD0 (0 = fine).
+def _uv_orientation_stats(level: LevelData, s0: float, ratio0: float) -> tuple[float, float]:
+    """(area fraction with UVs flipped against ``s0``, area fraction with collapsed UVs)."""
+    area = _area3(level.positions, level.indices)
+    uva = _uv_signed_area(level.uvs, level.indices)
+    total = max(area.sum(), 1e-300)
+    collapsed = np.abs(uva) < 1e-4 * ratio0 * area  # under 1e-4 of the UV area the chart scale gives
+    flipped = ~collapsed & (np.sign(uva) != s0)
+    return float(area[flipped].sum() / total), float(area[collapsed].sum() / total)
 
+
+def uv_problem(level: LevelData, lod0: LevelData) -> float:
+    """How much of ``level``'s area has UVs that decimation broke (0 = fine, 1 = all).
+
+    Counts the change in the area fraction whose UV triangles are mirrored (sources mirror charts on
+    purpose, so only a change counts) plus the growth of the area whose UV triangles collapsed to nearly
+    zero area.  LOD0 against itself scores exactly 0.
     A level without UVs whose LOD0 has them scores 1.
     """
     if lod0.uvs is None:
         return 0.0
     if level.uvs is None:
         return 1.0
-    s0 = np.sign(np.sum(np.sign(_uv_signed_area(lod0.uvs, lod0.indices)) * _area3(lod0.positions, lod0.indices)))
-    area = _area3(level.positions, level.indices)
-    uva = _uv_signed_area(level.uvs, level.indices)
-    # "collapsed": UV area under 1e-4 of what the triangle's share of the chart would give
-    ratio0 = np.abs(_uv_signed_area(lod0.uvs, lod0.indices)).sum() / max(_area3(lod0.positions, lod0.indices).sum(), 1e-300)
-    bad = (np.sign(uva) != s0) | (np.abs(uva) < 1e-4 * ratio0 * area)
-    return float(area[bad].sum() / max(area.sum(), 1e-300))
+    a0 = _area3(lod0.positions, lod0.indices)
+    uva0 = _uv_signed_area(lod0.uvs, lod0.indices)
+    s0 = 1.0 if np.sum(np.sign(uva0) * a0) >= 0 else -1.0
+    ratio0 = np.abs(uva0).sum() / max(a0.sum(), 1e-300)
+    f0, c0 = _uv_orientation_stats(lod0, s0, ratio0)
+    f1, c1 = _uv_orientation_stats(level, s0, ratio0)
+    return min(1.0, abs(f1 - f0) + max(0.0, c1 - c0))
 
 
 def unwrap(positions: np.ndarray, indices: np.ndarray, *, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

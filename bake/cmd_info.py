@@ -23,10 +23,10 @@ def command(pack: str, as_json: bool):
     click.echo(f"bounds: centre ({', '.join(f'{x:.4g}' for x in b['center'])}), radius {b['radius']:.4g}; "
                f"up {info['up_axis']}; {len(info['materials'])} materials")
     click.echo(f"{'level':>5} {'triangles':>10} {'vertices':>10} {'error_max':>11} {'error_rms':>11} "
-               f"{'max/radius':>10}  uvs")
+               f"{'max/radius':>10} {'area':>6}  uvs")
     for lv in info["levels"]:
         click.echo(f"{lv['index']:>5} {lv['triangles']:>10} {lv['vertices']:>10} {lv['error_max']:>11.4g} "
-                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%}  {lv['uv_source']}")
+                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%}  {lv['uv_source']}")
     imp = info["imposter"]
     if imp is None:
         click.echo("imposter: none")

@@ -84,6 +84,7 @@ class BuiltLevel:
     ratio: float
     seconds_decimate: float = 0.0
     seconds_measure: float = 0.0
+    area_ratio: float = 1.0  # surface area / LOD0's
 
 
 Progress = Callable[[str, float, str], None]
@@ -244,6 +245,7 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                         "error_max": lv.error.max, "error_rms": lv.error.rms,
                         "error_samples": lv.error.samples, "ratio": lv.ratio,
+                        "area_ratio": lv.area_ratio,
                         "uv_source": lv.data.uv_source, "arrays": names,
                         "groups": [{"material": m, "first": f, "count": c} for m, f, c in lv.data.groups]})
     manifest = {"generator": f"instlod {__version__}", "source": source, "settings": settings.to_json(),
@@ -256,6 +258,13 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
         compress.update(imp_compress)
     write_pack(out, manifest, arrays, compress=compress)
     return out.stat().st_size
+
+
+def surface_area(level: LevelData) -> float:
+    """Total triangle area, object units squared."""
+    p = level.positions.astype(np.float64)
+    i = level.indices
+    return float(0.5 * np.linalg.norm(np.cross(p[i[:, 1]] - p[i[:, 0]], p[i[:, 2]] - p[i[:, 0]]), axis=1).sum())
 
 
 def file_sha256(path: Path) -> str:
@@ -281,9 +290,10 @@ class BakeResult:
         return asdict(self)
 
 
-#: A level whose measured error exceeds this fraction of the radius gets a warning: something (often
-#: a thin strut) collapsed.
-WARN_ERROR_REL = 0.05
+#: A level that keeps less than this fraction of LOD0's surface area gets a warning: thin parts
+#: (struts, legs, cards) collapsed.  A strut collapsed onto its axis is within half its thickness of
+#: LOD0, so the Hausdorff error alone does not show it; the lost area does.
+WARN_AREA_RATIO = 0.9
 
 
 def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSettings(), *,
@@ -309,6 +319,9 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
 
     t = time.perf_counter()
     levels = build_levels(groups, settings, bounds["radius"], progress, materials)
+    area0 = surface_area(levels[0].data)
+    for lv in levels:
+        lv.area_ratio = surface_area(lv.data) / area0
     seconds["decimate"] = sum(lv.seconds_decimate for lv in levels)
     seconds["measure"] = sum(lv.seconds_measure for lv in levels)
     seconds["levels"] = time.perf_counter() - t
@@ -332,12 +345,12 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     say("write", seconds["write"], f"{out} ({nbytes / 1e6:.2f} MB)")
     seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "imposter", "write"))
 
-    warnings = [f"LOD{i}: error_max is {lv.error.max / bounds['radius']:.1%} of the radius; thin parts "
-                f"may have collapsed" for i, lv in enumerate(levels) if lv.error.max > WARN_ERROR_REL * bounds["radius"]]
+    warnings = [f"LOD{i} keeps {lv.area_ratio:.0%} of LOD0's surface area: thin parts collapsed"
+                for i, lv in enumerate(levels) if lv.area_ratio < WARN_AREA_RATIO]
     result = BakeResult(
         source=str(src), output=str(out),
         levels=[{"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                  "error_max": lv.error.max, "error_rms": lv.error.rms, "ratio": lv.ratio,
-                 "uv_source": lv.data.uv_source} for i, lv in enumerate(levels)],
+                 "area_ratio": lv.area_ratio, "uv_source": lv.data.uv_source} for i, lv in enumerate(levels)],
         imposter=imposter is not None, bytes=nbytes, seconds=seconds, hygiene=hygiene, warnings=warnings)
     return result.to_json()

@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
+import stat
 import struct
 import tempfile
 import threading
@@ -54,6 +56,20 @@ _NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
 _DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
            "<f8": np.float64, "<u2": np.uint16}
 _ENCODINGS = ("raw", "zlib")
+
+
+def _finite(x: Any) -> bool:
+    """A JSON number (not a bool) that is finite as a float (huge integers are not)."""
+    if type(x) not in (int, float):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
+def _refuse_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a JSON number")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -206,7 +222,7 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -
     if len(blobs) > MAX_BLOBS:
         raise _fail(path, f"manifest lists {len(blobs)} blobs (limit {MAX_BLOBS})")
     for name, m in blobs.items():
-        if not isinstance(name, str) or not _NAME_RE.match(name):
+        if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
             raise _fail(path, f"bad blob name {name!r}")
         if not isinstance(m, dict):
             raise _fail(path, f"blob {name!r}: entry is not an object")
@@ -218,9 +234,9 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -
         for key, v in (("offset", offset), ("nbytes", nbytes), ("raw_nbytes", raw_nbytes)):
             if type(v) is not int or v < 0:
                 raise _fail(path, f"blob {name!r}: {key} must be a non-negative integer, not {v!r}")
-        if dtype not in _DTYPES:
+        if not isinstance(dtype, str) or dtype not in _DTYPES:
             raise _fail(path, f"blob {name!r}: unsupported dtype {dtype!r}")
-        if encoding not in _ENCODINGS:
+        if not isinstance(encoding, str) or encoding not in _ENCODINGS:
             raise _fail(path, f"blob {name!r}: unknown encoding {encoding!r}")
         if not isinstance(digest, str) or not re.fullmatch(r"[0-9a-f]{64}", digest):
             raise _fail(path, f"blob {name!r}: bad sha256")
@@ -243,7 +259,10 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -
 
 def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
     try:
-        size = path.stat().st_size
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise _fail(path, "not a regular file")
+        size = st.st_size
         with open(path, "rb") as f:
             head = f.read(HEADER.size)
             if head[:len(MAGIC)] != MAGIC:
@@ -266,8 +285,8 @@ def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
     if hashlib.sha256(mbytes).digest() != mdigest:
         raise _fail(path, "manifest fails its checksum (corrupt file)")
     try:
-        manifest = json.loads(mbytes.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        manifest = json.loads(mbytes.decode("utf-8"), parse_constant=_refuse_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as err:  # ValueError: also >4300-digit ints
         raise _fail(path, f"manifest is not valid JSON ({err})") from err
     if not isinstance(manifest, dict):
         raise _fail(path, "manifest is not a JSON object")
@@ -299,7 +318,13 @@ class Material:
 
     @property
     def base_color_texture(self) -> np.ndarray | None:
-        return None if self.texture_blob is None else self._reader.get(self.texture_blob)
+        if self.texture_blob is None:
+            return None
+        tex = self._reader.get(self.texture_blob)
+        if tex.dtype != np.uint8 or tex.ndim != 3 or tex.shape[2] != 4:
+            raise _fail(self._reader.path, f"material {self.name!r}: texture must be (H, W, 4) uint8, "
+                                           f"found {tex.shape} {tex.dtype}")
+        return tex
 
 
 class Level:
@@ -326,6 +351,8 @@ class Level:
         self.error_max: float = float(entry["error_max"])
         self.error_rms: float = float(entry["error_rms"])
         self.uv_source: str = entry.get("uv_source", "none")
+        #: surface area / LOD0's surface area (thin parts that collapse lower it); 1.0 if not recorded
+        self.area_ratio: float = float(entry.get("area_ratio", 1.0))
         self.groups: list[tuple[int, int, int]] = [(g["material"], g["first"], g["count"])
                                                   for g in entry["groups"]]
         self._checked = False
@@ -462,7 +489,8 @@ class Pack:
             "levels": [{"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
                         "error_max": lv.error_max, "error_rms": lv.error_rms,
                         "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
-                        "uv_source": lv.uv_source, **({"ratio": self.manifest["levels"][i].get("ratio")})}
+                        "area_ratio": lv.area_ratio, "uv_source": lv.uv_source,
+                        "ratio": self.manifest["levels"][i].get("ratio")}
                        for i, lv in enumerate(self.levels)],
             "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
             "file_bytes": self._reader.file_size,
@@ -483,9 +511,9 @@ def _check_manifest(path: Path, m: dict) -> None:
     need(isinstance(b, dict), "manifest has no 'bounds'")
     for key, n in (("center", 3), ("min", 3), ("max", 3)):
         v = b.get(key)
-        need(isinstance(v, list) and len(v) == n and all(isinstance(x, (int, float)) for x in v),
-             f"bounds.{key} must be {n} numbers")
-    need(isinstance(b.get("radius"), (int, float)) and b["radius"] >= 0, "bounds.radius must be >= 0")
+        need(isinstance(v, list) and len(v) == n and all(_finite(x) for x in v),
+             f"bounds.{key} must be {n} finite numbers")
+    need(_finite(b.get("radius")) and b["radius"] >= 0, "bounds.radius must be a finite number >= 0")
     mats = m.get("materials")
     need(isinstance(mats, list) and len(mats) <= 4096, "manifest 'materials' must be a list")
     for i, mat in enumerate(mats):
@@ -493,38 +521,45 @@ def _check_manifest(path: Path, m: dict) -> None:
         for key in ("name", "base_color_factor", "alpha_mode", "alpha_cutoff", "double_sided"):
             need(key in mat, f"material {i} lacks {key!r}")
         need(mat["alpha_mode"] in ("OPAQUE", "MASK", "BLEND"), f"material {i}: bad alpha_mode")
-        need(isinstance(mat["base_color_factor"], list) and len(mat["base_color_factor"]) == 4,
-             f"material {i}: base_color_factor must be 4 numbers")
+        need(isinstance(mat["base_color_factor"], list) and len(mat["base_color_factor"]) == 4
+             and all(_finite(x) for x in mat["base_color_factor"]),
+             f"material {i}: base_color_factor must be 4 finite numbers")
+        need(_finite(mat["alpha_cutoff"]), f"material {i}: alpha_cutoff must be a finite number")
+        need(isinstance(mat["name"], str), f"material {i}: name must be a string")
+        need(isinstance(mat["double_sided"], bool), f"material {i}: double_sided must be true or false")
         tex = mat.get("base_color_texture")
-        need(tex is None or tex in blobs, f"material {i}: texture blob {tex!r} missing")
+        need(tex is None or (isinstance(tex, str) and tex in blobs), f"material {i}: texture blob {tex!r} missing")
     levels = m.get("levels")
     need(isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS,
          f"manifest must list 1 to {MAX_LEVELS} levels")
     for i, e in enumerate(levels):
         need(isinstance(e, dict), f"level {i} is not an object")
-        need(e.get("index") == i, f"level {i} has index {e.get('index')!r}")
+        need(type(e.get("index")) is int and e["index"] == i, f"level {i} has index {e.get('index')!r}")
         for key in ("triangles", "vertices"):
             need(type(e.get(key)) is int and 0 <= e[key] < MAX_DIM, f"level {i}: bad {key!r}")
         for key in ("error_max", "error_rms"):
-            need(isinstance(e.get(key), (int, float)) and e[key] >= 0, f"level {i}: bad {key!r}")
+            need(_finite(e.get(key)) and e[key] >= 0, f"level {i}: bad {key!r}")
         arrays = e.get("arrays")
         need(isinstance(arrays, dict) and "positions" in arrays and "indices" in arrays,
              f"level {i}: arrays must name positions and indices")
         for key, name in arrays.items():
             need(key in ("positions", "indices", "normals", "uvs"), f"level {i}: unknown array {key!r}")
-            need(name in blobs, f"level {i}: blob {name!r} missing")
+            need(isinstance(name, str) and name in blobs, f"level {i}: blob {name!r} missing")
         groups = e.get("groups")
         need(isinstance(groups, list), f"level {i}: groups must be a list")
         expect = 0
         for g in groups:
             need(isinstance(g, dict) and type(g.get("material")) is int and 0 <= g["material"] < len(mats),
                  f"level {i}: group names a material out of range")
-            need(g.get("first") == expect and type(g.get("count")) is int and g["count"] >= 0,
+            need(type(g.get("first")) is int and g["first"] == expect and type(g.get("count")) is int
+                 and g["count"] >= 0,
                  f"level {i}: groups must tile the triangles in order")
             expect += g["count"]
         need(expect == e["triangles"], f"level {i}: groups cover {expect} of {e['triangles']} triangles")
         if i > 0:
             need(e["triangles"] <= levels[i - 1]["triangles"], f"level {i} has more triangles than level {i - 1}")
+    imp = m.get("imposter")
+    need(imp is None or isinstance(imp, dict), "manifest 'imposter' must be an object or null")
 
 
 def load_pack(path: str | os.PathLike) -> Pack:
@@ -541,5 +576,5 @@ def load_pack(path: str | os.PathLike) -> Pack:
         return Pack(path, manifest, data_start, size, version)
     except PackFormatError:
         raise
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError, OverflowError) as err:
         raise _fail(path, f"malformed manifest ({type(err).__name__}: {err})") from err

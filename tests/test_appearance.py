@@ -30,11 +30,10 @@ def test_uv_problem_is_zero_for_lod0_and_one_for_flipped_uvs():
     v, f = uv_sphere(8, 16)
     uv = np.stack([np.arctan2(v[:, 2], v[:, 0]) / (2 * np.pi) + 0.5, v[:, 1] * 0.5 + 0.5], axis=1)
     lv = LevelData(v.astype(np.float32), f.astype(np.uint32), uvs=uv.astype(np.float32), groups=[(0, 0, len(f))])
-    # the seam column wraps around, so some triangles are flipped even on the source: compare with itself
-    base = appearance.uv_problem(lv, lv)
-    assert base < 0.1
+    # the seam column wraps around, so some triangles are flipped even on the source: only changes count
+    assert appearance.uv_problem(lv, lv) == 0.0
     flipped = LevelData(lv.positions, lv.indices, uvs=lv.uvs * np.array([-1, 1], np.float32), groups=lv.groups)
-    assert appearance.uv_problem(flipped, lv) > 0.9
+    assert appearance.uv_problem(flipped, lv) > 0.8  # all but the seam column (already flipped) change
     assert appearance.uv_problem(LevelData(lv.positions, lv.indices, groups=lv.groups), lv) == 1.0
 
 

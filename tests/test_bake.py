@@ -267,8 +267,12 @@ def test_textured_real_mesh_keeps_uvs_and_texture_through_levels(tmp_path):
     bake_file(REALASSETS / "Duck.glb", tmp_path / "duck.lodpack", NO_IMP)
     pack = load_pack(tmp_path / "duck.lodpack")
     assert len(pack.levels) == 3
-    assert all(lv.uvs is not None and lv.uv_source in ("source", "decimated") for lv in pack.levels)
+    assert [lv.uv_source for lv in pack.levels][:2] == ["source", "decimated"]
+    assert pack.levels[2].uv_source in ("decimated", "xatlas")  # re-unwrapped where decimation broke UVs
     assert pack.materials[0].base_color_texture.shape == (512, 512, 4)
+    for lv in pack.levels:  # every level renders with a texture
+        assert lv.uvs is not None
+        assert all(pack.materials[m].base_color_texture is not None for m, _, _ in lv.groups)
     for lv in pack.levels:
         assert lv.uvs.min() >= -1e-3 and lv.uvs.max() <= 1 + 1e-3
 
