@@ -31,7 +31,7 @@ def _ratios(ctx, param, value):
                    "within this fraction of the bounding-sphere radius (e.g. 0.01 = 1 %).")
 @click.option("--imposter/--no-imposter", default=True, show_default=True, help="Bake the 8x2-view imposter atlas.")
 @click.option("--imposter-tile", type=int, default=128, show_default=True, help="Imposter tile size, texels a side.")
-@click.option("--samples", "hausdorff_samples", type=int, default=50_000, show_default=True,
+@click.option("--samples", "hausdorff_samples", type=int, default=30_000, show_default=True,
               help="Face samples each way for the measured Hausdorff error.")
 @click.option("--reunwrap", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
               help="Re-unwrap reduced levels with xatlas and bake LOD0's colour onto them: where their UVs "

@@ -88,12 +88,17 @@ def _merged(groups: list[Group]) -> tuple[np.ndarray, np.ndarray]:
     return pos, faces
 
 
-def surface_samples(positions: np.ndarray, faces: np.ndarray, n_face: int, *, seed: int = 0) -> np.ndarray:
-    """Deterministic samples of a surface: every vertex, every edge midpoint, and ``n_face`` points
-    spread by area (seeded generator, so the same mesh always gives the same samples).  (k, 3) float64."""
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    edges = np.unique(edges, axis=0)
-    mids = (positions[edges[:, 0]] + positions[edges[:, 1]]) / 2
+def surface_samples(positions: np.ndarray, faces: np.ndarray, n_face: int, *, edges: bool = True,
+                    seed: int = 0) -> np.ndarray:
+    """Deterministic samples of a surface: every vertex, every edge midpoint (if ``edges``), and
+    ``n_face`` points spread by area (seeded generator, so the same mesh always gives the same samples).
+    (k, 3) float64."""
+    if edges:
+        e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+        e = np.unique(e, axis=0)
+        mids = (positions[e[:, 0]] + positions[e[:, 1]]) / 2
+    else:
+        mids = np.empty((0, 3))
     a, b, c = positions[faces[:, 0]], positions[faces[:, 1]], positions[faces[:, 2]]
     area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
     rng = np.random.default_rng(seed)
@@ -120,11 +125,12 @@ def _distances(ms, ml, samples: np.ndarray, target: int, maxdist: float) -> np.n
 
 
 def measure_error(lod0: list[Group], level: list[Group], *, samples: int) -> LevelError:
-    """Symmetric Hausdorff distance, sampled both ways (vertices, edge midpoints, ``samples`` points
-    spread by area on each side; deterministic).
+    """Symmetric Hausdorff distance, sampled both ways; deterministic.
 
-    Sampling both ways catches what a one-sided measure misses: a strut that decimation erased is
-    far from the level (LOD0 -> level), a collapsed fan sticks out of LOD0 (level -> LOD0).
+    Each way: every vertex of the sampled mesh and ``samples`` points spread by its area.  LOD0 ->
+    level catches a strut that decimation erased (all its vertices are sampled and far from the level);
+    level -> LOD0 catches a collapsed fan or a triangle bridging a gap (it sticks out of LOD0).  A point
+    costs ~10 us here, so edge midpoints (as many again as vertices and triangles) are left out.
     """
     ml, ms = _meshset()
     p0, f0 = _merged(lod0)
@@ -132,7 +138,7 @@ def measure_error(lod0: list[Group], level: list[Group], *, samples: int) -> Lev
     ms.add_mesh(ml.Mesh(p0, f0))
     ms.add_mesh(ml.Mesh(p1, f1))
     diag = float(np.linalg.norm(np.ptp(p0, axis=0))) or 1.0
-    d01 = _distances(ms, ml, surface_samples(p0, f0, samples), 1, 4.0 * diag)
-    d10 = _distances(ms, ml, surface_samples(p1, f1, samples), 0, 4.0 * diag)
+    d01 = _distances(ms, ml, surface_samples(p0, f0, samples, edges=False), 1, 4.0 * diag)
+    d10 = _distances(ms, ml, surface_samples(p1, f1, samples, edges=False), 0, 4.0 * diag)
     d = np.concatenate([d01, d10])
     return LevelError(max=float(d.max()), rms=float(np.sqrt(np.mean(d * d))), samples=int(len(d)))

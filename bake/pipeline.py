@@ -50,7 +50,7 @@ class BakeSettings:
     max_error: float | None = None
     imposter: bool = True
     imposter_tile: int = 128
-    hausdorff_samples: int = 50_000
+    hausdorff_samples: int = 30_000
     reunwrap: str = "auto"
     hull: bool = False
     baked_texture_px: int = 512
