@@ -31,4 +31,7 @@ def command(pack: str, as_json: bool):
     if imp is None:
         click.echo("imposter: none")
     else:
-        click.echo(f"imposter: {json.dumps(imp, sort_keys=True)}")
+        brief = {k: imp[k] for k in ("tile", "elevations_deg", "azimuths_deg") if k in imp}
+        brief["half_extent"] = f"{imp['half_extent']:.4g}"
+        click.echo(f"imposter: {len(imp.get('alpha_bounds', [])) or 16} views, "
+                   + ", ".join(f"{k} {v}" for k, v in brief.items()))

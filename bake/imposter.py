@@ -5,8 +5,8 @@ for the reader in :mod:`instlod.runtime.imposter` (whose functions this module u
 reader cannot disagree).  Stages, called in order by :func:`bake_imposter`:
 
 1. :func:`frame` -- the orthographic half-extent that holds the bounding sphere plus a margin;
-2. :func:`render_views` -- two pyrender passes per view (albedo, normal) through
-   :mod:`instlod.bake.render`; premultiplied RGBA and eye depth;
+2. :func:`render_views` -- three pyrender passes per view through :mod:`instlod.bake.render`:
+   albedo and normal with 4x MSAA (premultiplied RGBA), depth single-sampled at texel centres;
 3. :func:`straighten` -- premultiplied -> straight colour and unit normals, eye depth -> depth from
    the centre plane (+inf where alpha == 0);
 4. :func:`dilate` -- push colour and normals into transparent texels (4 exact rings, then
@@ -60,9 +60,9 @@ def frame(positions: np.ndarray, center: np.ndarray, radius: float, tile: int) -
 def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.ndarray, *,
                  center: np.ndarray, sphere: float, half_extent: float, tile: int
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Render every view.  Returns premultiplied albedo (V, T, T, 4) uint8, premultiplied encoded
-    normals (V, T, T, 4) uint8 and the depth from the centre plane along f (V, T, T) float64
-    (+inf where nothing was drawn)."""
+    """Render every view.  Returns premultiplied albedo (V, T, T, 4) uint8 and premultiplied encoded
+    normals (V, T, T, 4) uint8 (4x MSAA), and the depth from the centre plane along f at each texel
+    centre (V, T, T) float64 (+inf where the centre sees nothing)."""
     from instlod.bake import render  # noqa: PLC0415 (pyrender/OpenGL: imported only when baking)
 
     distance = 3.0 * sphere
@@ -76,31 +76,31 @@ def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.n
         for k, v in enumerate(views):
             pose = render.camera_pose(v, distance)
             kw = dict(half_width=half_extent, half_height=half_extent, znear=znear, zfar=zfar)
-            albedo[k], eye = r.render_ortho(scene, pose, mode=render.MODE_ALBEDO, **kw)
+            albedo[k], _ = r.render_ortho(scene, pose, mode=render.MODE_ALBEDO, **kw)
             normal[k], _ = r.render_ortho(scene, pose, mode=render.MODE_NORMAL, **kw)
+            _, eye = r.render_ortho(scene, pose, mode=render.MODE_ALBEDO, multisample=False, **kw)
             depth[k] = eye - distance
     return albedo, normal, depth
 
 
 def straighten(albedo_pm: np.ndarray, normal_pm: np.ndarray, depth: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Premultiplied passes -> (straight colour (V,T,T,3) float64 in [0,1], alpha (V,T,T) uint8,
-    unit normals (V,T,T,3) float64 (0 where alpha == 0), depth (V,T,T) float64).
+    """Premultiplied passes -> (straight colour (V,T,T,3) float32 in [0,1], alpha (V,T,T) uint8,
+    unit normals (V,T,T,3) float32 (0 where alpha == 0), depth (V,T,T) float64).
 
-    Depth is +inf where alpha == 0.  Where alpha > 0 but the depth buffer's single resolved sample
-    missed the surface (an MSAA edge texel), depth takes the smallest (nearest the camera) depth
-    of its 8 neighbours.
+    Depth is +inf where alpha == 0.  Where alpha > 0 but the texel centre missed the surface (an
+    antialiased edge texel), depth takes the smallest (nearest the camera) depth of its 8 neighbours.
     """
     a = albedo_pm[..., 3]
-    af = a.astype(np.float64)[..., None]
+    af = a.astype(np.float32)[..., None]
     has = af > 0
-    color = np.divide(albedo_pm[..., :3].astype(np.float64), af, out=np.zeros(af.shape[:-1] + (3,)),
+    color = np.divide(albedo_pm[..., :3].astype(np.float32), af, out=np.zeros(af.shape[:-1] + (3,), np.float32),
                       where=has)
     color = np.clip(color, 0.0, 1.0)
-    na = normal_pm[..., 3].astype(np.float64)[..., None]
-    enc = np.divide(normal_pm[..., :3].astype(np.float64), na, out=np.zeros(na.shape[:-1] + (3,)),
+    na = normal_pm[..., 3].astype(np.float32)[..., None]
+    enc = np.divide(normal_pm[..., :3].astype(np.float32), na, out=np.zeros(na.shape[:-1] + (3,), np.float32),
                     where=na > 0)
-    n = enc * 2.0 - 1.0
+    n = enc * np.float32(2.0) - np.float32(1.0)
     ln = np.linalg.norm(n, axis=-1, keepdims=True)
     n = np.divide(n, ln, out=np.zeros_like(n), where=(ln > 1e-6) & has)
     depth = np.where(a > 0, depth, np.inf)
@@ -142,25 +142,24 @@ def dilate(values: np.ndarray, filled: np.ndarray, *, rings: int = 4) -> tuple[n
     vals = np.where(filled[..., None], values, 0.0).astype(np.float32)
     filled = filled.copy()
     has_any = filled.any(axis=(1, 2))
-    t = values.shape[1]
+    n, t, _, c = vals.shape
+    vp = np.zeros((n, t + 2, t + 2, c), np.float32)  # padded copies, borders stay 0 / unfilled
+    fp = np.zeros((n, t + 2, t + 2), np.float32)
     for _ in range(rings):
-        live = np.flatnonzero(has_any & ~filled.all(axis=(1, 2)))
-        if not live.size:
+        if filled[has_any].all():
             break
-        v, f = vals[live], filled[live]
-        vp = np.pad(v, ((0, 0), (1, 1), (1, 1), (0, 0)))
-        fp = np.pad(f, ((0, 0), (1, 1), (1, 1))).astype(np.float32)
-        total = np.zeros_like(v)
-        count = np.zeros(f.shape, np.float32)
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy or dx:
-                    total += vp[:, 1 + dy:1 + dy + t, 1 + dx:1 + dx + t]
-                    count += fp[:, 1 + dy:1 + dy + t, 1 + dx:1 + dx + t]
-        new = ~f & (count > 0)
-        v[new] = total[new] / count[new][:, None]
-        f |= new
-        vals[live], filled[live] = v, f
+        vp[:, 1:-1, 1:-1] = vals
+        fp[:, 1:-1, 1:-1] = filled
+        total = np.zeros_like(vals)
+        count = np.zeros(filled.shape, np.float32)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if dy != 1 or dx != 1:
+                    total += vp[:, dy:dy + t, dx:dx + t]
+                    count += fp[:, dy:dy + t, dx:dx + t]
+        new = ~filled & (count > 0)
+        vals = np.where(new[..., None], total / np.maximum(count, 1.0)[..., None], vals)
+        filled |= new
     live = np.flatnonzero(has_any & ~filled.all(axis=(1, 2)))
     if live.size:
         f = filled[live]
@@ -199,7 +198,8 @@ def encode(color: np.ndarray, alpha: np.ndarray, normals: np.ndarray, views: np.
     n = vals[..., 3:]
     ln = np.linalg.norm(n, axis=-1, keepdims=True)
     fallback = np.broadcast_to(views[:, None, None, :], n.shape)
-    n = np.where((ln > 1e-6) & done[..., None], n / np.maximum(ln, 1e-300), fallback)
+    ok = (ln > 1e-3) & done[..., None]
+    n = np.where(ok, np.divide(n, ln, out=np.zeros_like(n), where=ok), fallback)
     albedo = np.empty(alpha.shape + (4,), np.uint8)
     albedo[..., :3] = np.round(rgb * 255.0).astype(np.uint8)
     albedo[..., 3] = alpha
@@ -261,12 +261,18 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     sphere, half_extent = frame(lod0.positions, center, radius, tile)
     albedo_pm, normal_pm, eye_depth = render_views(lod0, materials, views, center=center, sphere=sphere,
                                                    half_extent=half_extent, tile=tile)
-    color, alpha, normals, depth = straighten(albedo_pm, normal_pm, eye_depth)
-    albedo, normal = encode(color, alpha, normals, views)
+    albedo = np.empty((len(views), tile, tile, 4), np.uint8)
+    normal = np.empty((len(views), tile, tile, 3), np.uint8)
+    depth = np.empty((len(views), tile, tile), np.float32)
+    for k in range(len(views)):  # one view at a time: arrays that fit in cache, small peak memory
+        one = slice(k, k + 1)
+        color, alpha, normals, depth[one] = straighten(albedo_pm[one], normal_pm[one], eye_depth[one])
+        albedo[one], normal[one] = encode(color, alpha, normals, views[one])
+    alpha = albedo[..., 3]
     rows, cols = len(ELEVATIONS_DEG), len(AZIMUTHS_DEG)
     arrays = {BLOB_NAMES["albedo"]: to_atlas(albedo, rows, cols),
               BLOB_NAMES["normal"]: to_atlas(normal, rows, cols),
-              BLOB_NAMES["depth"]: to_atlas(depth.astype(np.float32), rows, cols)}
+              BLOB_NAMES["depth"]: to_atlas(depth, rows, cols)}
     entry: dict[str, Any] = {
         "version": IMPOSTER_VERSION,
         "tile": tile,
@@ -296,8 +302,9 @@ def write_image(path: str | os.PathLike, pixels: np.ndarray) -> None:
     import OpenImageIO as oiio  # noqa: PLC0415
 
     px = np.ascontiguousarray(pixels)
-    h, w = px.shape[:2]
-    c = 1 if px.ndim == 2 else px.shape[2]
+    if px.ndim == 2:
+        px = px[..., None]  # OIIO reads a 2-D array as one scanline-interleaved channel: wrong strides
+    h, w, c = px.shape
     fmt = oiio.UINT8 if px.dtype == np.uint8 else oiio.FLOAT
     spec = oiio.ImageSpec(w, h, c, fmt)
     if c == 4:

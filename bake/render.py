@@ -16,18 +16,31 @@ alpha mode travel in ``material.emissive_factor`` = (mode, alpha mode code, alph
 pyrender sets for every primitive.  The shader writes PREMULTIPLIED colour; BLEND materials are
 composited with premultiplied "over" (``glBlendFuncSeparate(ONE, ONE_MINUS_SRC_ALPHA, ONE,
 ONE_MINUS_SRC_ALPHA)``, patched in for the duration of a render), so the MSAA resolve and blending
-both yield premultiplied pixels: :func:`unpremultiply` turns them straight.
+both yield premultiplied pixels: :func:`unpremultiply` turns them straight.  In colour passes BLEND
+primitives write no depth (they are unsorted; alpha 'over' is order-independent, colour is not).
 
 Modes (:data:`MODE_ALBEDO`, :data:`MODE_NORMAL`, :data:`MODE_LIT`):
 
 * albedo: unlit base colour = factor x texture, sRGB-encoded bytes as in glTF (the linear factor is
-  folded into a copy of the texture on the CPU, exactly, per texel: :func:`bake_base_color`);
+  folded into a premultiplied copy of the texture on the CPU, per texel: :func:`bake_base_color`);
 * normal: object-space unit normal, encoded RGB = n * 0.5 + 0.5, facing the camera on the back side of
   a double-sided material; the geometric normal when the level has no normals;
 * lit: albedo x (0.3 + 0.7 max(n.l, 0)) with a light above and behind the camera, for previews.
 
 Alpha: OPAQUE -> 1; MASK -> fragments with alpha < cutoff are discarded, others get 1; BLEND -> alpha
 as is (fragments below 0.5/255 are discarded, so they write no depth).
+
+Other pyrender behaviours worked around here (measured with pyrender-maintained 1.0.1 on OSMesa):
+
+* its program cache keys on ``OpenGL.contextdata.getContext()``, which changes between renders under
+  OSMesa: every render recompiled every shader (a third of the bake time).  Ours keys on the defines;
+* it draws ``scene.mesh_nodes`` (a set, hash order) and counts a BLEND material with an opaque factor
+  and texture alpha > 0 as solid, so blending order was wrong and varied between processes.  The
+  renderer draws :attr:`SceneData.draw_order` (OPAQUE and MASK groups, then BLEND, in group order);
+* the resolved depth of its 4x multisampled buffer is one sample's, up to 0.4 pixel off the pixel
+  centre; ``render_ortho(multisample=False)`` disables multisample rasterisation for a depth pass;
+* attributes are interpolated at the pixel centre even where a triangle covers only part of a pixel
+  (extrapolated normals and UVs at silhouettes): our shader uses ``centroid`` interpolation.
 
 Everything runs in the calling thread; OSMesa contexts are not thread-safe, so parallel baking must use
 processes.  Always ``delete()`` a :class:`Renderer` (or use it as a context manager).
@@ -36,6 +49,7 @@ from __future__ import annotations
 
 import os
 import re
+import threading
 
 if os.environ.get("PYOPENGL_PLATFORM") is None:
     os.environ["PYOPENGL_PLATFORM"] = "osmesa"
@@ -52,6 +66,10 @@ from pyrender.platforms import osmesa as _osmesa  # noqa: E402
 from pyrender.shader_program import ShaderProgram, ShaderProgramCache  # noqa: E402
 
 from instlod.bake.mesh import LevelData, MaterialData  # noqa: E402
+
+#: Serialises renders within a process: the state patches below are process-global (and OSMesa is not
+#: thread-safe anyway: bake in processes).
+_RENDER_LOCK = threading.Lock()
 
 MODE_ALBEDO = 0
 MODE_NORMAL = 1
@@ -97,12 +115,14 @@ layout(location = INST_M_LOC) in mat4 inst_m;
 uniform mat4 M;
 uniform mat4 V;
 uniform mat4 P;
-out vec3 frag_position;
+// centroid: a pixel the triangle only partly covers is shaded at a covered point, not at the
+// pixel centre outside the triangle (extrapolated normals and UVs are wrong at silhouettes)
+centroid out vec3 frag_position;
 #ifdef NORMAL_LOC
-out vec3 frag_normal;
+centroid out vec3 frag_normal;
 #endif
 #ifdef TEXCOORD_0_LOC
-out vec2 uv_0;
+centroid out vec2 uv_0;
 #endif
 void main()
 {
@@ -129,12 +149,12 @@ struct Material {
 };
 uniform Material material;
 uniform vec3 cam_pos;
-in vec3 frag_position;
+centroid in vec3 frag_position;
 #ifdef NORMAL_LOC
-in vec3 frag_normal;
+centroid in vec3 frag_normal;
 #endif
 #ifdef TEXCOORD_0_LOC
-in vec2 uv_0;
+centroid in vec2 uv_0;
 #endif
 out vec4 frag_color;
 void main()
@@ -142,7 +162,10 @@ void main()
     vec4 c = material.base_color_factor;
 #ifdef HAS_BASE_COLOR_TEX
 #ifdef TEXCOORD_0_LOC
-    c = c * texture(material.base_color_texture, uv_0);
+    // the texture is stored premultiplied (bake_base_color), so filtering never mixes in the colour
+    // of transparent texels; un-premultiply after filtering
+    vec4 t = texture(material.base_color_texture, uv_0);
+    c = c * vec4(t.a > 0.0 ? t.rgb / t.a : vec3(0.0), t.a);
 #endif
 #endif
     int mode = int(material.emissive_factor.x + 0.5);
@@ -200,34 +223,69 @@ class _StringShaderProgram(ShaderProgram):
 
 
 class _ShaderCache(ShaderProgramCache):
-    """Replaces the renderer's program cache: every program is ours, whatever pyrender asks for."""
+    """Replaces the renderer's program cache: every program is ours, whatever pyrender asks for.
+
+    Keyed on the defines alone: one cache belongs to one renderer, hence one context.  (pyrender's
+    own cache also keys on ``OpenGL.contextdata.getContext()``, which under OSMesa changes from one
+    render to the next, so it recompiled every program on every render.)
+    """
 
     def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
-        import OpenGL.contextdata  # noqa: PLC0415
-
         defines = dict(defines or {})
-        key = (OpenGL.contextdata.getContext(),) + tuple(sorted(defines.items()))
+        key = tuple(sorted(defines.items()))
         if key not in self._program_cache:
             self._program_cache[key] = _StringShaderProgram("instlod.vert", "instlod.frag", None, defines)
         return self._program_cache[key]
 
 
 @contextmanager
-def _premultiplied_blending() -> Iterator[None]:
-    """Within the block, pyrender's BLEND state becomes premultiplied 'over' for colour AND alpha."""
-    original = pyrender.renderer.glBlendFunc
+def _premultiplied_blending(*, blend_writes_depth: bool) -> Iterator[None]:
+    """Within the block, pyrender's BLEND state becomes premultiplied 'over' for colour AND alpha.
 
-    def blend_func(sfactor, dfactor):
+    Unless ``blend_writes_depth``, BLEND primitives also stop writing depth: they are drawn unsorted,
+    and a far fragment drawn after a near one would otherwise fail the depth test and lose its alpha
+    (alpha 'over' is order-independent; colour then is not, which is accepted).  Opaque and MASK
+    surfaces are drawn first by pyrender and still hide what is behind them.
+    """
+    blend_func, clear = pyrender.renderer.glBlendFunc, pyrender.renderer.glClear
+
+    def patched_blend_func(sfactor, dfactor):
         if sfactor == GL.GL_SRC_ALPHA and dfactor == GL.GL_ONE_MINUS_SRC_ALPHA:
             GL.glBlendFuncSeparate(GL.GL_ONE, GL.GL_ONE_MINUS_SRC_ALPHA, GL.GL_ONE, GL.GL_ONE_MINUS_SRC_ALPHA)
+            GL.glDepthMask(GL.GL_TRUE if blend_writes_depth else GL.GL_FALSE)
         else:
-            original(sfactor, dfactor)
+            blend_func(sfactor, dfactor)
+            GL.glDepthMask(GL.GL_TRUE)
 
-    pyrender.renderer.glBlendFunc = blend_func
+    def patched_clear(mask):
+        GL.glDepthMask(GL.GL_TRUE)  # a masked depth buffer would not be cleared
+        clear(mask)
+
+    pyrender.renderer.glBlendFunc, pyrender.renderer.glClear = patched_blend_func, patched_clear
     try:
         yield
     finally:
-        pyrender.renderer.glBlendFunc = original
+        pyrender.renderer.glBlendFunc, pyrender.renderer.glClear = blend_func, clear
+
+
+@contextmanager
+def _single_sample() -> Iterator[None]:
+    """Within the block, pyrender's ``glEnable(GL_MULTISAMPLE)`` becomes a disable: every sample of
+    a pixel then takes the pixel centre's coverage and depth (the resolved depth of a multisampled
+    buffer is otherwise one sample's, a fraction of a pixel off the centre)."""
+    original = pyrender.renderer.glEnable
+
+    def enable(cap):
+        if cap == GL.GL_MULTISAMPLE:
+            GL.glDisable(GL.GL_MULTISAMPLE)
+        else:
+            original(cap)
+
+    pyrender.renderer.glEnable = enable
+    try:
+        yield
+    finally:
+        pyrender.renderer.glEnable = original
 
 
 # ----------------------------------------------------------------------------------------------
@@ -247,9 +305,13 @@ def linear_to_srgb(c: np.ndarray) -> np.ndarray:
 def bake_base_color(material: MaterialData, has_uvs: bool) -> tuple[np.ndarray, np.ndarray | None]:
     """The pyrender base colour factor and texture that render ``material``'s base colour as sRGB bytes.
 
-    glTF: base colour = factor (linear) x texture (sRGB-decoded).  The result is stored sRGB-encoded.
-    Returns (factor (4,) float32, texture (H, W, 4) uint8 or None); the linear factor is folded into
-    the texture per texel (exact up to the 8-bit rounding), or sRGB-encoded when there is no texture.
+    glTF: base colour = factor (linear) x texture (sRGB-decoded); the result is stored sRGB-encoded.
+    Returns (factor (4,) float32, texture (H, W, 4) uint8 or None).  With a texture, the linear factor
+    is folded into a copy of it per texel (exact up to the 8-bit rounding) and the factor is 1; the
+    copy is PREMULTIPLIED by its alpha (the shader divides after filtering), so bilinear filtering and
+    mipmaps never bring in the colour of a cut-out texel (often black or white in real assets).  For
+    OPAQUE materials the texture's alpha is set to 255 first (it means nothing there).  Without a
+    texture (or without UVs) the factor's colour is sRGB-encoded.
     """
     f = np.clip(np.asarray(material.base_color_factor, dtype=np.float64), 0.0, 1.0)
     tex = material.texture if has_uvs else None
@@ -260,14 +322,19 @@ def bake_base_color(material: MaterialData, has_uvs: bool) -> tuple[np.ndarray, 
     if tex.ndim != 3 or tex.shape[2] != 4 or tex.dtype != np.uint8:
         raise ValueError(f"material {material.name!r}: texture must be (H, W, 4) uint8, "
                          f"not {tex.shape} {tex.dtype}")
-    if np.all(f == 1.0):
-        return np.ones(4, np.float32), np.ascontiguousarray(tex)
-    lut = np.round(linear_to_srgb(srgb_to_linear(np.arange(256) / 255.0)[None, :] * f[:3, None]) * 255.0)
-    out = np.empty_like(tex)
-    for k in range(3):
-        out[..., k] = lut[k].astype(np.uint8)[tex[..., k]]
-    out[..., 3] = np.round(tex[..., 3] * f[3]).astype(np.uint8)
-    return np.ones(4, np.float32), out
+    out = np.array(tex, dtype=np.uint8, copy=True)
+    if not np.all(f[:3] == 1.0):
+        lut = np.round(linear_to_srgb(srgb_to_linear(np.arange(256) / 255.0)[None, :] * f[:3, None]) * 255.0)
+        for k in range(3):
+            out[..., k] = lut[k].astype(np.uint8)[tex[..., k]]
+    if material.alpha_mode == "OPAQUE":
+        out[..., 3] = 255
+    elif f[3] != 1.0:
+        out[..., 3] = np.round(tex[..., 3] * f[3]).astype(np.uint8)
+    if (out[..., 3] < 255).any():
+        a = out[..., 3:].astype(np.uint32)
+        out[..., :3] = ((out[..., :3].astype(np.uint32) * a + 127) // 255).astype(np.uint8)
+    return np.ones(4, np.float32), np.ascontiguousarray(out)
 
 
 def unpremultiply(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -299,6 +366,7 @@ class SceneData:
     materials: list
     camera_node: "pyrender.Node"
     alpha_codes: list
+    draw_order: list  # mesh nodes: OPAQUE and MASK groups first, then BLEND, each in group order
 
     def set_mode(self, mode: int) -> None:
         for m, (code, cutoff) in zip(self.materials, self.alpha_codes):
@@ -332,7 +400,7 @@ def build_scene(level: LevelData, materials: Sequence[MaterialData], *,
         materials = [MaterialData()]
 
     scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.zeros(3))
-    py_materials, codes = [], []
+    py_materials, codes, solid_nodes, blend_nodes = [], [], [], []
     for mat_index, first, count in groups:
         if count == 0:
             continue
@@ -356,12 +424,13 @@ def build_scene(level: LevelData, materials: Sequence[MaterialData], *,
             normals=None if normals is None else normals[used],
             texcoord_0=None if (uvs is None or tex is None) else uvs[used],
             indices=inverse.reshape(-1, 3).astype(np.uint32), material=pm, mode=pyrender.GLTF.TRIANGLES)
-        scene.add(pyrender.Mesh([prim]))
+        node = scene.add(pyrender.Mesh([prim]))
+        (blend_nodes if m.alpha_mode == "BLEND" else solid_nodes).append(node)
         py_materials.append(pm)
         codes.append((_ALPHA_CODES[m.alpha_mode], float(np.clip(m.alpha_cutoff, 0.0, 1.0))))
     cam = pyrender.OrthographicCamera(xmag=1.0, ymag=1.0, znear=0.1, zfar=10.0)
     cam_node = scene.add(cam, pose=np.eye(4))
-    data = SceneData(scene, origin, py_materials, cam_node, codes)
+    data = SceneData(scene, origin, py_materials, cam_node, codes, solid_nodes + blend_nodes)
     data.set_mode(MODE_ALBEDO)
     return data
 
@@ -402,21 +471,38 @@ class Renderer:
         self.width, self.height = int(width), int(height)
         self._r = pyrender.OffscreenRenderer(self.width, self.height)
         self._r._renderer._program_cache = _ShaderCache()
+        self._order: list | None = None
+        # pyrender draws scene.mesh_nodes (a set: hash order, varies between processes) sorted by node
+        # distance (all equal here) and takes a BLEND material with opaque factor and texture for
+        # solid; draw in SceneData.draw_order instead, for correct and deterministic blending.
+        self._r._renderer._sorted_mesh_nodes = lambda scene: list(self._order)
 
     def render_ortho(self, data: SceneData, pose: np.ndarray, *, half_width: float, half_height: float,
-                     znear: float, zfar: float, mode: int) -> tuple[np.ndarray, np.ndarray]:
+                     znear: float, zfar: float, mode: int, multisample: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray]:
         """Render through an orthographic camera at ``pose`` (scene frame, see :class:`SceneData`).
 
         Returns (premultiplied RGBA (H, W, 4) uint8, row 0 = top; eye-space distance from the camera
-        (H, W) float64, +inf where nothing was drawn).
+        (H, W) float64, +inf where nothing was drawn).  Pixel (row j, column i) is centred on the
+        camera-plane point (x, y) = (2 (i + 0.5) / W - 1, 1 - 2 (j + 0.5) / H) x (half_width, half_height).
+
+        With ``multisample`` (default) colour is 4x MSAA-resolved, BLEND surfaces write no depth, and
+        the depth is that of ONE sample, up to 0.4 pixel off the pixel centre.  ``multisample=False``
+        gives the depth at the pixel centre of the nearest surface not discarded, BLEND included (and
+        aliased colour).
         """
         cam = data.camera_node.camera
         cam.xmag, cam.ymag, cam.znear, cam.zfar = float(half_width), float(half_height), float(znear), float(zfar)
         data.scene.set_pose(data.camera_node, pose)
         data.set_mode(mode)
+        self._order = data.draw_order
         flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.RGBA
-        with _premultiplied_blending():
-            color, depth = self._r.render(data.scene, flags=flags)
+        with _RENDER_LOCK, _premultiplied_blending(blend_writes_depth=not multisample):
+            if multisample:
+                color, depth = self._r.render(data.scene, flags=flags)
+            else:
+                with _single_sample():
+                    color, depth = self._r.render(data.scene, flags=flags)
         return np.ascontiguousarray(color), ortho_depth(depth, znear, zfar)
 
     def delete(self) -> None:

@@ -146,6 +146,20 @@ class Imposter:
         self.alpha_bounds = bounds.astype(np.int32)
         self.atlas_shape = (elev.size * tile, azim.size * tile)
         self.blob_names = {k: blobs[k] for k in ("albedo", "normal", "depth")}
+        table = getattr(self._pack, "manifest", {}).get("blobs")
+        if isinstance(table, Mapping):  # shapes and dtypes from the blob table: no pixel read
+            for key, name in self.blob_names.items():
+                meta = table.get(name)
+                if meta is None:
+                    raise self._fail(f"blob {name!r} ({key}) is missing from the pack")
+                shape, dtype = self._expected(key)
+                try:
+                    found = np.dtype(meta.get("dtype"))
+                except TypeError:
+                    found = None
+                if list(meta.get("shape", ())) != list(shape) or found != np.dtype(dtype):
+                    raise self._fail(f"blob {name!r} must be {shape} {np.dtype(dtype).name}, found "
+                                     f"{tuple(meta.get('shape', ()))} {found.name if found else meta.get('dtype')}")
         self._forward, self._right, self._up = view_basis(self.views)
 
     @property
@@ -172,9 +186,7 @@ class Imposter:
             return arr
         name = self.blob_names[key]
         arr = self._pack.blob(name)
-        rows, cols = self.atlas_shape
-        expect = {"albedo": ((rows, cols, 4), np.uint8), "normal": ((rows, cols, 3), np.uint8),
-                  "depth": ((rows, cols), np.float32)}[key]
+        expect = self._expected(key)
         if arr.shape != expect[0] or arr.dtype != expect[1]:
             raise self._fail(f"blob {name!r} must be {expect[0]} {np.dtype(expect[1]).name}, "
                              f"found {arr.shape} {arr.dtype}")
@@ -182,6 +194,11 @@ class Imposter:
             raise self._fail(f"blob {name!r} contains NaN")
         self._cache[key + "_atlas"] = arr
         return arr
+
+    def _expected(self, key: str) -> tuple[tuple[int, ...], type]:
+        rows, cols = self.atlas_shape
+        return {"albedo": ((rows, cols, 4), np.uint8), "normal": ((rows, cols, 3), np.uint8),
+                "depth": ((rows, cols), np.float32)}[key]
 
     def _tiles(self, atlas: np.ndarray) -> np.ndarray:
         """(E T, A T, ...) atlas -> (E A, T, T, ...) read-only copy, view k = e * A + a."""
@@ -252,8 +269,9 @@ class Imposter:
     def project(self, view_index: int, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Continuous texel coordinates of object-space ``points`` (..., 3) in tile ``view_index``.
 
-        Returns (row, column, depth), each (...,) float64: texel (j, i) has its centre at
-        (j + 0.5, i + 0.5) minus 0.5, i.e. ``row == j`` exactly at texel j's centre; depth as stored.
+        Returns (row, column, depth), each (...,) float64, in coordinates where texel (j, i)'s centre
+        is exactly (j, i) (it covers [j - 0.5, j + 0.5) x [i - 0.5, i + 0.5)); depth as stored
+        (along f from the centre plane).
         """
         f, r, u = self.basis(view_index)
         d = np.asarray(points, dtype=np.float64) - self.center
