@@ -39,6 +39,10 @@ test: setup
 bench: setup
 	$(PY) benchmarks/bench_bake.py
 
+# CI recipe: bake every asset under assets/ into $(OUT)/packs/ (content-cached; exits 6 if any fails).
+bake-assets: setup
+	$(INSTLOD) bake assets/ -o $(OUT)/packs/ -j 2
+
 # Regenerate the bundled meshes from code.
 assets: setup
 	$(PY) assets/make_assets.py --out assets

@@ -2,10 +2,12 @@
 
 Key (a SHA-256 hex string) = hash of the canonical JSON of::
 
-    {"cache_format": 1, "instlod": <instlod version>, "settings": <BakeSettings.to_json()>,
-     "files": [[<relative name>, <sha256 of its bytes>], ...]}
+    {"cache_format": 1, "instlod": <instlod version>, "toolchain": {<library>: <version>, ...},
+     "settings": <BakeSettings.to_json()>, "files": [[<relative name>, <sha256 of its bytes>], ...]}
 
-where ``files`` is the source itself and every file it uses (:func:`instlod.bake.load.source_dependencies`:
+``toolchain`` holds the installed versions of the libraries whose output lands in a pack (pymeshlab's
+decimation, trimesh's parsing, ...): upgrading one re-bakes, as upgrading instlod does.  ``files`` is
+the source itself and every file it uses (:func:`instlod.bake.load.source_dependencies`:
 a .gltf's .bin and images, an .obj's .mtl and its maps), named relative to the source's folder (so moving
 the whole asset folder keeps the key), sorted.  A dependency that does not exist hashes as ``"missing"``
 (the bake then fails and reports it; creating the file later changes the key).
@@ -21,19 +23,23 @@ The key is computed before the bake starts, so a source edited during its bake i
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from instlod.runtime import __version__ as INSTLOD_VERSION
-from instlod.runtime.errors import InstlodError
+from instlod.runtime.errors import InputError, InstlodError
 from instlod.runtime.pack import load_pack
 
 CACHE_FORMAT = 1
+#: Distributions whose versions enter the key (their output lands in the pack bytes).
+TOOLCHAIN = ("numpy", "pymeshlab", "trimesh", "xatlas", "openimageio", "pyrender-maintained", "PyOpenGL",
+             "pillow")
 #: Folder (inside the output folder) holding the sidecar records and the batch's work folders.
 CACHE_DIR = ".instlod-cache"
 
@@ -45,8 +51,25 @@ def canonical_json(obj: Any) -> bytes:
 
 
 def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
     with open(path, "rb") as f:
-        return hashlib.file_digest(f, "sha256").hexdigest()
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def toolchain() -> dict[str, str | None]:
+    """{distribution: installed version or None} for :data:`TOOLCHAIN`."""
+    from importlib import metadata  # noqa: PLC0415
+
+    out: dict[str, str | None] = {}
+    for name in TOOLCHAIN:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
 
 
 def settings_json(settings: Any) -> dict:
@@ -83,28 +106,34 @@ class CacheKey:
     instlod: str
     settings: dict
     files: tuple[tuple[str, str], ...]  # (relative name, sha256 or "missing")
+    nbytes: int = 0  # total size of the files (the batch bakes big assets first)
+    toolchain: dict = field(default_factory=dict)  # {library: version}
 
     def record_fields(self) -> dict:
-        return {"key": self.key, "instlod": self.instlod, "settings": self.settings,
-                "files": [list(f) for f in self.files]}
+        return {"key": self.key, "instlod": self.instlod, "toolchain": self.toolchain,
+                "settings": self.settings, "files": [list(f) for f in self.files]}
 
 
-def compute_key(src: Path, settings: Any, *, version: str = INSTLOD_VERSION) -> CacheKey:
-    """Hash the source, its dependencies, the settings and the instlod version (see module doc)."""
+def compute_key(src: Path, settings: Any, *, version: str = INSTLOD_VERSION,
+                libraries: dict | None = None) -> CacheKey:
+    """Hash the source, its dependencies, the settings, the instlod version and the toolchain's
+    versions (``libraries``, default :func:`toolchain`); see the module doc."""
     files = []
+    nbytes = 0
     for rel, path in source_files(Path(src)):
         try:
+            nbytes += path.stat().st_size
             digest = file_sha256(path)
         except FileNotFoundError:
             digest = "missing"
         except OSError as err:
-            from instlod.runtime.errors import InputError  # noqa: PLC0415
-
             raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
         files.append((rel, digest))
     sj = settings_json(settings)
-    body = {"cache_format": CACHE_FORMAT, "instlod": version, "settings": sj, "files": [list(f) for f in files]}
-    return CacheKey(hashlib.sha256(canonical_json(body)).hexdigest(), version, sj, tuple(files))
+    libs = dict(toolchain() if libraries is None else libraries)
+    body = {"cache_format": CACHE_FORMAT, "instlod": version, "toolchain": libs, "settings": sj,
+            "files": [list(f) for f in files]}
+    return CacheKey(hashlib.sha256(canonical_json(body)).hexdigest(), version, sj, tuple(files), nbytes, libs)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -164,6 +193,10 @@ def read_record(out_dir: Path, rel_out: str) -> dict | None:
 def _why_keys_differ(rec: dict, key: CacheKey) -> str:
     if rec.get("instlod") != key.instlod:
         return f"instlod version changed ({rec.get('instlod')} -> {key.instlod})"
+    old_libs = rec.get("toolchain") if isinstance(rec.get("toolchain"), dict) else {}
+    changed = [f"{n} {old_libs.get(n)} -> {v}" for n, v in sorted(key.toolchain.items()) if old_libs.get(n) != v]
+    if changed:
+        return "toolchain changed (" + ", ".join(changed) + ")"
     if rec.get("settings") != key.settings:
         old = rec.get("settings") if isinstance(rec.get("settings"), dict) else {}
         changed = sorted(k for k in set(old) | set(key.settings) if old.get(k) != key.settings.get(k))

@@ -63,7 +63,7 @@ def command(inputs, output, ratios, max_error, imposter, imposter_tile, hausdorf
         if output is None:
             raise InputError("several inputs or a folder need -o OUT/ (the folder for the packs)")
         result = run_batch(list(inputs), output, settings, jobs=jobs, force=force, scheduler=scheduler,
-                           progress=not quiet and not as_json, echo=lambda s: click.echo(s, err=True))
+                           progress=not quiet, echo=lambda s: click.echo(s, err=True))
         if as_json:
             click.echo(json.dumps(result.to_json(), indent=2, sort_keys=True))
         else:

@@ -107,7 +107,7 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
     payloads: list[bytes] = []
     offset = 0
     for name in sorted(arrays):
-        if not _NAME_RE.match(name):
+        if not _NAME_RE.fullmatch(name):
             raise ValueError(f"bad blob name {name!r}")
         arr = np.ascontiguousarray(arrays[name])
         code = _dtype_code(arr)
@@ -446,8 +446,8 @@ class Pack:
         self.bbox_max = np.asarray(b["max"], dtype=np.float64)
         self.up_axis: str = manifest.get("up_axis", "+Y")
         self.source: dict = manifest.get("source", {})
-        self.materials = [Material(m["name"], tuple(m["base_color_factor"]), m["alpha_mode"],
-                                   float(m["alpha_cutoff"]), bool(m["double_sided"]),
+        self.materials = [Material(m["name"], tuple(float(x) for x in m["base_color_factor"]),
+                                   m["alpha_mode"], float(m["alpha_cutoff"]), bool(m["double_sided"]),
                                    m.get("base_color_texture"), self._reader)
                           for m in manifest["materials"]]
         self.levels = [Level(self, e) for e in manifest["levels"]]

@@ -1,0 +1,95 @@
+"""Fuzz the .lodpack reader: mutate a small valid pack, open and use it, report what escapes.
+
+    python benchmarks/fuzz_pack.py --seconds 60            # or --runs 100000
+    python benchmarks/fuzz_pack.py --seconds 30 --save findings/
+
+Each execution applies one random mutation (byte flips, truncation, header fields, manifest values /
+deletions / insertions / text edits re-checksummed, blob payloads re-checksummed: see
+``tests/corpus/make_corpus.py``), writes the file and calls ``exercise`` on it (open, every level's
+arrays, groups, textures, info, imposter).  An outcome is "valid" or "rejected" (PackFormatError);
+anything else is a finding, grouped by exception type and the line that raised it.  Also reported:
+executions per second, the slowest execution and the peak resident memory (bounded time and memory).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import importlib.util
+import random
+import resource
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_corpus_module():
+    spec = importlib.util.spec_from_file_location("make_corpus", ROOT / "tests" / "corpus" / "make_corpus.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--runs", type=int, default=None, help="stop after this many executions")
+    ap.add_argument("--seconds", type=float, default=30.0, help="stop after this many seconds [30]")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--save", type=Path, default=None, help="write one file per distinct finding here")
+    ap.add_argument("--no-imposter", action="store_true", help="do not exercise the imposter reader")
+    args = ap.parse_args(argv)
+
+    mc = _load_corpus_module()
+    rng = random.Random(args.seed)
+    outcomes = collections.Counter()
+    by_kind = collections.Counter()
+    findings: dict[tuple, dict] = {}
+    slowest = (0.0, "")
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with tempfile.TemporaryDirectory(prefix="instlod-fuzz-") as tmp:
+        base = mc.base_pack(Path(tmp) / "base.lodpack")
+        path = Path(tmp) / "case.lodpack"
+        t_end = time.perf_counter() + args.seconds
+        n = 0
+        t0 = time.perf_counter()
+        while (args.runs is None or n < args.runs) and (args.runs is not None or time.perf_counter() < t_end):
+            kind, data = mc.mutate(base, rng)
+            path.write_bytes(data)
+            t = time.perf_counter()
+            try:
+                outcome = mc.exercise(path, imposter=not args.no_imposter)
+            except Exception as err:  # noqa: BLE001 (every other exception is what we are looking for)
+                tb = traceback.extract_tb(err.__traceback__)[-1]
+                where = (type(err).__name__, Path(tb.filename).name, tb.lineno)
+                outcome = "finding"
+                f = findings.setdefault(where, {"count": 0, "kind": kind, "message": str(err)[:200],
+                                                "data": data})
+                f["count"] += 1
+            dt = time.perf_counter() - t
+            if dt > slowest[0]:
+                slowest = (dt, kind)
+            outcomes[outcome] += 1
+            by_kind[kind] += 1
+            n += 1
+        elapsed = time.perf_counter() - t0
+    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+    print(f"executions: {n} in {elapsed:.1f} s ({n / elapsed:.0f}/s), seed {args.seed}")
+    print("outcomes:   " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
+    print("mutations:  " + ", ".join(f"{k} {v}" for k, v in sorted(by_kind.items())))
+    print(f"slowest:    {slowest[0] * 1000:.1f} ms ({slowest[1]}); peak RSS {rss1 / 1024:.0f} MiB "
+          f"(+{(rss1 - rss0) / 1024:.0f} MiB during the run)")
+    print(f"findings:   {len(findings)} distinct")
+    for (etype, fname, line), f in sorted(findings.items(), key=lambda kv: -kv[1]["count"]):
+        print(f"  {etype} at {fname}:{line} x{f['count']} (mutation {f['kind']}): {f['message']}")
+        if args.save:
+            args.save.mkdir(parents=True, exist_ok=True)
+            (args.save / f"{etype}-{fname}-{line}.lodpack").write_bytes(f["data"])
+    return 1 if findings else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,558 @@
+"""Make the corpus of hostile .lodpack files, and the pack surgery the fuzzers share.
+
+Run ``python tests/corpus/make_corpus.py`` to (re)write ``tests/corpus/*.lodpack`` and
+``tests/corpus/EXPECTED.tsv`` (file name, when the reader must refuse it, expected message substring).
+The output is deterministic: the test suite regenerates it in a temporary folder and compares bytes.
+
+Every defect starts from :func:`base_pack` (a valid two-level pack with normals, UVs and a zlib texture)
+and changes one thing.  Defects in the manifest or a blob are re-checksummed (:func:`assemble`) so the
+reader's deeper validation, not the checksum, has to catch them.
+
+``when`` is ``open`` (``load_pack`` must raise) or ``use`` (it may open; reading the arrays must raise).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import struct
+import sys
+import zlib
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from instlod.runtime.pack import ALIGN, FORMAT_NAME, HEADER, MAGIC, write_pack
+
+HERE = Path(__file__).resolve().parent
+
+
+# ----------------------------------------------------------------------------------------------
+# Pack surgery
+# ----------------------------------------------------------------------------------------------
+
+def base_pack_arrays() -> tuple[dict, dict, dict]:
+    """(manifest, arrays, compress) of a small valid pack: a cube (LOD0) and a tetrahedron (LOD1)."""
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float32)
+    cube_idx = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.uint32)
+    normals = cube / np.linalg.norm(cube, axis=1, keepdims=True)
+    uvs = np.stack([(cube[:, 0] + 1) / 2, (cube[:, 1] + 1) / 2], axis=1).astype(np.float32)
+    tet = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], np.float32)
+    tet_idx = np.array([[0, 1, 2], [0, 3, 1], [0, 2, 3], [1, 3, 2]], np.uint32)
+    tex = (np.arange(4 * 4 * 4, dtype=np.uint32) * 37 % 256).astype(np.uint8).reshape(4, 4, 4)
+    arrays = {"levels/0/positions": cube, "levels/0/indices": cube_idx, "levels/0/normals": normals,
+              "levels/0/uvs": uvs, "levels/1/positions": tet, "levels/1/indices": tet_idx,
+              "textures/0": tex}
+    manifest = {
+        "generator": "instlod corpus", "source": {"name": "cube.obj", "sha256": "0" * 64},
+        "units": "test units", "up_axis": "+Y",
+        "bounds": {"center": [0.0, 0.0, 0.0], "radius": 1.7320508, "min": [-1.0, -1.0, -1.0],
+                   "max": [1.0, 1.0, 1.0]},
+        "materials": [{"name": "m0", "base_color_factor": [1.0, 1.0, 1.0, 1.0], "alpha_mode": "OPAQUE",
+                       "alpha_cutoff": 0.5, "double_sided": False, "base_color_texture": "textures/0"}],
+        "levels": [
+            {"index": 0, "triangles": 12, "vertices": 8, "error_max": 0.0, "error_rms": 0.0, "ratio": 1.0,
+             "uv_source": "source",
+             "arrays": {"positions": "levels/0/positions", "indices": "levels/0/indices",
+                        "normals": "levels/0/normals", "uvs": "levels/0/uvs"},
+             "groups": [{"material": 0, "first": 0, "count": 12}]},
+            {"index": 1, "triangles": 4, "vertices": 4, "error_max": 0.5, "error_rms": 0.2, "ratio": 0.33,
+             "uv_source": "none",
+             "arrays": {"positions": "levels/1/positions", "indices": "levels/1/indices"},
+             "groups": [{"material": 0, "first": 0, "count": 4}]},
+        ],
+        "imposter": None,
+    }
+    return manifest, arrays, {"textures/0": True}
+
+
+def base_pack(path: Path) -> bytes:
+    """Write the valid base pack to ``path`` and return its bytes."""
+    manifest, arrays, compress = base_pack_arrays()
+    write_pack(path, manifest, arrays, compress=compress)
+    return Path(path).read_bytes()
+
+
+def split(data: bytes) -> tuple[tuple, dict, bytes]:
+    """(header fields, manifest, blob region) of a valid pack's bytes."""
+    fields = HEADER.unpack_from(data, 0)
+    mlen = fields[4]
+    manifest = json.loads(data[HEADER.size:HEADER.size + mlen])
+    start = HEADER.size + mlen
+    start += (-start) % ALIGN
+    return fields, manifest, data[start:]
+
+
+def canonical(obj: Any) -> bytes:
+    """The writer's canonical JSON (NaN allowed here, so that hostile values can be written)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode("utf-8")
+
+
+def assemble(manifest: Any, region: bytes, *, mbytes: bytes | None = None, magic: bytes = MAGIC,
+             major: int = 1, minor: int = 1, flags: int = 0, mlen: int | None = None,
+             digest: bytes | None = None) -> bytes:
+    """Header + manifest + padding + blob region, checksummed unless ``digest`` is given."""
+    if mbytes is None:
+        mbytes = canonical(manifest)
+    head = HEADER.pack(magic, major, minor, flags, len(mbytes) if mlen is None else mlen,
+                       hashlib.sha256(mbytes).digest() if digest is None else digest) + mbytes
+    head += b"\x00" * ((-len(head)) % ALIGN)
+    return head + region
+
+
+def put_blob(manifest: dict, region: bytes, name: str, data: bytes, **fields) -> bytes:
+    """Append ``data`` as blob ``name`` (new or replacing), its sha256 and nbytes set to match; ``fields``
+    override manifest entries (dtype, shape, raw_nbytes, encoding...).  Returns the new region."""
+    offset = len(region)
+    entry = dict(manifest["blobs"].get(name, {}))
+    entry.update({"offset": offset, "nbytes": len(data), "sha256": hashlib.sha256(data).hexdigest(),
+                  "encoding": "raw", "raw_nbytes": len(data)})
+    entry.update(fields)
+    manifest["blobs"][name] = entry
+    return region + data + b"\x00" * ((-len(data)) % ALIGN)
+
+
+# ----------------------------------------------------------------------------------------------
+# Defects: name -> (when, expected substring, builder(base bytes) -> bytes)
+# ----------------------------------------------------------------------------------------------
+
+def _edit(fn: Callable[[dict], None]) -> Callable[[bytes], bytes]:
+    """A manifest edit, re-checksummed."""
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        m = copy.deepcopy(m)
+        fn(m)
+        return assemble(m, region)
+    return build
+
+
+def _blob(name: str, make: Callable[[np.ndarray], bytes], **fields) -> Callable[[bytes], bytes]:
+    """Replace a blob's payload (re-checksummed); ``make`` gets the original array."""
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        m = copy.deepcopy(m)
+        b = m["blobs"][name]
+        raw = region[b["offset"]:b["offset"] + b["nbytes"]]
+        if b["encoding"] == "zlib":
+            raw = zlib.decompress(raw)
+        arr = np.frombuffer(raw, dtype=np.dtype(b["dtype"])).reshape(b["shape"]).copy()
+        region = put_blob(m, region, name, make(arr), **fields)
+        return assemble(m, region)
+    return build
+
+
+def _header(**kw) -> Callable[[bytes], bytes]:
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        return assemble(m, region, **kw)
+    return build
+
+
+def _set(path: str, value: Any) -> Callable[[dict], None]:
+    def fn(m: dict) -> None:
+        keys = path.split(".")
+        node = m
+        for k in keys[:-1]:
+            node = node[int(k)] if isinstance(node, list) else node[k]
+        last = keys[-1]
+        if isinstance(node, list):
+            node[int(last)] = value
+        else:
+            node[last] = value
+    return fn
+
+
+def _rename_blob(old: str, new: str) -> Callable[[dict], None]:
+    def fn(m: dict) -> None:
+        m["blobs"][new] = m["blobs"].pop(old)
+        for lv in m["levels"]:
+            for k, v in lv["arrays"].items():
+                if v == old:
+                    lv["arrays"][k] = new
+    return fn
+
+
+def _flip_byte(where: Callable[[bytes], int]) -> Callable[[bytes], bytes]:
+    def build(base: bytes) -> bytes:
+        b = bytearray(base)
+        b[where(base)] ^= 0x40
+        return bytes(b)
+    return build
+
+
+def _blob_start(base: bytes, name: str) -> int:
+    _, m, region = split(base)
+    return len(base) - len(region) + m["blobs"][name]["offset"]
+
+
+def _zlib_short(base: bytes) -> bytes:
+    """The texture declares fewer raw bytes than it inflates to (a bomb's lie)."""
+    _, m, region = split(base)
+    m = copy.deepcopy(m)
+    bomb = zlib.compress(b"\x00" * (1 << 20), 9)
+    region = put_blob(m, region, "textures/0", bomb, encoding="zlib", raw_nbytes=64, shape=[4, 4, 4],
+                      dtype="<u1")
+    return assemble(m, region)
+
+
+def _zlib_garbage(base: bytes) -> bytes:
+    _, m, region = split(base)
+    m = copy.deepcopy(m)
+    region = put_blob(m, region, "textures/0", b"this is not zlib" * 4, encoding="zlib", raw_nbytes=64)
+    return assemble(m, region)
+
+
+def _pickle_blob(base: bytes) -> bytes:
+    import pickle  # the payload a naive np.load(allow_pickle=True) reader would run
+
+    _, m, region = split(base)
+    m = copy.deepcopy(m)
+    payload = pickle.dumps(np.array([{"x": 1}], dtype=object))
+    region = put_blob(m, region, "levels/1/positions", payload, dtype="|O", shape=[1], raw_nbytes=len(payload))
+    return assemble(m, region)
+
+
+def _deep_json(base: bytes) -> bytes:
+    _, m, region = split(base)
+    return assemble(None, region, mbytes=b"[" * 20_000 + b"]" * 20_000)
+
+
+def _huge_int(base: bytes) -> bytes:
+    _, m, region = split(base)
+    text = canonical(m).replace(b'"alpha_cutoff":0.5', b'"alpha_cutoff":' + b"9" * 5000)
+    return assemble(None, region, mbytes=text)
+
+
+def _overflow_int(base: bytes) -> bytes:
+    _, m, region = split(base)
+    text = canonical(m).replace(b'"alpha_cutoff":0.5', b'"alpha_cutoff":' + b"9" * 400)
+    return assemble(None, region, mbytes=text)
+
+
+def _overflow_radius(base: bytes) -> bytes:
+    _, m, region = split(base)
+    text = canonical(m).replace(b'"radius":1.7320508', b'"radius":1' + b"0" * 400)
+    return assemble(None, region, mbytes=text)
+
+
+def _bounds_nan(base: bytes) -> bytes:
+    _, m, region = split(base)
+    m["bounds"]["center"] = [float("nan"), 0.0, 0.0]
+    return assemble(m, region)
+
+
+def _bounds_infinite(base: bytes) -> bytes:
+    _, m, region = split(base)
+    text = canonical(m).replace(b'"center":[0.0,0.0,0.0]', b'"center":[1e999,0.0,0.0]')
+    return assemble(None, region, mbytes=text)
+
+
+def _error_inf(base: bytes) -> bytes:
+    _, m, region = split(base)
+    text = canonical(m).replace(b'"error_max":0.5', b'"error_max":1e999')
+    return assemble(None, region, mbytes=text)
+
+
+def _not_utf8(base: bytes) -> bytes:
+    _, m, region = split(base)
+    return assemble(None, region, mbytes=canonical(m).replace(b"cube.obj", b"cube\xff\xfe.obj"))
+
+
+DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
+    # header
+    "empty": ("open", "bad magic bytes", lambda b: b""),
+    "truncated_header": ("open", "truncated .lodpack file (40 bytes", lambda b: b[:40]),
+    "bad_magic": ("open", "bad magic bytes", _header(magic=b"LODPACK\x01")),
+    "future_major_version": ("open", "newer than this reader", _header(major=2)),
+    "major_version_zero": ("open", "unknown pack format version 0", _header(major=0)),
+    "manifest_length_lies": ("open", "does not fit the file", _header(mlen=1 << 40)),
+    "manifest_length_over_limit": ("open", "does not fit the file", _header(mlen=(16 << 20) + 1)),
+    "manifest_checksum": ("open", "manifest fails its checksum", _header(digest=b"\x00" * 32)),
+    "manifest_byte_flipped": ("open", "manifest fails its checksum", _flip_byte(lambda b: HEADER.size + 10)),
+    # manifest syntax (re-checksummed)
+    "manifest_not_json": ("open", "not valid JSON", lambda b: assemble(None, split(b)[2], mbytes=b"{nope")),
+    "manifest_not_utf8": ("open", "not valid JSON", _not_utf8),
+    "manifest_is_array": ("open", "not a JSON object", lambda b: assemble([1, 2], split(b)[2])),
+    "manifest_deep_nesting": ("open", "not valid JSON", _deep_json),
+    "manifest_int_5000_digits": ("open", "not valid JSON", _huge_int),
+    "wrong_format_name": ("open", f"expected {FORMAT_NAME!r}", _edit(_set("format", "other-pack"))),
+    "version_disagrees": ("open", "disagrees with header", _edit(_set("version", "1.0"))),
+    # blob table
+    "blobs_not_object": ("open", "'blobs' is not an object", _edit(_set("blobs", []))),
+    "blob_name_parent_dir": ("open", "bad blob name", _edit(_rename_blob("levels/0/positions", "../../etc/passwd"))),
+    "blob_name_absolute": ("open", "bad blob name", _edit(_rename_blob("levels/0/positions", "/etc/passwd"))),
+    "blob_name_trailing_newline": ("open", "bad blob name", _edit(_rename_blob("levels/0/positions", "levels/0/p\n"))),
+    "blob_missing_field": ("open", "missing field 'sha256'",
+                           _edit(lambda m: m["blobs"]["levels/0/indices"].pop("sha256"))),
+    "blob_offset_negative": ("open", "offset must be a non-negative integer",
+                             _edit(lambda m: m["blobs"]["levels/0/indices"].update(offset=-64))),
+    "blob_offset_float": ("open", "offset must be a non-negative integer",
+                          _edit(lambda m: m["blobs"]["levels/0/indices"].update(offset=0.0))),
+    "blob_beyond_end": ("open", "beyond the end of the file",
+                        _edit(lambda m: m["blobs"]["levels/0/indices"].update(offset=1 << 30))),
+    "truncated_blobs": ("open", "beyond the end of the file", lambda b: b[:-100]),
+    "dtype_object_pickle": ("open", "unsupported dtype '|O'", _pickle_blob),
+    "dtype_big_endian": ("open", "unsupported dtype '>f4'",
+                         _edit(lambda m: m["blobs"]["levels/0/positions"].update(dtype=">f4"))),
+    "unknown_encoding": ("open", "unknown encoding 'lzma'",
+                         _edit(lambda m: m["blobs"]["levels/0/positions"].update(encoding="lzma"))),
+    "bad_sha256_field": ("open", "bad sha256",
+                         _edit(lambda m: m["blobs"]["levels/0/positions"].update(sha256="xyz"))),
+    "shape_absurd": ("open", "bad shape",
+                     _edit(lambda m: m["blobs"]["levels/0/positions"].update(shape=[1 << 40, 3]))),
+    "shape_too_many_dims": ("open", "bad shape",
+                            _edit(lambda m: m["blobs"]["levels/0/positions"].update(shape=[1, 1, 1, 1, 8, 3]))),
+    "shape_disagrees_with_bytes": ("open", "need 24 bytes, manifest says 96",
+                                   _edit(lambda m: m["blobs"]["levels/0/positions"].update(shape=[2, 3]))),
+    "blob_oversized": ("open", "exceeds the limit",
+                       _edit(lambda m: m["blobs"]["textures/0"].update(shape=[65536, 65536, 4],
+                                                                        raw_nbytes=65536 * 65536 * 4))),
+    "raw_blob_nbytes_disagree": ("open", "raw blob with nbytes != raw_nbytes",
+                                 _edit(lambda m: m["blobs"]["levels/0/indices"].update(raw_nbytes=0, shape=[0, 3]))),
+    # manifest structure
+    "no_bounds": ("open", "manifest has no 'bounds'", _edit(lambda m: m.pop("bounds"))),
+    "bounds_nan": ("open", "not valid JSON (NaN is not a JSON number)", _bounds_nan),
+    "bounds_infinite": ("open", "bounds.center must be 3 finite numbers", _bounds_infinite),
+    "bounds_radius_overflow": ("open", "bounds.radius must be a finite number >= 0", _overflow_radius),
+    "alpha_cutoff_overflow": ("open", "alpha_cutoff must be a finite number", _overflow_int),
+    "alpha_mode_unknown": ("open", "bad alpha_mode", _edit(_set("materials.0.alpha_mode", "ADDITIVE"))),
+    "texture_blob_missing": ("open", "texture blob 'textures/9' missing",
+                             _edit(_set("materials.0.base_color_texture", "textures/9"))),
+    "no_levels": ("open", "must list 1 to 64 levels", _edit(_set("levels", []))),
+    "too_many_levels": ("open", "must list 1 to 64 levels",
+                        _edit(lambda m: m.update(levels=m["levels"][:1] * 65))),
+    "level_index_wrong": ("open", "level 1 has index 7", _edit(_set("levels.1.index", 7))),
+    "level_index_float": ("open", "level 0 has index 0.0", _edit(_set("levels.0.index", 0.0))),
+    "level_error_infinite": ("open", "level 1: bad 'error_max'", _error_inf),
+    "level_more_triangles": ("open", "level 1 has more triangles than level 0",
+                             _edit(lambda m: (m["levels"][1].update(triangles=13),
+                                              m["levels"][1]["groups"][0].update(count=13)))),
+    "level_blob_missing": ("open", "blob 'levels/1/nope' missing", _edit(_set("levels.1.arrays.positions", "levels/1/nope"))),
+    "level_array_unknown": ("open", "unknown array 'colors'", _edit(_set("levels.1.arrays.colors", "levels/1/positions"))),
+    "groups_do_not_tile": ("open", "groups must tile the triangles in order", _edit(_set("levels.0.groups.0.first", 1))),
+    "groups_first_float": ("open", "groups must tile the triangles in order", _edit(_set("levels.0.groups.0.first", 0.0))),
+    "groups_cover_too_few": ("open", "groups cover 11 of 12 triangles", _edit(_set("levels.0.groups.0.count", 11))),
+    "group_material_out_of_range": ("open", "group names a material out of range", _edit(_set("levels.0.groups.0.material", 3))),
+    # blob contents (re-checksummed): caught when the arrays are used
+    "blob_checksum": ("use", "fails its checksum", _flip_byte(lambda b: _blob_start(b, "levels/0/positions") + 3)),
+    "zlib_garbage": ("use", "does not decompress", _zlib_garbage),
+    "zlib_length_lies": ("use", "does not decompress", _zlib_short),
+    "index_out_of_range": ("use", "index 8 out of range for 8 vertices",
+                           _blob("levels/0/indices", lambda a: np.where(a == 7, 8, a).astype("<u4").tobytes())),
+    "positions_nan": ("use", "positions are not all finite",
+                      _blob("levels/0/positions", lambda a: np.where(a > 0, np.nan, a).astype("<f4").tobytes())),
+    "positions_wrong_dtype": ("use", "positions must be (8, 3) float32",
+                              _blob("levels/0/positions", lambda a: a.astype("<f8").tobytes(), dtype="<f8",
+                                    raw_nbytes=8 * 3 * 8)),
+    "indices_wrong_shape": ("use", "indices must be (12, 3) uint32",
+                            _blob("levels/0/indices", lambda a: a.reshape(-1).tobytes(), shape=[36])),
+    "normals_wrong_shape": ("use", "normals must be (8, 3) float32",
+                            _blob("levels/0/normals", lambda a: a[:4].tobytes(), shape=[4, 3], raw_nbytes=48)),
+    "texture_wrong_shape": ("use", "texture must be (H, W, 4) uint8",
+                            _blob("textures/0", lambda a: a.reshape(16, 4).tobytes(), shape=[16, 4])),
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# Mutations for the fuzzers (tests/test_pack_untrusted.py, benchmarks/fuzz_pack.py)
+# ----------------------------------------------------------------------------------------------
+
+HOSTILE_VALUES: list[Any] = [
+    0, -1, 1, 3, 12, 64, 2**31 - 1, 2**31, 2**32, 2**63, 2**64, -(2**63), 10**400,
+    0.0, -0.0, 0.5, 1e308, -1e308, float("inf"), float("-inf"), float("nan"),
+    "", "x", "../x", "../../etc/passwd", "/etc/passwd", "C:\\x", "a\n", "\u0000", "levels/0/positions",
+    "textures/0", "<f4", "|O", ">f4", "zlib", "raw", "OPAQUE", "x" * 300,
+    None, True, False, [], {}, [0], [1, 2, 3], [[1]] * 5, {"a": 1}, [0.0, 0.0, 0.0],
+]
+
+
+def json_paths(node: Any, prefix: tuple = ()) -> list[tuple]:
+    """Every path (tuple of keys / indices) to a node of a JSON value, the root excluded."""
+    out = []
+    if isinstance(node, dict):
+        for k, v in node.items():
+            out.append(prefix + (k,))
+            out.extend(json_paths(v, prefix + (k,)))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            out.append(prefix + (i,))
+            out.extend(json_paths(v, prefix + (i,)))
+    return out
+
+
+def _get(node: Any, path: tuple) -> Any:
+    for k in path:
+        node = node[k]
+    return node
+
+
+def _hostile(rng, manifest: dict) -> Any:
+    r = rng.random()
+    if r < 0.55:
+        return copy.deepcopy(rng.choice(HOSTILE_VALUES))
+    if r < 0.8:  # a value from elsewhere in the manifest: plausible but wrong
+        return copy.deepcopy(_get(manifest, rng.choice(json_paths(manifest))))
+    if r < 0.9:
+        return rng.randint(-(2**33), 2**33)
+    return rng.uniform(-1e6, 1e6)
+
+
+def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
+    """One random mutation of a valid pack; returns (kind, bytes).  ``rng``: a ``random.Random``."""
+    kind = kind or rng.choice(MUTATIONS)
+    fields, m, region = split(base)
+    m = copy.deepcopy(m)
+    data_start = len(base) - len(region)
+    if kind == "flip":
+        b = bytearray(base)
+        for _ in range(rng.randint(1, 8)):
+            b[rng.randrange(len(b))] ^= rng.randint(1, 255)
+        return kind, bytes(b)
+    if kind == "truncate":
+        cuts = [HEADER.size, data_start] + [data_start + e["offset"] + e["nbytes"] for e in m["blobs"].values()]
+        n = rng.choice(cuts) + rng.randint(-3, 3) if rng.random() < 0.5 else rng.randrange(len(base))
+        return kind, base[:max(0, n)]
+    if kind == "extend":
+        return kind, base + bytes(rng.randrange(256) for _ in range(rng.randint(1, 200)))
+    if kind == "header":
+        magic, major, minor, flags, mlen, digest = fields
+        choice = rng.randrange(4)
+        major = rng.choice([0, 1, 2, 65535]) if choice == 0 else major
+        minor = rng.choice([0, 1, 2, 65535]) if choice == 1 else minor
+        flags = rng.choice([1, 2**31]) if choice == 2 else flags
+        mlen = mlen + rng.randint(-70, 70) if choice == 3 else None
+        mbytes = canonical(m)
+        if major != 1 or minor != 1:
+            m["version"] = f"{major}.{minor}" if rng.random() < 0.7 else m["version"]
+            mbytes = canonical(m)
+        return kind, assemble(None, region, mbytes=mbytes, major=major, minor=minor, flags=flags,
+                              mlen=None if mlen is None else max(0, mlen))
+    if kind == "set":
+        for _ in range(rng.randint(1, 3)):
+            path = rng.choice(json_paths(m))
+            parent = _get(m, path[:-1])
+            parent[path[-1]] = _hostile(rng, m)
+        return kind, assemble(m, region)
+    if kind == "delete":
+        path = rng.choice(json_paths(m))
+        parent = _get(m, path[:-1])
+        del parent[path[-1]]
+        return kind, assemble(m, region)
+    if kind == "insert":
+        path = rng.choice([p for p in json_paths(m) if isinstance(_get(m, p), (dict, list))] or [()])
+        node = _get(m, path)
+        if isinstance(node, dict):
+            node[rng.choice(["offset", "shape", "dtype", "imposter", "colors", "x", "version"])] = _hostile(rng, m)
+        elif isinstance(node, list):
+            node.insert(rng.randint(0, len(node)), copy.deepcopy(rng.choice(node)) if node and rng.random() < 0.6
+                        else _hostile(rng, m))
+        return kind, assemble(m, region)
+    if kind == "text":
+        text = bytearray(canonical(m))
+        for _ in range(rng.randint(1, 4)):
+            i = rng.randrange(len(text))
+            op = rng.randrange(3)
+            if op == 0:
+                text[i] = rng.choice(b'{}[]":,0123456789-.eE ntfu\\\xff')
+            elif op == 1:
+                del text[i]
+            else:
+                text.insert(i, rng.choice(b'{}[]":,0123456789-.eE'))
+        return kind, assemble(None, region, mbytes=bytes(text))
+    if kind == "blob":
+        name = rng.choice(sorted(m["blobs"]))
+        e = m["blobs"][name]
+        raw = bytearray(region[e["offset"]:e["offset"] + e["nbytes"]])
+        if e["encoding"] == "zlib" and rng.random() < 0.5:
+            raw = bytearray(zlib.decompress(bytes(raw)))
+            e = dict(e, encoding="raw")
+        op = rng.randrange(4)
+        if op == 0 and raw:
+            for _ in range(rng.randint(1, 6)):
+                raw[rng.randrange(len(raw))] = rng.randrange(256)
+        elif op == 1:
+            raw = raw[:rng.randrange(len(raw) + 1)]
+        elif op == 2:
+            raw += bytes(rng.randrange(256) for _ in range(rng.choice([1, 4, 12, 64])))
+        else:  # a plausible array with hostile values
+            itemsize = np.dtype(e["dtype"]).itemsize
+            vals = rng.choice([[np.nan], [np.inf], [2**32 - 1], [1e30], [-1], [8], [2**31]])
+            arr = np.resize(np.array(vals, dtype=np.float64), len(raw) // itemsize)
+            with np.errstate(all="ignore"):
+                raw = bytearray(arr.astype(np.dtype(e["dtype"])).tobytes())
+        keep_shape = rng.random() < 0.5
+        fields_ = {"encoding": e["encoding"]} if e["encoding"] == "raw" else {}
+        if e["encoding"] == "zlib":
+            data = zlib.compress(bytes(raw), 6)
+            fields_ = {"encoding": "zlib", "raw_nbytes": len(raw)}
+        else:
+            data = bytes(raw)
+        if not keep_shape:
+            itemsize = np.dtype(e["dtype"]).itemsize
+            fields_["shape"] = [len(raw) // itemsize] if len(raw) % itemsize == 0 else e["shape"]
+        region = put_blob(m, region, name, data, **fields_)
+        return kind, assemble(m, region)
+    raise ValueError(f"unknown mutation {kind!r}")
+
+
+MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob"]
+
+
+def exercise(path: Path, *, imposter: bool = True) -> str:
+    """Open a pack and use everything a renderer would.  Returns "valid" or "rejected" (PackFormatError);
+    any other exception propagates: that is a finding."""
+    from instlod.runtime.errors import PackFormatError
+    from instlod.runtime.pack import load_pack
+
+    try:
+        pack = load_pack(path)
+        for lv in pack.levels:
+            lv.positions, lv.indices, lv.normals, lv.uvs
+            lv.face_materials()
+            for g in range(len(lv.groups)):
+                lv.group_indices(g)
+        for mat in pack.materials:
+            mat.base_color_texture
+        info = pack.info()
+        # What a renderer relies on without checking again: finite numbers, integer counts.
+        assert np.isfinite(pack.center).all() and np.isfinite(pack.bbox_min).all() \
+            and np.isfinite(pack.bbox_max).all() and np.isfinite(pack.radius), "non-finite bounds"
+        for lv in pack.levels:
+            assert type(lv.index) is int and np.isfinite([lv.error_max, lv.error_rms]).all(), "bad level numbers"
+            assert all(type(x) is int for g in lv.groups for x in g), "non-integer group"
+        for mat in pack.materials:
+            assert all(type(x) is float for x in mat.base_color_factor), "non-float colour"
+            assert np.isfinite([mat.alpha_cutoff, *mat.base_color_factor]).all(), "non-finite material"
+        assert isinstance(info["levels"], list)
+        if imposter and pack.imposter is not None:
+            imp = pack.imposter
+            for attr in ("albedo", "normal", "depth"):
+                getattr(imp, attr, None)
+    except PackFormatError:
+        return "rejected"
+    return "valid"
+
+
+def build_all() -> dict[str, tuple[str, str, bytes]]:
+    """name -> (when, expected substring, bytes), from a base pack written to a temporary file."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        base = base_pack(Path(tmp) / "base.lodpack")
+    return {name: (when, expect, build(base)) for name, (when, expect, build) in DEFECTS.items()}
+
+
+def write_corpus(folder: Path) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = ["# file\twhen\texpected message substring (generated by make_corpus.py; do not edit)"]
+    for name, (when, expect, data) in build_all().items():
+        (folder / f"{name}.lodpack").write_bytes(data)
+        rows.append(f"{name}.lodpack\t{when}\t{json.dumps(expect)[1:-1]}")
+    (folder / "EXPECTED.tsv").write_text("\n".join(rows) + "\n")
+
+
+if __name__ == "__main__":
+    write_corpus(Path(sys.argv[1]) if len(sys.argv) > 1 else HERE)
+    print(f"wrote {len(DEFECTS)} files to {sys.argv[1] if len(sys.argv) > 1 else HERE}")
