@@ -16,7 +16,7 @@ from typing import Callable
 
 import numpy as np
 
-from instlod.bake.decimate import LevelError, decimate_group, measure_error
+from instlod.bake.decimate import LevelError, Reference, decimate_group
 from instlod.bake.load import Group, groups_to_level, load_groups
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.runtime import __version__
@@ -39,8 +39,11 @@ class BakeSettings:
         error_max stays <= max_error * bounding-sphere radius (a relative, unitless number).
     imposter, imposter_tile : bake the 8x2-view atlas, tiles of ``imposter_tile`` texels a side.
     hausdorff_samples : face samples each way for the measured error (vertices and edges are added).
-    reunwrap : "auto" (re-unwrap with xatlas and bake LOD0's colour where a reduced level's UVs are
-        unusable, see ``appearance.uv_problem``), "always" (every reduced level), "never".
+    reunwrap : for textured sources, "auto": each reduced level is decimated twice, keeping UVs and on
+        positions alone; the positions-only level (re-unwrapped with xatlas, LOD0's colour baked onto it)
+        replaces the UV-keeping one when its measured error is under PLAIN_ADVANTAGE of the other's, or
+        when the UV-keeping level's UVs are unusable (``appearance.uv_problem``).  "always": every reduced
+        level is decimated on positions and re-baked.  "never": UVs are kept as decimated.
     hull : add a convex-hull far level (re-unwrapped, colour baked from LOD0) when it has fewer
         triangles than the last level.
     baked_texture_px : side of the texture baked for a re-unwrapped level, texels.
@@ -99,6 +102,20 @@ def _decimate(groups: list[Group], ratio: float) -> list[Group]:
     return out
 
 
+#: The positions-only variant of a textured level replaces the UV-keeping one when its measured
+#: error_max is below this fraction of the other's.
+PLAIN_ADVANTAGE = 0.5
+
+
+def _merge_plain(groups: list[Group]) -> list[Group]:
+    """All groups as one mesh on positions alone (shared positions merged, no UVs, no normals)."""
+    pos = np.concatenate([g.positions for g in groups])
+    offs = np.cumsum([0] + [len(g.positions) for g in groups])
+    faces = np.concatenate([g.faces + o for g, o in zip(groups, offs[:-1])])
+    uniq, inverse = np.unique(pos, axis=0, return_inverse=True)
+    return [Group(0, uniq, inverse.reshape(-1)[faces], None, None)]
+
+
 def _triangles(groups: list[Group]) -> int:
     return sum(len(g.faces) for g in groups)
 
@@ -124,8 +141,8 @@ def _with_appearance(data: LevelData, err: LevelError, lod0: LevelData, material
     return new
 
 
-def _hull_level(groups: list[Group], lod0: LevelData, materials: list[MaterialData], settings: BakeSettings,
-                radius: float, n_last: int) -> BuiltLevel | None:
+def _hull_level(groups: list[Group], ref: Reference, lod0: LevelData, materials: list[MaterialData],
+                settings: BakeSettings, radius: float, n_last: int) -> BuiltLevel | None:
     from instlod.bake import appearance  # noqa: PLC0415
 
     t = time.perf_counter()
@@ -135,7 +152,7 @@ def _hull_level(groups: list[Group], lod0: LevelData, materials: list[MaterialDa
     hull = [Group(0, pos, faces, None, None)]
     t_dec = time.perf_counter() - t
     t = time.perf_counter()
-    err = measure_error(groups, hull, samples=settings.hausdorff_samples)
+    err = ref.measure(hull)
     t_meas = time.perf_counter() - t
     data = groups_to_level(hull, "none")
     data = _with_appearance(data, err, lod0, materials, settings, radius, force=True)
@@ -166,31 +183,48 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
     else:
         ladder = list(settings.ratios)
         limit = math.inf
+    ref = Reference(groups, samples=settings.hausdorff_samples)
+    # A textured source can also be decimated on positions alone (one merged mesh, no UV seams to keep)
+    # and get LOD0's colour baked onto fresh UVs: often far more accurate (seams pin vertices).
+    rebake_ok = (materials is not None and settings.reunwrap != "never"
+                 and any(m.texture is not None for m in materials))
+    plain_groups = _merge_plain(groups) if rebake_ok else None
     for ratio in ladder:
         if ratio * n0 < MIN_TRIANGLES:
             break
-        t = time.perf_counter()
-        reduced = _decimate(groups, ratio)
-        t_dec = time.perf_counter() - t
         n_prev = levels[-1].data.triangles
-        if not reduced or _triangles(reduced) > MIN_REDUCTION * n_prev:
+        t_dec = t_meas = 0.0
+        candidates = []  # (reduced groups, error, needs a re-bake)
+        variants = [(plain_groups, True)] if settings.reunwrap == "always" and rebake_ok else \
+            [(groups, False)] + ([(plain_groups, True)] if rebake_ok else [])
+        for source, rebake in variants:
+            t = time.perf_counter()
+            reduced = _decimate(source, ratio)
+            t_dec += time.perf_counter() - t
+            if not reduced or _triangles(reduced) > MIN_REDUCTION * n_prev:
+                continue
+            t = time.perf_counter()
+            candidates.append((reduced, ref.measure(reduced), rebake))
+            t_meas += time.perf_counter() - t
+        if not candidates:
             break
-        t = time.perf_counter()
-        err = measure_error(groups, reduced, samples=settings.hausdorff_samples)
-        t_meas = time.perf_counter() - t
+        # keep the UV-preserving level unless the plain one is clearly (2x) more accurate
+        reduced, err, rebake = candidates[0]
+        for cand in candidates[1:]:
+            if cand[1].max < PLAIN_ADVANTAGE * err.max:
+                reduced, err, rebake = cand
         if err.max > limit:
             break
         uv_source = "decimated" if any(g.wedge_uvs is not None for g in reduced) else "none"
         data = groups_to_level(reduced, uv_source)
         if materials is not None:
-            data = _with_appearance(data, err, lod0_data, materials, settings, radius,
-                                    force=settings.reunwrap == "always")
+            data = _with_appearance(data, err, lod0_data, materials, settings, radius, force=rebake)
         levels.append(BuiltLevel(reduced, data, err, ratio, t_dec, t_meas))
         if progress:
             progress(f"LOD{len(levels) - 1}", t_dec + t_meas,
                      f"{data.triangles} triangles, error_max {err.max:.4g} ({err.max / radius:.2%} of radius)")
     if settings.hull and materials is not None:
-        hull = _hull_level(groups, lod0_data, materials, settings, radius, levels[-1].data.triangles)
+        hull = _hull_level(groups, ref, lod0_data, materials, settings, radius, levels[-1].data.triangles)
         if hull is not None:
             levels.append(hull)
             if progress:
