@@ -26,18 +26,23 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[bake,test,benchmarks]"
 	@touch $(STAMP)
 
+# The packs land in build/ (assets/demo_scene.json points at ../build/*.lodpack).
 demo: setup
-	mkdir -p $(OUT)
-	$(INSTLOD) bake assets/tower.glb -o $(OUT)/tower.lodpack
-	$(INSTLOD) info $(OUT)/tower.lodpack
-	@if $(INSTLOD) preview --help >/dev/null 2>&1; then \
-	  $(INSTLOD) preview $(OUT)/tower.lodpack -o $(OUT)/tower-sheet.png && echo "contact sheet: $(OUT)/tower-sheet.png"; fi
+	mkdir -p build
+	$(INSTLOD) bake assets/tower.glb -o build/tower.lodpack
+	$(INSTLOD) info build/tower.lodpack
+	$(INSTLOD) preview build/tower.lodpack -o build/tower-sheet.png
+	$(INSTLOD) bake assets/tree.glb -o build/tree.lodpack -q
+	$(INSTLOD) bake assets/house.glb -o build/house.lodpack -q
+	$(INSTLOD) render assets/demo_scene.json -o build/demo.png --lod-colors-out build/demo-lod.png --json
+	@echo "contact sheet: build/tower-sheet.png; frame: build/demo.png; LOD colours: build/demo-lod.png"
 
 test: setup
 	$(PY) -m pytest -q
 
 bench: setup
 	$(PY) benchmarks/bench_bake.py
+	$(PY) benchmarks/bench_runtime.py
 
 # CI recipe: bake every asset under assets/ into $(OUT)/packs/ (content-cached; exits 6 if any fails).
 bake-assets: setup

@@ -12,3 +12,12 @@ __all__ = [
     "InstlodError", "PackFormatError", "InputError",
     "load_pack", "Pack", "Level", "Material", "FORMAT_NAME", "FORMAT_VERSION", "__version__",
 ]
+from instlod.runtime.camera import Camera  # noqa: E402
+from instlod.runtime.lod import LodSettings  # noqa: E402
+from instlod.runtime.scene import Scene, InstanceGroup  # noqa: E402
+from instlod.runtime.terrain import Terrain  # noqa: E402
+from instlod.runtime.trace import Hits  # noqa: E402
+from instlod.runtime.render import render, RenderResult  # noqa: E402
+from instlod.runtime.scenefile import load_scene_file  # noqa: E402
+__all__ += ["Camera", "LodSettings", "Scene", "InstanceGroup", "Terrain", "Hits", "render", "RenderResult",
+            "load_scene_file"]

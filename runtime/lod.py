@@ -1,0 +1,392 @@
+"""Level-of-detail selection and instance transforms: small pure functions over numpy arrays.
+
+Conventions (see ``docs/runtime.md``):
+
+* A pack's object space is +Y up (glTF).  The world up axis is configurable (default +Z); the fixed
+  rotation :func:`up_rotation` maps object +Y onto it, so a model stands upright.
+* An instance maps an object point ``x`` to the world point ``p + s * R @ U @ x``: ``U`` the up
+  rotation, ``R`` the instance's rotation (about the world up axis by ``yaw``, or a full rotation),
+  ``s`` a uniform scale, ``p`` the world position (float64, world units).
+* Level indices: ``0 .. L-1`` the pack's mesh levels, ``L`` (= the pack's level count) the imposter,
+  ``-1`` an instance with no level (culled, or not yet selected).
+
+Level selection compares one quantity per instance with a rising sequence of boundaries; a coarser
+level is chosen as the quantity grows.  The quantities, all in *object units per pixel* for the two
+screen-space rules and in world units for the distance rule:
+
+* screen-space error: ``m_err = (d / s - r) / k`` (perspective, ``d`` the distance from the camera to
+  the world bounding-sphere centre, ``r`` the object-space radius, so ``d / s - r`` is the distance to
+  the sphere's nearest point in object units; ``k = H / (2 tan(fov_y / 2))``) or
+  ``m_err = 2 half_height / (H s)`` (orthographic).  Level ``l`` with measured error ``e_l`` (object
+  units) projects to ``e_l / m_err`` pixels, and is allowed when that is ``<= error_px``: the level is
+  the coarsest allowed one, i.e. the boundaries are ``e_l / error_px``.
+* imposter: ``m_size = (d / s) / k`` (or the orthographic figure); the bounding sphere's projected
+  diameter is ``2 r / m_size`` pixels, and the imposter is used when that falls below
+  ``imposter_px`` (strictly).
+* distance: the distance ``d`` itself against the user's thresholds (rtxpy's ``compute_lod_level``:
+  the first ``i`` with ``d < thresholds[i]``, else ``len(thresholds)``), clamped to the pack's levels.
+
+Hysteresis: an instance at level ``c`` keeps it while its quantity stays inside level ``c``'s interval
+widened by ``hysteresis`` (a fraction of each boundary) on both sides.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Named world up axes.
+_AXES = {"x": 0, "y": 1, "z": 2}
+
+
+def parse_up(up: str) -> tuple[int, float]:
+    """``"+Z"``, ``"z"``, ``"-Y"`` ... -> (axis index 0..2, sign +-1.0).  Raises ValueError."""
+    if not isinstance(up, str):
+        raise ValueError(f"up must be one of +X, +Y, +Z, -X, -Y, -Z, not {up!r}")
+    s = up.strip().lower()
+    sign = -1.0 if s.startswith("-") else 1.0
+    s = s.lstrip("+-")
+    if s not in _AXES:
+        raise ValueError(f"up must be one of +X, +Y, +Z, -X, -Y, -Z, not {up!r}")
+    return _AXES[s], sign
+
+
+def up_vector(up: str) -> np.ndarray:
+    """(3,) float64 unit world up vector for ``up`` (see :func:`parse_up`)."""
+    axis, sign = parse_up(up)
+    v = np.zeros(3)
+    v[axis] = sign
+    return v
+
+
+def up_rotation(up: str) -> np.ndarray:
+    """(3, 3) float64 rotation ``U`` taking object space (+Y up) to world space with ``up`` up.
+
+    Columns are the world images of object X, Y, Z: ``U @ (0, 1, 0) == up_vector(up)``; object X maps
+    to world +X unless up is +-X (then to -Y for +X, +Y for -X); object Z completes a right-handed
+    frame (``cross(U X, U Y)``).  For the default +Z: X -> X, Y -> Z, Z -> -Y (Blender's convention).
+    """
+    w = up_vector(up)
+    axis, sign = parse_up(up)
+    if axis == 0:
+        xw = np.array([0.0, -sign, 0.0])
+    else:
+        xw = np.array([1.0, 0.0, 0.0])
+    zw = np.cross(xw, w)
+    return np.column_stack([xw, w, zw])
+
+
+def horizontal_axes(up: str) -> tuple[np.ndarray, np.ndarray]:
+    """(h1, h2): (3,) float64 unit world vectors spanning the ground plane, ``(h1, h2, up)``
+    right-handed; ``h1 = U @ X``.  For +Z up: (+X, +Y).  Used by terrains and chunk grids."""
+    u = up_rotation(up)
+    h1 = u[:, 0]
+    h2 = np.cross(up_vector(up), h1)
+    return h1, h2
+
+
+def yaw_matrices(yaw_rad: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) float64 rotations by ``yaw_rad`` (N,) radians about the unit world axis ``up`` (3,),
+    counter-clockwise seen from +up (right-hand rule)."""
+    c = np.cos(yaw_rad)[:, None, None]
+    s = np.sin(yaw_rad)[:, None, None]
+    w = np.asarray(up, dtype=np.float64)
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    return c * np.eye(3) + s * k + (1.0 - c) * np.outer(w, w)
+
+
+def rotate_about(vectors: np.ndarray, yaw_rad: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Rotate (N, 3) ``vectors`` each by its own ``yaw_rad`` (N,) about the unit axis ``up`` (3,)
+    (Rodrigues, without building matrices).  Returns (N, 3) float64."""
+    v = np.asarray(vectors, dtype=np.float64)
+    w = np.asarray(up, dtype=np.float64)
+    c = np.cos(yaw_rad)[:, None]
+    s = np.sin(yaw_rad)[:, None]
+    return v * c + np.cross(w, v) * s + w * (v @ w)[:, None] * (1.0 - c)
+
+
+def check_rotations(rot: np.ndarray, tol: float = 1e-4) -> bool:
+    """True if every (3, 3) of ``rot`` (N, 3, 3) is a proper rotation (orthonormal, det +1) within ``tol``."""
+    r = np.asarray(rot, dtype=np.float64)
+    eye = np.einsum("nij,nkj->nik", r, r)
+    return bool(np.all(np.abs(eye - np.eye(3)) < tol) and np.all(np.abs(np.linalg.det(r) - 1.0) < tol))
+
+
+# ----------------------------------------------------------------------------------------------
+# Camera-relative quantities
+# ----------------------------------------------------------------------------------------------
+
+def focal_px(height_px: int, fov_y_deg: float) -> float:
+    """``k = H / (2 tan(fov_y / 2))``: pixels per world unit at unit distance (perspective)."""
+    return float(height_px) / (2.0 * math.tan(math.radians(fov_y_deg) / 2.0))
+
+
+def screen_error_px(error: np.ndarray, distance: np.ndarray, height_px: int, fov_y_deg: float) -> np.ndarray:
+    """Pixels that a world-space length ``error`` at ``distance`` (world units) covers, perspective:
+    ``error * H / (2 d tan(fov_y / 2))``.  Arrays broadcast; ``distance`` 0 gives inf."""
+    d = np.asarray(distance, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.asarray(error, dtype=np.float64) * focal_px(height_px, fov_y_deg) / d
+
+
+def screen_error_px_ortho(error: np.ndarray, height_px: int, half_height: float) -> np.ndarray:
+    """Pixels that a world-space length ``error`` covers in an orthographic view of half-height
+    ``half_height`` (world units): ``error * H / (2 half_height)``."""
+    return np.asarray(error, dtype=np.float64) * float(height_px) / (2.0 * float(half_height))
+
+
+def distance_levels(distance: np.ndarray, thresholds) -> np.ndarray:
+    """rtxpy's ``compute_lod_level``, vectorised: for each distance the first ``i`` with
+    ``distance < thresholds[i]``, or ``len(thresholds)`` beyond the last.  ``thresholds`` ascending.
+
+    Returns an int64 array shaped like ``distance``.
+    """
+    t = np.asarray(thresholds, dtype=np.float64)
+    return np.searchsorted(t, np.asarray(distance, dtype=np.float64), side="right")
+
+
+def monotone_boundaries(errors: np.ndarray, error_px: float) -> np.ndarray:
+    """(L - 1,) float64 boundaries (object units per pixel) between mesh levels for errors ``errors``
+    (L,) (object units): level ``l`` is allowed when ``m_err >= errors[l] / error_px``, and the chosen
+    level is the coarsest allowed one.  Made non-decreasing with a suffix minimum, so that the
+    coarsest allowed level is ``searchsorted(boundaries, m_err, 'right')`` even when a coarser level
+    happens to have a smaller error."""
+    e = np.asarray(errors, dtype=np.float64)[1:] / float(error_px)
+    if e.size == 0:
+        return e
+    return np.minimum.accumulate(e[::-1])[::-1]
+
+
+def count_at_or_above(metric: np.ndarray, boundaries) -> np.ndarray:
+    """(N,) int16: how many of the (few) ``boundaries`` each ``metric`` (N,) is ``>=``; for
+    non-decreasing boundaries this is ``searchsorted(boundaries, metric, 'right')`` without the sort
+    machinery (a handful of vectorised comparisons)."""
+    out = np.zeros(np.shape(metric), np.int16)
+    for b in np.asarray(boundaries, dtype=np.float64).ravel():
+        out += metric >= b
+    return out
+
+
+def hysteresis_levels(metric: np.ndarray, boundaries: np.ndarray, current: np.ndarray | None,
+                      hysteresis: float) -> np.ndarray:
+    """Levels with a hysteresis band around each boundary (a Schmitt trigger per boundary).
+
+    Level ``c`` spans ``[boundaries[c-1], boundaries[c])`` (``-inf`` below the first boundary, ``inf``
+    above the last; levels ``0 .. K``).  An instance at level ``c`` keeps it while ``metric`` stays
+    inside that interval widened by ``hysteresis`` times each boundary; once it leaves, it moves to
+    the nearest level whose widened interval holds it.  That is ``clip(c, lo, hi)`` with
+    ``lo = count(metric >= b (1 + h))`` and ``hi = count(metric >= b (1 - h))``.
+
+    Parameters
+    ----------
+    metric : (N,) float, the quantity compared with the boundaries (coarser as it grows).
+    boundaries : (K,) float64, non-decreasing, >= 0.
+    current : (N,) int levels now, or None; values outside ``0 .. K`` mean "none" (take the level
+        without hysteresis, ``count(metric >= b)``).
+    hysteresis : fraction in [0, 1).
+
+    Returns (N,) int16.
+    """
+    b = np.asarray(boundaries, dtype=np.float64)
+    raw = count_at_or_above(metric, b)
+    if current is None or b.size == 0:
+        return raw
+    cur = np.asarray(current)
+    lo = count_at_or_above(metric, b * (1.0 + hysteresis))
+    hi = count_at_or_above(metric, b * (1.0 - hysteresis))
+    known = (cur >= 0) & (cur <= b.size)
+    return np.where(known, np.clip(cur, lo, hi), raw).astype(np.int16)
+
+
+@dataclass(frozen=True)
+class LodSettings:
+    """How levels are chosen (see the module docstring and ``docs/runtime.md``).
+
+    Attributes
+    ----------
+    mode : ``"error"`` (screen-space error), ``"distance"`` (thresholds) or ``"full"`` (LOD0 everywhere,
+        no imposters).
+    error_px : pixel budget for the projected measured error (error mode), > 0.
+    imposter_px : use the imposter when the projected bounding-sphere diameter falls below this
+        many pixels (both modes); 0 disables imposters.
+    hysteresis : band around every boundary, as a fraction of it (0.1 = 10 %), inside which an instance
+        keeps its level.
+    distances : ascending world-unit thresholds (distance mode).
+    move_threshold : re-select only after the camera moved this far (world units) since the last
+        selection...
+    turn_threshold_deg : ...or turned by this many degrees (or changed resolution, field of view or
+        projection).
+    frustum_cull : give instances outside the camera's view no level at all (camera renders only;
+        arbitrary rays then miss them).
+    card_turn_deg : rebuild an imposter card once the direction toward the camera has turned this
+        far from the one it was built facing.
+    """
+
+    mode: str = "error"
+    error_px: float = 1.0
+    imposter_px: float = 16.0
+    hysteresis: float = 0.1
+    distances: tuple = ()
+    move_threshold: float = 1.0
+    turn_threshold_deg: float = 2.0
+    frustum_cull: bool = False
+    card_turn_deg: float = 5.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "distances", tuple(float(x) for x in self.distances))
+        if self.mode not in ("error", "distance", "full"):
+            raise ValueError(f"lod mode must be 'error', 'distance' or 'full', not {self.mode!r}")
+        if not (self.error_px > 0 and math.isfinite(self.error_px)):
+            raise ValueError(f"error_px must be a finite number > 0, not {self.error_px!r}")
+        if not (self.imposter_px >= 0 and math.isfinite(self.imposter_px)):
+            raise ValueError(f"imposter_px must be a finite number >= 0, not {self.imposter_px!r}")
+        if not (0 <= self.hysteresis < 1):
+            raise ValueError(f"hysteresis must be in [0, 1), not {self.hysteresis!r}")
+        d = self.distances
+        if self.mode == "distance" and not d:
+            raise ValueError("lod mode 'distance' needs a non-empty list of distances")
+        if any(not (math.isfinite(x) and x >= 0) for x in d) or any(b <= a for a, b in zip(d, d[1:])):
+            raise ValueError(f"distances must be strictly increasing finite numbers >= 0, not {list(d)}")
+        if not (self.move_threshold >= 0 and self.turn_threshold_deg >= 0 and self.card_turn_deg >= 0):
+            raise ValueError("move_threshold, turn_threshold_deg and card_turn_deg must be >= 0")
+
+
+@dataclass(frozen=True)
+class ViewParams:
+    """What selection needs to know of a camera (plain numbers; see :class:`instlod.runtime.camera.Camera`).
+
+    position : (3,) float64 world; height_px : image height; fov_y_deg : perspective field of view;
+    orthographic : bool; half_height : orthographic half view height, world units.
+    """
+
+    position: np.ndarray
+    height_px: int
+    fov_y_deg: float = 60.0
+    orthographic: bool = False
+    half_height: float = 1.0
+
+    def units_per_px(self, distance: np.ndarray) -> np.ndarray:
+        """World units per pixel at ``distance`` (N,) world units (ortho: constant).  (N,) float64."""
+        if self.orthographic:
+            return np.full(np.shape(distance), 2.0 * self.half_height / self.height_px)
+        return np.asarray(distance, dtype=np.float64) / focal_px(self.height_px, self.fov_y_deg)
+
+
+@dataclass
+class PackLevels:
+    """What selection needs to know of a pack: measured errors and radius (object units)."""
+
+    errors: np.ndarray  # (L,) float64 error_max per level, object units (0 for LOD0)
+    radius: float
+    has_imposter: bool
+    triangles: np.ndarray = field(default=None)  # (L,) int64
+
+    @property
+    def n_levels(self) -> int:
+        return int(self.errors.size)
+
+
+def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParams,
+                  settings: LodSettings, current: np.ndarray | None = None) -> np.ndarray:
+    """Choose each instance's level (vectorised; the module docstring gives the rules).
+
+    Parameters
+    ----------
+    distance : (N,) float32 or float64, world units: camera to each instance's world bounding-sphere
+        centre.
+    scale : (N,) float or a single float: uniform instance scales (> 0).
+    pack : the pack's levels (errors, radius, imposter).
+    view : the camera.
+    settings : the rules.
+    current : (N,) int levels the instances have now (for hysteresis); None, or -1 for "none".
+
+    Returns
+    -------
+    (N,) int16: ``0 .. L-1`` mesh levels, ``L`` the imposter.
+    """
+    d = np.asarray(distance)
+    if d.dtype != np.float32:
+        d = d.astype(np.float64, copy=False)
+    n = d.shape[0]
+    L = pack.n_levels
+    if settings.mode == "full":
+        return np.zeros(n, np.int16)
+    h = settings.hysteresis
+    scalar_scale = np.ndim(scale) == 0
+    inv_s = (1.0 / float(scale)) if scalar_scale else (1.0 / np.asarray(scale, dtype=d.dtype))
+    cur = None if current is None else np.asarray(current)
+    cur_imp = None if cur is None else cur == L
+
+    # The metric compared with the boundaries, rescaled so that only comparisons remain:
+    # perspective: x = d / s (object units), boundary of error e: r + k e / error_px;
+    # orthographic: x = 1 / s, boundary: e / (error_px c) with c = 2 half_height / H.
+    if view.orthographic:
+        c = 2.0 * view.half_height / view.height_px
+        x = np.full(n, inv_s, dtype=np.float64) if scalar_scale else inv_s
+        to_x = lambda m: m / c  # noqa: E731  object units per pixel -> metric
+        offset = 0.0
+    else:
+        k = focal_px(view.height_px, view.fov_y_deg)
+        x = d * inv_s
+        to_x = lambda m: m * k  # noqa: E731
+        offset = pack.radius
+
+    if settings.mode == "error":
+        b = monotone_boundaries(pack.errors, settings.error_px)
+        # A level whose error is 0 is always allowed (boundary at -inf).
+        ys = np.where(b > 0, offset + to_x(b), -np.inf)
+        if cur is None or ys.size == 0:
+            mesh = count_at_or_above(x, ys)
+        else:
+            lo = count_at_or_above(x, np.where(b > 0, offset + to_x(b * (1 + h)), -np.inf))
+            hi = count_at_or_above(x, np.where(b > 0, offset + to_x(b * (1 - h)), -np.inf))
+            mesh = _clip_known(cur, lo, hi, count_at_or_above(x, ys), L, cur_imp)
+    else:
+        # Levels past the pack's last merge into it: min(searchsorted(t, d), L - 1) is
+        # searchsorted(t[:L - 1], d), and the hysteresis bands follow the same boundaries.
+        b = np.asarray(settings.distances, dtype=np.float64)[:max(L - 1, 0)]
+        raw = count_at_or_above(d, b)
+        if cur is None or b.size == 0:
+            mesh = raw
+        else:
+            lo = count_at_or_above(d, b * (1 + h))
+            hi = count_at_or_above(d, b * (1 - h))
+            mesh = _clip_known(cur, lo, hi, raw, L, cur_imp)
+
+    if pack.has_imposter and settings.imposter_px > 0 and pack.radius > 0:
+        b_imp = to_x(2.0 * pack.radius / settings.imposter_px)
+        if cur is None:
+            imp = x > b_imp
+        else:
+            imp = np.where(cur_imp, x > b_imp * (1 - h),
+                           np.where(cur >= 0, x > b_imp * (1 + h), x > b_imp))
+        mesh = np.where(imp, np.int16(L), mesh)
+    return mesh.astype(np.int16, copy=False)
+
+
+def _clip_known(cur, lo, hi, raw, n_levels, cur_imp):
+    known = (cur >= 0) & (cur < n_levels)
+    return np.where(known, np.clip(cur, lo, hi), raw).astype(np.int16, copy=False)
+
+
+def frustum_visible(centers: np.ndarray, radii: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """(N,) bool: the spheres (``centers`` (N, 3) camera-relative world units, ``radii`` (N,)) that are
+    not entirely outside any of ``planes`` (P, 4): plane ``(n, c)`` keeps points with ``n . x + c >= 0``
+    (``n`` unit, camera-relative)."""
+    dist = centers @ planes[:, :3].T + planes[:, 3]
+    return np.all(dist >= -np.asarray(radii)[:, None], axis=1)
+
+
+def card_facing(to_camera_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Facing of upright imposter cards: object-space directions (N, 3) from the imposter centre toward
+    the camera -> (normal (N, 3) float64 unit: the direction projected onto the object's horizontal
+    plane, or the direction itself when nearly vertical; azimuth (N,) float64 radians about +Y)."""
+    v = np.asarray(to_camera_obj, dtype=np.float64)
+    horiz = v * np.array([1.0, 0.0, 1.0])
+    hl = np.linalg.norm(horiz, axis=1)
+    vl = np.linalg.norm(v, axis=1)
+    steep = hl < 0.05 * np.maximum(vl, 1e-300)
+    n = np.where(steep[:, None], v / np.maximum(vl, 1e-300)[:, None], horiz / np.maximum(hl, 1e-300)[:, None])
+    n[vl == 0] = (0.0, 0.0, 1.0)
+    return n, np.arctan2(n[:, 0], n[:, 2])

@@ -1,0 +1,110 @@
+"""``instlod render``: the scene file, the image, the AOVs, the figures, and one-line errors."""
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from test_runtime_helpers import box_pack
+
+from instlod.bake.cli import main
+from instlod.runtime.scenefile import load_scene_file
+
+
+@pytest.fixture()
+def scene_dir(tmp_path):
+    box_pack(tmp_path / "box.lodpack", n_levels=2, errors=[0.0, 0.05], imposter=True)
+    x, y = np.meshgrid(np.arange(5) * 3.0, np.arange(5) * 3.0)
+    np.save(tmp_path / "pos.npy", np.column_stack([x.ravel(), y.ravel(), np.zeros(25)]))
+    np.save(tmp_path / "heights.npy", np.zeros((6, 6)))
+    doc = {"up": "+Z", "packs": {"box": "box.lodpack"},
+           "instances": [{"pack": "box", "positions_file": "pos.npy", "yaw_deg": 30.0, "on_terrain": True},
+                         {"pack": "box", "positions": [[40.0, 40.0, 0.0], [-30.0, 5.0, 0.0]],
+                          "scale": [2.0, 1.0], "yaw_deg": [0.0, 45.0]}],
+           "terrain": {"heights_file": "heights.npy", "origin": [-10.0, -10.0], "spacing": 5.0},
+           "camera": {"position": [-6.0, -6.0, 4.0], "look_at": [6.0, 6.0, 0.0], "fov_y_deg": 60,
+                      "width": 48, "height": 32, "projection": "perspective"},
+           "lod": {"mode": "error", "error_px": 1.0, "imposter_px": 16, "hysteresis": 0.1}}
+    (tmp_path / "scene.json").write_text(json.dumps(doc))
+    return tmp_path
+
+
+def run(*args):
+    return CliRunner().invoke(main, ["render", *map(str, args)])
+
+
+def test_render_writes_the_frame_the_aovs_and_figures_that_add_up(scene_dir):
+    out = scene_dir / "out"
+    r = run(scene_dir / "scene.json", "-o", out / "frame.png", "--samples", "4", "--aov", out / "aov", "--json",
+            "--lod-colors-out", out / "lod.png")
+    assert r.exit_code == 0, r.output
+    fig = json.loads(r.output)
+    assert fig["instances"] == 27 and sum(fig["instances_per_level"]) + fig["culled"] == 27
+    assert len(fig["instances_per_level"]) == 3  # LOD0, LOD1, imposter last
+    for key in ("triangles", "scene_bytes", "update_s", "build_s", "trace_s"):
+        assert fig[key] > 0
+    import OpenImageIO as oiio
+    img = oiio.ImageBuf(str(out / "frame.png"))
+    assert (img.spec().width, img.spec().height, img.spec().nchannels) == (48, 32, 3)
+    assert (out / "lod.png").exists()
+    cov = np.load(out / "aov" / "coverage.npy")
+    inst = np.load(out / "aov" / "instance.npy")
+    depth = np.load(out / "aov" / "depth.npy")
+    assert cov.shape == inst.shape == depth.shape == (32, 48)
+    assert cov.dtype == np.float32 and inst.dtype == np.int64 and depth.dtype == np.float32
+    assert ((cov >= 0) & (cov <= 1)).all() and set(np.unique(cov * 4)) <= {0, 1, 2, 3, 4}
+    assert (cov == 1).any() and (cov == 0).any()
+    assert (inst[cov == 0] == -1).all() and (inst[cov == 1] >= 0).all()
+    assert inst.max() < 27
+    # Terrain everywhere below the horizon: depth is finite there even where no instance is.
+    assert np.isfinite(depth[inst >= 0]).all() and np.isfinite(depth[-1]).all()
+
+
+def test_text_summary_and_lod_colors(scene_dir):
+    r = run(scene_dir / "scene.json", "-o", scene_dir / "f.png", "--lod-colors")
+    assert r.exit_code == 0, r.output
+    assert "27 instances" in r.output and "triangles traced" in r.output
+
+
+def test_scene_file_places_instances_on_the_terrain(scene_dir):
+    sf = load_scene_file(scene_dir / "scene.json")
+    sf.scene.origin  # places them
+    assert np.allclose(sf.scene.groups[0].positions[:, 2], 0.0)
+    assert sf.camera.width == 48 and sf.lod.error_px == 1.0
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d.pop("packs"), r"'packs' must be a non-empty object"),
+    (lambda d: d["packs"].update(box="missing.lodpack"), r"packs.box: .*missing.lodpack does not exist"),
+    (lambda d: d["instances"][0].update(pack="nope"), r"instances\[0\].pack: 'nope' is not one of the packs"),
+    (lambda d: d["instances"][0].update(positions_file="heights.npy"),
+     r"instances\[0\].positions_file must hold an \(N, 3\) array, not shape \(6, 6\)"),
+    (lambda d: d["instances"][1].update(scale=[1.0]), r"instances\[1\].scale: 1 values for 2 instances"),
+    (lambda d: d["instances"][1].update(scale=-2), r"instances\[1\].scale must be > 0, not -2"),
+    (lambda d: d["instances"][0].update(colour="red"), r"instances\[0\]: unknown key 'colour'"),
+    (lambda d: d["camera"].pop("look_at"), r"camera.look_at is missing"),
+    (lambda d: d["camera"].update(width=0), r"camera.width must be >= 1, not 0"),
+    (lambda d: d["lod"].update(mode="magic"), r"lod: lod mode must be 'error', 'distance' or 'full', not 'magic'"),
+    (lambda d: d["lod"].update(mode="distance"), r"lod: lod mode 'distance' needs a non-empty list of distances"),
+    (lambda d: d.update(up="sideways"), r"up must be one of"),
+])
+def test_bad_scene_files_are_one_line_errors_naming_the_file(scene_dir, edit, message):
+    doc = json.loads((scene_dir / "scene.json").read_text())
+    edit(doc)
+    bad = scene_dir / "bad.json"
+    bad.write_text(json.dumps(doc))
+    r = run(bad, "-o", scene_dir / "x.png")
+    assert r.exit_code == 4
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"instlod: error: {bad}: ")
+    import re
+    assert re.search(message, lines[0]), lines[0]
+    assert not (scene_dir / "x.png").exists()
+
+
+def test_unreadable_scene_files(tmp_path):
+    (tmp_path / "broken.json").write_text("{nope")
+    r = run(tmp_path / "broken.json", "-o", tmp_path / "x.png")
+    assert r.exit_code == 4 and "broken.json: not valid JSON (line 1, column 2" in r.output
+    r = run(tmp_path / "absent.json", "-o", tmp_path / "x.png")
+    assert r.exit_code == 4 and "absent.json: no such scene file" in r.output
