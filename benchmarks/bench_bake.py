@@ -3,21 +3,29 @@
 
 For each mesh: one ``bake_file`` with ``BakeSettings(imposter=False)`` (otherwise defaults), timed per
 stage by wrapping the functions each stage calls (:class:`StageTimer`: wall and CPU), and, in the same
-process, the bare decimation: the same ``meshing_decimation_quadric_edge_collapse[_with_texture]``
-calls with :data:`instlod.bake.decimate.QUADRIC` on the same groups and targets, only the filter call
-timed.  Target: the levels stage (decimate + measure + vertex split; the appearance re-unwrap is
-reported apart) within 2x the bare time.  Ratios use CPU time of this process: the filters are
-single-threaded, and CPU time moves far less than wall time when other work shares the 2 cores.
+process, the **bare decimation**: the pymeshlab decimation calls the pipeline made, replayed alone.
+:class:`StageTimer` logs every ``pipeline._decimate`` call of the bake (ratio; UV-keeping variant on
+the material groups, or positions-only variant on the merged mesh, which ``build_levels`` also tries
+for textured sources with ``reunwrap="auto"``), and :func:`bare_decimation` repeats exactly those
+``meshing_decimation_quadric_edge_collapse[_with_texture]`` calls (:data:`instlod.bake.decimate.QUADRIC`,
+same inputs and targets), timing only the filter calls.  Two baselines:
+
+* ``bare, same calls``: all the logged calls (for a textured source in auto mode: both variants of
+  every level);
+* ``bare, one call per level``: the UV-keeping calls only (what one decimation per level costs; equal
+  to the first for untextured sources), so the cost of trying both variants shows.
+
+Target: the levels stage (decimate + measure + vertex split and normals; the appearance re-unwrap and
+colour bake of the positions-only levels is reported apart) within 2x ``bare, same calls``.  Ratios
+use CPU time of this process (``time.process_time``): the filters are single-threaded, and CPU time
+moves far less than wall time when other work shares the 2 cores; wall times are printed as well.
 
 Meshes: ``assets/tower.glb`` (also baked with the imposter on, a separate column), and two
 generated >= 200k-triangle meshes (deterministic): ``sphere327k`` (icosphere(7) with smooth noise
 displacement, untextured: the plain decimator) and ``spot375k`` (Keenan Crane's spot from
-../shared/realassets, midpoint-subdivided 3x and displaced, textured GLB: the texture-aware decimator
-and its OBJ hand-off).  Missing sources are skipped with a note.
-
-If the target is missed: a cProfile of the bake (top functions by own time) and a prototype of the
-levels stage with cheaper plumbing (same filters, same samples; see :func:`fast_levels`) whose
-result is checked against the pipeline's.
+../shared/realassets, midpoint-subdivided 3x and displaced, textured GLB: both variants).  Missing
+sources are skipped with a note.  If the target is missed (or with ``--always-profile``): a cProfile
+of the bake, top functions by own time.
 
     python benchmarks/bench_bake.py [--only tower,sphere327k,spot375k] [--repeat 1] [--json out.json]
 """
@@ -29,6 +37,7 @@ import contextlib
 import io
 import json
 import math
+import os
 import pstats
 import shutil
 import sys
@@ -104,35 +113,41 @@ def inputs(workdir: Path, only: set[str] | None) -> list[tuple[str, Path | None,
 # ----------------------------------------------------------------------------------------------
 
 class StageTimer(contextlib.AbstractContextManager):
-    """Accumulated wall and CPU (this process) time of selected callees of the bake, by label."""
+    """Accumulated wall and CPU (this process) time of selected callees of the bake, by label, and a
+    log of the decimation calls (``decimations``: ratio, variant, triangles out)."""
 
     def __init__(self):
         import pymeshlab
 
-        from instlod.bake import decimate, load, pipeline
-
-        from instlod.bake import imposter
+        from instlod.bake import appearance, decimate, imposter, load, pipeline
 
         self.seconds: dict[str, float] = defaultdict(float)
         self.cpu: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
+        self.decimations: list[dict] = []
+        self._merged: list = []  # the lists _merge_plain returned (kept alive, compared by identity)
+        R = decimate.Reference
         self._targets = [
             (pipeline, "load_groups", "load"),
             (pipeline, "build_levels", "levels"),
+            (pipeline, "_merge_plain", "merge"),  # positions-only variant's input, once per bake
             (pipeline, "_decimate", "decimate"),
-            (pipeline, "measure_error", "measure"),
+            (R, "__init__", "measure.prep"),  # LOD0 merged, sampled, put in a MeshSet (once)
+            (R, "measure", "measure"),
+            (pipeline, "groups_to_level", "split"),
+            (pipeline, "_with_appearance", "appearance"),  # uv check; re-unwrap + colour bake when kept plain
             (pipeline, "write_source_pack", "write"),
-            (pipeline, "_with_appearance", "appearance"),  # re-unwrap + colour bake, when a level needs it
             (imposter, "bake_imposter", "imposter"),
             (pymeshlab.MeshSet, "meshing_decimation_quadric_edge_collapse", "dec.filter"),
             (pymeshlab.MeshSet, "meshing_decimation_quadric_edge_collapse_with_texture", "dec.filter"),
-            (pymeshlab.MeshSet, "load_new_mesh", "dec.obj_load"),
-            (decimate, "_write_obj", "dec.obj_write"),
+            (decimate, "_write_ply_wedge", "dec.ply_write"),
+            (pymeshlab.MeshSet, "load_new_mesh", "dec.ply_load"),
             (pymeshlab.MeshSet, "compute_scalar_by_distance_from_another_mesh_per_vertex", "meas.distance"),
             (decimate, "surface_samples", "meas.samples"),
             (load, "wedges_to_level_arrays", "split.wedges"),
             (load, "smooth_wedge_normals", "split.normals"),
-            (pipeline, "groups_to_level", "split"),
+            (appearance, "uv_problem", "app.uv_check"),
+            (appearance, "bake_level_appearance", "app.rebake"),
         ]
         self._saved = []
 
@@ -140,17 +155,26 @@ class StageTimer(contextlib.AbstractContextManager):
         def timed(*a, **kw):
             t, c = time.perf_counter(), time.process_time()
             try:
-                return fn(*a, **kw)
+                out = fn(*a, **kw)
             finally:
                 self.seconds[label] += time.perf_counter() - t
                 self.cpu[label] += time.process_time() - c
                 self.calls[label] += 1
+            if label == "merge":
+                self._merged.append(out)
+            elif label == "decimate":
+                source, ratio = a[0], a[1]
+                plain = any(source is m for m in self._merged)
+                self.decimations.append({"ratio": float(ratio), "variant": "plain" if plain else "uv",
+                                         "triangles": int(sum(len(g.faces) for g in out))})
+            return out
         return timed
 
     def __enter__(self):
         for owner, name, label in self._targets:
-            fn = getattr(owner, name, None)
+            fn = owner.__dict__.get(name) if isinstance(owner, type) else getattr(owner, name, None)
             if fn is None:  # the bake code moves on; time what exists
+                print(f"note: {getattr(owner, '__name__', owner)}.{name} not found, not timed", file=sys.stderr)
                 continue
             self._saved.append((owner, name, fn))
             setattr(owner, name, self._wrap(fn, label))
@@ -160,6 +184,7 @@ class StageTimer(contextlib.AbstractContextManager):
         for owner, name, fn in reversed(self._saved):
             setattr(owner, name, fn)
         self._saved.clear()
+        self._merged.clear()
         return False
 
 
@@ -171,52 +196,54 @@ def bake_once(src: Path, out: Path, imposter: bool) -> dict:
     from instlod.bake.pipeline import BakeSettings, bake_file
 
     with StageTimer() as st:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = bake_file(src, out, BakeSettings(imposter=imposter))
-        wall = time.perf_counter() - t
+        wall, cpu_all = time.perf_counter() - t, time.process_time() - c
     cpu = dict(st.cpu)
     cpu["total"] = sum(cpu.get(k, 0.0) for k in ("load", "levels", "imposter", "write"))
-    return {"seconds": r["seconds"], "wall": wall, "breakdown": dict(st.seconds), "cpu": cpu,
-            "calls": dict(st.calls),
-            "levels": [{k: lv[k] for k in ("triangles", "error_max", "error_rms")} for lv in r["levels"]]}
+    cpu["bake_file"] = cpu_all
+    wall_s = dict(st.seconds)
+    wall_s["bake_file"] = wall
+    return {"seconds": r["seconds"], "wall": wall_s, "cpu": cpu, "calls": dict(st.calls),
+            "decimations": st.decimations,
+            "levels": [{k: lv[k] for k in ("triangles", "error_max", "error_rms", "uv_source")}
+                       for lv in r["levels"]]}
 
 
-def _default_settings():
-    from instlod.bake.pipeline import BakeSettings
+def bare_decimation(src: Path, decimations: list[dict]) -> dict:
+    """The pipeline's decimation filter calls, replayed alone (input set-up untimed).
 
-    return BakeSettings(imposter=False)
-
-
-def bare_decimation(src: Path, ratios: tuple[float, ...] | None = None) -> dict:
-    """The pipeline's decimation filter calls for the same levels, timed alone (input set-up untimed).
-
-    Mirrors :func:`instlod.bake.pipeline._decimate` / :func:`instlod.bake.decimate.decimate_group`:
-    each level from LOD0's groups, target ``round(ratio * faces)`` per group, plain filter from numpy
-    arrays, textured filter from an OBJ (the only input it accepts), the QUADRIC parameters.
-    Returns wall and CPU seconds of the filter calls.
+    ``decimations``: the bake's log (:class:`StageTimer`).  Each entry is one ``pipeline._decimate``
+    call: variant "uv" on LOD0's cleaned groups (texture-aware filter from a wedge-UV PLY for groups
+    with UVs, plain filter from numpy arrays otherwise), variant "plain" on ``pipeline._merge_plain`` of
+    them (plain filter); per group target ``round(ratio * faces)``, groups already at or below it are
+    not decimated (as :func:`instlod.bake.decimate.decimate_group`); the QUADRIC parameters.
+    Returns wall and CPU seconds of the filter calls per variant and the triangles of each call.
     """
     import pymeshlab as ml
 
-    from instlod.bake.decimate import QUADRIC, _write_obj
+    from instlod.bake.decimate import QUADRIC, _write_ply_wedge
     from instlod.bake.load import load_groups
+    from instlod.bake.pipeline import _merge_plain
 
-    ratios = _default_settings().ratios if ratios is None else ratios
     groups = load_groups(src)[0]
-    wall = cpu = 0.0
+    sources = {"uv": groups, "plain": _merge_plain(groups)}
+    wall = defaultdict(float)
+    cpu = defaultdict(float)
     tris = []
     with tempfile.TemporaryDirectory(prefix="bench-bare-") as tmp:
-        for ratio in ratios:
+        for call in decimations:
             n = 0
-            for i, g in enumerate(groups):
-                target = max(1, int(round(ratio * len(g.faces))))
+            for i, g in enumerate(sources[call["variant"]]):
+                target = max(1, int(round(call["ratio"] * len(g.faces))))
                 if target >= len(g.faces):
                     n += len(g.faces)
                     continue
                 ms = ml.MeshSet()
                 if g.wedge_uvs is not None:
-                    obj = Path(tmp) / f"g{i}.obj"
-                    _write_obj(obj, g.positions, g.faces, g.wedge_uvs)
-                    ms.load_new_mesh(str(obj))
+                    ply = Path(tmp) / f"g{i}.ply"
+                    _write_ply_wedge(ply, g.positions, g.faces, g.wedge_uvs)
+                    ms.load_new_mesh(str(ply))
                     t, c = time.perf_counter(), time.process_time()
                     ms.meshing_decimation_quadric_edge_collapse_with_texture(
                         targetfacenum=target, extratcoordw=1.0, **QUADRIC)
@@ -225,12 +252,14 @@ def bare_decimation(src: Path, ratios: tuple[float, ...] | None = None) -> dict:
                     t, c = time.perf_counter(), time.process_time()
                     ms.meshing_decimation_quadric_edge_collapse(
                         targetfacenum=target, preservetopology=False, autoclean=True, **QUADRIC)
-                wall += time.perf_counter() - t
-                cpu += time.process_time() - c
+                wall[call["variant"]] += time.perf_counter() - t
+                cpu[call["variant"]] += time.process_time() - c
                 n += ms.current_mesh().face_number()
                 del ms
             tris.append(n)
-    return {"seconds": wall, "cpu": cpu, "triangles": tris}
+    return {"seconds": {"same": sum(wall.values()), "one": wall["uv"]},
+            "cpu": {"same": sum(cpu.values()), "one": cpu["uv"]},
+            "triangles": tris, "calls": len(decimations)}
 
 
 def profile_bake(src: Path, out: Path, top: int = 14) -> list[dict]:
@@ -252,237 +281,6 @@ def profile_bake(src: Path, out: Path, top: int = 14) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Prototype: the levels stage with cheaper plumbing (same filters, same parameters, same samples)
-# ----------------------------------------------------------------------------------------------
-
-def write_ply_wedge(path: Path, positions: np.ndarray, faces: np.ndarray, wedge_uvs: np.ndarray) -> None:
-    """Binary PLY (float64 positions, per-face ``texcoord`` lists of wedge UVs), written by numpy in one go
-    instead of one formatted line per element.  VCG reads ``texcoord`` only as float32, and stores wedge
-    UVs as float32 from the OBJ too, so pymeshlab gets bit-identical input either way."""
-    nf = len(faces)
-    header = "\n".join([
-        "ply", "format binary_little_endian 1.0", f"element vertex {len(positions)}",
-        "property double x", "property double y", "property double z", f"element face {nf}",
-        "property list uchar int vertex_indices", "property list uchar float texcoord",
-        "property int texnumber", "end_header"]) + "\n"
-    rec = np.zeros(nf, dtype=[("n", "u1"), ("i", "<i4", (3,)), ("m", "u1"), ("t", "<f4", (6,)), ("tn", "<i4")])
-    rec["n"], rec["i"], rec["m"], rec["t"] = 3, faces, 6, wedge_uvs.reshape(nf, 6)
-    with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(np.ascontiguousarray(positions, dtype="<f8").tobytes())
-        fh.write(rec.tobytes())
-
-
-def fast_decimate_group(group, target_faces: int, tmp: Path, timer: dict):
-    import pymeshlab as ml
-
-    from instlod.bake.decimate import QUADRIC
-    from instlod.bake.load import Group
-
-    target_faces = max(1, int(target_faces))
-    if target_faces >= len(group.faces):
-        return group
-    ms = ml.MeshSet()
-    t = time.process_time()
-    if group.wedge_uvs is not None:
-        ply = tmp / "g.ply"
-        write_ply_wedge(ply, group.positions, group.faces, group.wedge_uvs)
-        ms.load_new_mesh(str(ply))
-        timer["dec.io"] += time.process_time() - t
-        t = time.process_time()
-        ms.meshing_decimation_quadric_edge_collapse_with_texture(targetfacenum=target_faces, extratcoordw=1.0,
-                                                                 **QUADRIC)
-        timer["dec.filter"] += time.process_time() - t
-        m = ms.current_mesh()
-        faces = m.face_matrix().astype(np.int64)
-        wuv = m.wedge_tex_coord_matrix().reshape(-1, 3, 2).astype(np.float64)
-    else:
-        ms.add_mesh(ml.Mesh(group.positions, group.faces))
-        timer["dec.io"] += time.process_time() - t
-        t = time.process_time()
-        ms.meshing_decimation_quadric_edge_collapse(targetfacenum=target_faces, preservetopology=False,
-                                                    autoclean=True, **QUADRIC)
-        timer["dec.filter"] += time.process_time() - t
-        m = ms.current_mesh()
-        faces = m.face_matrix().astype(np.int64)
-        wuv = None
-    pos = m.vertex_matrix().astype(np.float64)
-    used = np.zeros(len(pos), bool)
-    used[faces.reshape(-1)] = True
-    remap = np.cumsum(used) - 1
-    return Group(group.material, pos[used], remap[faces], wuv, None)
-
-
-def _part1by2(x: np.ndarray) -> np.ndarray:
-    """Spread the low 21 bits of each uint64 to every third bit (Morton code helper)."""
-    x = x & np.uint64(0x1FFFFF)
-    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
-                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
-        x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-    return x
-
-
-def morton_order(points: np.ndarray) -> np.ndarray:
-    """Indices that put ``points`` (k, 3) in Z-order on a 2^21 grid over their box."""
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    q = ((points - lo) / np.maximum(hi - lo, 1e-300) * (2 ** 21 - 1)).astype(np.uint64)
-    code = _part1by2(q[:, 0]) | (_part1by2(q[:, 1]) << np.uint64(1)) | (_part1by2(q[:, 2]) << np.uint64(2))
-    return np.argsort(code, kind="stable")
-
-
-class SampleCache:
-    """Wraps :func:`instlod.bake.decimate.surface_samples` (whatever sampling policy the pipeline's
-    ``measure_error`` asks it for): the same points, computed once per distinct mesh (LOD0 is sampled
-    again for every level otherwise) and returned in Z-order, which makes pymeshlab's closest-face grid
-    queries cache-friendly.  Same set of points, so the same max; the RMS may differ in the last bits."""
-
-    def __init__(self, fn):
-        self.fn = fn
-        self.cache: dict = {}
-
-    def __call__(self, positions, faces, n_face, **kw):
-        key = (positions.shape, faces.shape, n_face, tuple(sorted(kw.items())),
-               hash(positions.tobytes()), hash(faces.tobytes()))
-        if key not in self.cache:
-            pts = self.fn(positions, faces, n_face, **kw)
-            self.cache[key] = pts[morton_order(pts)] if len(pts) else pts
-        return self.cache[key]
-
-
-def fast_wedges_to_level_arrays(positions, faces, wedge_uvs, wedge_normals):
-    """:func:`instlod.bake.load.wedges_to_level_arrays` with the wedge keys compared as float32 bit
-    patterns (+0.0 folded onto -0.0) sorted by ``np.lexsort`` over uint64 words instead of
-    ``np.unique(axis=0)`` on float64 rows.  Same vertices, same order."""
-    nf = len(faces)
-    cols = 1 + (2 if wedge_uvs is not None else 0) + (3 if wedge_normals is not None else 0)
-    width = cols + (cols % 2)  # whole uint64 words
-    key = np.zeros((nf * 3, width), np.float32)
-    key[:, 0] = faces.reshape(-1).astype(np.uint32).view(np.float32)
-    c = 1
-    if wedge_uvs is not None:
-        key[:, c:c + 2] = wedge_uvs.reshape(-1, 2).astype(np.float32) + np.float32(0.0)
-        c += 2
-    if wedge_normals is not None:
-        key[:, c:c + 3] = wedge_normals.reshape(-1, 3).astype(np.float32) + np.float32(0.0)
-    words = key.view(np.uint64)
-    order = np.lexsort(words.T[::-1])
-    ws = words[order]
-    new = np.ones(len(order), bool)
-    new[1:] = (ws[1:] != ws[:-1]).any(axis=1)
-    gid = np.cumsum(new) - 1
-    inverse = np.empty_like(gid)
-    inverse[order] = gid
-    first = order[new]  # lexsort is stable: the first wedge of each class
-    o = np.argsort(first, kind="stable")
-    rank = np.empty_like(o)
-    rank[o] = np.arange(len(o))
-    new_idx = rank[inverse]
-    src_wedge = first[o]
-    pos = positions[faces.reshape(-1)[src_wedge]].astype(np.float32)
-    uvs = None if wedge_uvs is None else wedge_uvs.reshape(-1, 2)[src_wedge].astype(np.float32)
-    normals = None if wedge_normals is None else wedge_normals.reshape(-1, 3)[src_wedge].astype(np.float32)
-    return pos, new_idx.reshape(nf, 3).astype(np.uint32), normals, uvs
-
-
-def fast_smooth_wedge_normals(positions: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """:func:`instlod.bake.load.smooth_wedge_normals` with ``np.bincount`` instead of ``np.add.at``."""
-    a, b, c = positions[faces[:, 0]], positions[faces[:, 1]], positions[faces[:, 2]]
-    fn = np.cross(b - a, c - a)
-    idx = faces.reshape(-1)
-    w = np.repeat(fn, 3, axis=0)
-    vn = np.stack([np.bincount(idx, weights=w[:, k], minlength=len(positions)) for k in range(3)], axis=1)
-    ln = np.linalg.norm(vn, axis=1, keepdims=True)
-    vn = np.divide(vn, ln, out=np.zeros_like(vn), where=ln > 0)
-    wn = vn[faces]
-    fnn = fn / np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-300)
-    flat = np.linalg.norm(wn, axis=2) < 0.5
-    wn[flat] = np.broadcast_to(fnn[:, None, :], wn.shape)[flat]
-    return wn
-
-
-def _measure_job(lod0, level, samples: int):
-    from instlod.bake.decimate import measure_error
-
-    return measure_error(lod0, level, samples=samples)
-
-
-def fast_levels(src: Path, ratios: tuple[float, ...] | None = None, samples: int | None = None, *,
-                parallel: bool = False) -> dict:
-    """The levels stage (ratio mode) with cheaper plumbing around the same filters and the pipeline's
-    own ``measure_error``: binary-PLY hand-off to the textured decimator, :class:`SampleCache` (LOD0
-    sampled once, Z-ordered samples), lexsort wedge split, bincount normals.
-
-    ``parallel``: each level's ``measure_error`` runs in a 2-process pool (fork) while this process
-    decimates the next level; errors are collected at the end (fine in ratio mode; in max-error mode
-    the next level would be decimated speculatively).
-    """
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    from instlod.bake import decimate as D
-    from instlod.bake import load as L
-    from instlod.bake.pipeline import MIN_REDUCTION
-
-    ratios = _default_settings().ratios if ratios is None else ratios
-    samples = _default_settings().hausdorff_samples if samples is None else samples
-    groups = L.load_groups(src)[0]
-    timer: dict[str, float] = defaultdict(float)
-    saved = (L.wedges_to_level_arrays, L.smooth_wedge_normals, D.surface_samples)
-    L.wedges_to_level_arrays, L.smooth_wedge_normals = fast_wedges_to_level_arrays, fast_smooth_wedge_normals
-    D.surface_samples = SampleCache(saved[2])
-    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("fork")) if parallel else None
-    pending = []
-    t_all, c_all = time.perf_counter(), time.process_time()
-    try:
-        t = time.process_time()
-        L.groups_to_level(groups, "source")
-        timer["split"] += time.process_time() - t
-        n_prev = sum(len(g.faces) for g in groups)
-        with tempfile.TemporaryDirectory(prefix="bench-fast-") as tmp:
-            for ratio in ratios:
-                t = time.process_time()
-                reduced = [d for d in (fast_decimate_group(g, round(ratio * len(g.faces)), Path(tmp), timer)
-                                       for g in groups) if len(d.faces)]
-                timer["decimate"] += time.process_time() - t
-                n = sum(len(g.faces) for g in reduced)
-                if not reduced or n > MIN_REDUCTION * n_prev:
-                    break
-                t = time.process_time()
-                pending.append((n, pool.submit(_measure_job, groups, reduced, samples) if pool
-                                else _measure_job(groups, reduced, samples)))
-                timer["measure"] += time.process_time() - t
-                t = time.process_time()
-                L.groups_to_level(reduced, "decimated")
-                timer["split"] += time.process_time() - t
-                n_prev = n
-        levels = []
-        for n, err in pending:
-            err = err.result() if pool else err
-            levels.append({"triangles": n, "error_max": err.max, "error_rms": err.rms})
-    finally:
-        L.wedges_to_level_arrays, L.smooth_wedge_normals, D.surface_samples = saved
-        if pool is not None:
-            pool.shutdown()
-    return {"seconds": time.perf_counter() - t_all, "cpu": time.process_time() - c_all,
-            "stages": dict(timer), "levels": levels}
-
-
-def check_fast_equivalence(groups) -> dict:
-    """The fast wedge split and normals against the pipeline's on real groups (must be identical)."""
-    from instlod.bake import load as L
-
-    same_split, max_dn = True, 0.0
-    for g in groups:
-        wn_a = L.smooth_wedge_normals(g.positions, g.faces)
-        wn_b = fast_smooth_wedge_normals(g.positions, g.faces)
-        max_dn = max(max_dn, float(np.abs(wn_a - wn_b).max()))
-        a = L.wedges_to_level_arrays(g.positions, g.faces, g.wedge_uvs, wn_a)
-        b = fast_wedges_to_level_arrays(g.positions, g.faces, g.wedge_uvs, wn_a)
-        same_split &= all((x is None and y is None) or np.array_equal(x, y) for x, y in zip(a, b))
-    return {"split_identical": bool(same_split), "normals_max_abs_diff": max_dn}
-
-
-# ----------------------------------------------------------------------------------------------
 # Report
 # ----------------------------------------------------------------------------------------------
 
@@ -496,10 +294,27 @@ def table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-def _same_levels(a: list[dict], b: list[dict]) -> bool:
-    return len(a) == len(b) and all(
-        x["triangles"] == y["triangles"] and x["error_max"] == y["error_max"]
-        and math.isclose(x["error_rms"], y["error_rms"], rel_tol=1e-9) for x, y in zip(a, b))
+def _levels_only(t: dict) -> float:
+    """decimate + measure + split: the levels stage without the appearance stage."""
+    return t.get("levels", 0.0) - t.get("appearance", 0.0)
+
+
+def warm_up() -> None:
+    """One small textured and plain decimation and one measure, untimed (first-call costs: pymeshlab's
+    plugin set-up, imports), so the first mesh does not pay them inside the bake."""
+    import dataclasses
+
+    import trimesh
+
+    from instlod.bake.decimate import Reference, decimate_group
+    from instlod.bake.load import Group
+
+    m = trimesh.creation.icosphere(3)
+    f = np.asarray(m.faces, dtype=np.int64)
+    g = Group(0, np.asarray(m.vertices), f, np.asarray(m.vertices)[f][..., :2] * 0.5 + 0.5, None)
+    decimate_group(g, len(f) // 2)
+    d = decimate_group(dataclasses.replace(g, wedge_uvs=None), len(f) // 2)
+    Reference([g], samples=1000).measure([d])
 
 
 def run_mesh(name: str, src: Path, workdir: Path, args) -> dict:
@@ -508,127 +323,132 @@ def run_mesh(name: str, src: Path, workdir: Path, args) -> dict:
     load_groups(src)  # untimed warm-up: imports (trimesh), file cache
     bakes, bares = [], []
     for _ in range(args.repeat):  # interleaved, so a burst of other load hits both sides
-        bakes.append(bake_once(src, workdir / f"{name}.lodpack", imposter=False))
-        bares.append(bare_decimation(src))
-    bake = min(bakes, key=lambda r: r["cpu"]["levels"])
-    bare = min(bares, key=lambda r: r["cpu"])
-    res = {"name": name, "source": str(src), "bake": bake, "bare": bare,
-           "bare_triangles_match": bare["triangles"] == [lv["triangles"] for lv in bake["levels"][1:]]}
+        b = bake_once(src, workdir / f"{name}.lodpack", imposter=False)
+        bakes.append(b)
+        bares.append(bare_decimation(src, b["decimations"]))
+    bake = min(bakes, key=lambda r: _levels_only(r["cpu"]))
+    bare = min(bares, key=lambda r: r["cpu"]["same"])
+    bare_wall = min(bares, key=lambda r: r["seconds"]["same"])["seconds"]
+    res = {"name": name, "source": str(src), "bake": bake, "bare": bare, "bare_wall_best": bare_wall,
+           "bare_triangles_match": all(x["triangles"] == [d["triangles"] for d in b["decimations"]]
+                                       for x, b in zip(bares, bakes)),
+           "load_avg": os.getloadavg()[0]}
     if name == "tower" and not args.no_imposter:
         try:
             res["bake_imposter"] = bake_once(src, workdir / f"{name}-imp.lodpack", imposter=True)
         except Exception as err:  # the imposter stage is optional here
             res["bake_imposter"] = {"error": f"{err.__class__.__name__}: {err}"}
-    app_cpu = bake["cpu"].get("appearance", 0.0)
-    app_wall = bake["breakdown"].get("appearance", 0.0)
-    res["ratio_levels_cpu"] = (bake["cpu"]["levels"] - app_cpu) / bare["cpu"]
-    res["ratio_levels_wall"] = (bake["seconds"]["levels"] - app_wall) / bare["seconds"]
-    res["ratio_total_cpu"] = bake["cpu"]["total"] / bare["cpu"]
-    res["target_met"] = res["ratio_levels_cpu"] <= TARGET_RATIO
+    c, w = bake["cpu"], bake["wall"]
+    bake_wall = min(_levels_only(b["wall"]) for b in bakes)
+    res["ratio_same_cpu"] = _levels_only(c) / bare["cpu"]["same"]
+    res["ratio_one_cpu"] = _levels_only(c) / bare["cpu"]["one"]
+    res["ratio_with_app_cpu"] = c["levels"] / bare["cpu"]["same"]
+    res["ratio_total_cpu"] = c["total"] / bare["cpu"]["same"]
+    res["ratio_same_wall"] = bake_wall / bare_wall["same"]
+    res["ratio_one_wall"] = bake_wall / bare_wall["one"]
+    res["levels_wall_best"] = bake_wall
+    res["target_met"] = res["ratio_same_cpu"] <= TARGET_RATIO
     if (not res["target_met"] and not args.no_profile) or args.always_profile:
-        print(f"[{name}] profiling and prototyping ...", file=sys.stderr, flush=True)
+        print(f"[{name}] profiling ...", file=sys.stderr, flush=True)
         res["profile"] = profile_bake(src, workdir / f"{name}-prof.lodpack")
-        res["fast"] = min((fast_levels(src) for _ in range(args.repeat)), key=lambda r: r["cpu"])
-        res["fast_parallel"] = min((fast_levels(src, parallel=True) for _ in range(args.repeat)),
-                                   key=lambda r: r["seconds"])
-        res["fast_check"] = check_fast_equivalence(load_groups(src)[0])
     return res
+
+
+def _kept(r: dict) -> str:
+    """LOD0/1/2 triangles; ``xatlas`` marks a re-unwrapped level (the positions-only variant kept, or
+    UVs found unusable)."""
+    lv = r["bake"]["levels"]
+    out = [str(lv[0]["triangles"])]
+    for x in lv[1:]:
+        out.append(f"{x['triangles']}" + (" xatlas" if x["uv_source"] == "xatlas" else ""))
+    return " / ".join(out)
 
 
 def report(results: list[dict], load_before, load_after) -> None:
     print("## Bake time per stage vs bare pymeshlab decimation (CPU seconds)\n")
     rows = []
     for r in results:
-        c, b = r["bake"]["cpu"], r["bare"]
-        lv = r["bake"]["levels"]
+        c, b = r["bake"]["cpu"], r["bare"]["cpu"]
         imp = r.get("bake_imposter")
         imp_col = "-"
         if imp is not None:
             imp_col = (imp["error"][:60] if "error" in imp else
-                       f"{imp['cpu']['total']:.2f} (imposter {imp['cpu']['imposter']:.2f}; "
-                       f"wall {imp['seconds']['imposter']:.2f})")
-        app = c.get("appearance", 0.0)
-        split = c["levels"] - c["decimate"] - c["measure"] - app
-        rows.append([r["name"], " / ".join(str(x["triangles"]) for x in lv), _f(c["load"]), _f(c["decimate"]),
-                     _f(c["measure"]), _f(split), _f(app), _f(c["levels"] - app), _f(c["write"]), _f(c["total"]),
-                     imp_col,
-                     _f(b["cpu"]), f"**{r['ratio_levels_cpu']:.2f}x**", f"{r['ratio_levels_wall']:.2f}x",
-                     f"{r['ratio_total_cpu']:.2f}x", "yes" if r["target_met"] else "**no**"])
-    print(table(["mesh", "triangles LOD0/1/2", "load", "decimate", "measure", "split+normals",
-                 "appearance (re-unwrap)", "levels", "write", "total", "total with imposter", "bare decimation",
-                 "levels / bare", "levels / bare (wall)", "total / bare", f"levels <= {TARGET_RATIO:g}x bare"], rows))
-    print("\n`levels` = decimate + measure + split (vertex split and normals of each level, LOD0's too), without "
-          "`appearance` (the pipeline's re-unwrap and colour bake of levels whose UVs it finds unusable, a stage of "
-          "its own, counted in `total`); "
-          "`bare decimation` = the same decimation filter calls alone (`QUADRIC` parameters, same targets); "
-          "`total` = load + levels + write (+ imposter). CPU time of this process (`time.process_time`): the "
-          "filters are single-threaded, and CPU time is far less disturbed by other load on the 2 cores than "
-          f"wall time. Load average before/after: {load_before:.2f} / {load_after:.2f}.")
+                       f"{imp['cpu']['total']:.2f} (imposter {imp['cpu']['imposter']:.2f})")
+        g = lambda k: c.get(k, 0.0)  # noqa: E731
+        rows.append([r["name"], _kept(r), len(r["bake"]["decimations"]), _f(g("load")), _f(g("decimate")),
+                     _f(g("measure") + g("measure.prep")), _f(g("split")), _f(_levels_only(c)), _f(g("appearance")),
+                     _f(g("write")), _f(g("total")), imp_col, _f(b["same"]), _f(b["one"]),
+                     f"**{r['ratio_same_cpu']:.2f}x**", f"{r['ratio_one_cpu']:.2f}x",
+                     f"{r['ratio_with_app_cpu']:.2f}x", f"{r['ratio_total_cpu']:.2f}x",
+                     "yes" if r["target_met"] else "**no**"])
+    print(table(["mesh", "triangles LOD0/1/2", "decimation calls", "load", "decimate", "measure",
+                 "split+normals", "levels", "appearance", "write", "total", "total with imposter",
+                 "bare, same calls", "bare, one call per level (textured only)", "levels / bare same calls",
+                 "levels / bare one call", "levels+appearance / bare same calls", "total / bare same calls",
+                 f"levels <= {TARGET_RATIO:g}x bare"], rows))
+    print("\n`triangles`: `xatlas` marks a level the pipeline re-unwrapped and colour-baked from LOD0 (it "
+          "kept the positions-only variant). `decimation calls`: `pipeline._decimate` calls of the bake "
+          "(one per level and variant). `levels` = decimate + measure + split (vertex split and normals of "
+          "each level, LOD0's too; plus the one-off merge for the positions-only variant), without "
+          "`appearance` (the UV check of every level, and the re-unwrap and colour bake of the levels kept "
+          "plain), which is counted in `total`. `bare, same calls` = the bake's decimation filter calls "
+          "replayed alone (same inputs, targets, `QUADRIC` parameters; filter calls only timed); "
+          "`bare, one call per level (textured only)` = only the UV-keeping calls (the per-group textured "
+          "decimation; for untextured sources the same as the first). `total` = load + levels + appearance + "
+          "write (+ imposter). CPU time of this process (`time.process_time`). Load average before/after: "
+          f"{load_before:.2f} / {load_after:.2f}.")
     bad = [r["name"] for r in results if not r["bare_triangles_match"]]
     if bad:
-        print(f"\nWARNING: bare decimation gave other triangle counts than the bake for {bad}.")
+        print(f"\nWARNING: the bare replay gave other triangle counts than the bake's calls for {bad}.")
+
+    print("\n## The same in wall seconds (fastest of the repeats)\n")
+    rows = []
+    for r in results:
+        w, bw = r["bake"]["wall"], r["bare_wall_best"]
+        rows.append([r["name"], _f(w.get("bake_file")), _f(r["levels_wall_best"]), _f(w.get("appearance", 0.0)),
+                     _f(bw["same"]), _f(bw["one"]), f"{r['ratio_same_wall']:.2f}x", f"{r['ratio_one_wall']:.2f}x",
+                     f"{r['load_avg']:.2f}"])
+    print(table(["mesh", "bake_file", "levels", "appearance", "bare, same calls", "bare, one call per level",
+                 "levels / bare same calls", "levels / bare one call", "load average after"], rows))
 
     print("\n## Where the levels stage goes (CPU seconds of the bake's callees)\n")
     rows = []
     for r in results:
         g = lambda k: r["bake"]["cpu"].get(k, 0.0)  # noqa: E731
-        dec_other = g("decimate") - g("dec.filter") - g("dec.obj_write") - g("dec.obj_load")
-        meas_other = g("measure") - g("meas.distance") - g("meas.samples")
-        rows.append([r["name"], _f(g("dec.filter")), _f(g("dec.obj_write")), _f(g("dec.obj_load")), _f(dec_other),
+        dec_other = g("decimate") - g("dec.filter") - g("dec.ply_write") - g("dec.ply_load")
+        meas = g("measure") + g("measure.prep")
+        meas_other = meas - g("meas.distance") - g("meas.samples")
+        lv_other = _levels_only(r["bake"]["cpu"]) - g("decimate") - meas - g("split")
+        rows.append([r["name"], _f(g("dec.filter")), _f(g("dec.ply_write")), _f(g("dec.ply_load")), _f(dec_other),
                      _f(g("meas.samples")), _f(g("meas.distance")), _f(meas_other), _f(g("split.wedges")),
-                     _f(g("split.normals")), _f(g("split") - g("split.wedges") - g("split.normals"))])
-    print(table(["mesh", "decimation filter", "OBJ write (`_write_obj`)", "OBJ load", "decimate other",
+                     _f(g("split.normals")), _f(g("split") - g("split.wedges") - g("split.normals")),
+                     _f(lv_other), _f(g("app.uv_check")), _f(g("app.rebake"))])
+    print(table(["mesh", "decimation filter", "PLY write (`_write_ply_wedge`)", "PLY load", "decimate other",
                  "`surface_samples`", "distance filter", "measure other (Mesh copies, concat)",
-                 "wedge split (`wedges_to_level_arrays`)", "`smooth_wedge_normals`", "split other"], rows))
+                 "wedge split (`wedges_to_level_arrays`)", "`smooth_wedge_normals`", "split other",
+                 "levels other (`_merge_plain`, selection)", "appearance: `uv_problem`",
+                 "appearance: re-unwrap + bake"], rows))
 
-    prof = [r for r in results if "profile" in r]
-    for r in prof:
+    for r in (x for x in results if "profile" in x):
         print(f"\n### cProfile of the bake of {r['name']} (imposter off; top functions by own time)\n")
         print(table(["function", "calls", "own s", "cumulative s"],
                     [[p["function"], p["calls"], _f(p["own_s"]), _f(p["cum_s"])] for p in r["profile"]]))
-    if prof:
-        print("\n## Prototype: the levels stage with cheaper plumbing (same filters, parameters, targets, samples)\n")
-        rows = []
-        for r in prof:
-            f, fp, b = r["fast"], r["fast_parallel"], r["bare"]
-            st = f["stages"]
-            same = _same_levels(f["levels"], r["bake"]["levels"][1:]) and _same_levels(fp["levels"], f["levels"])
-            rows.append([r["name"], _f(r["bake"]["cpu"]["levels"]), _f(f["cpu"]), _f(st.get("dec.io", 0.0)),
-                         _f(st.get("decimate", 0.0)), _f(st.get("measure", 0.0)), _f(st.get("split", 0.0)),
-                         f"**{f['cpu'] / b['cpu']:.2f}x**", _f(fp["seconds"]),
-                         f"**{fp['seconds'] / b['seconds']:.2f}x**",
-                         "yes" if same else "**NO**",
-                         "yes" if r["fast_check"]["split_identical"] else "**NO**",
-                         f"{r['fast_check']['normals_max_abs_diff']:.1e}"])
-        print(table(["mesh", "levels, pipeline (CPU)", "levels, prototype (CPU)", "of which hand-off",
-                     "decimate", "measure", "split+normals", "prototype / bare (CPU)",
-                     "prototype + 2-process measure (wall)", "that / bare (wall)", "same triangles and errors",
-                     "same vertex split", "normals max diff"], rows))
-        print("\nPrototype = binary-PLY hand-off to the textured decimator instead of the OBJ text; the "
-              "pipeline's own `measure_error`, with its `surface_samples` computed once per mesh (LOD0 is "
-              "otherwise re-sampled for every level) and returned in Z-order (cache-friendly grid queries); "
-              "wedge split by `np.lexsort` over the float32 bit patterns instead of `np.unique(axis=0)` on "
-              "float64 rows; normals by `np.bincount` instead of `np.add.at`. The 2-process column also runs "
-              "each level's `measure_error` in a fork pool while the main process decimates the next level "
-              "(wall time; only as good as the second core is free).")
 
 
 def main(argv=None) -> int:
-    import os
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--only", help="comma-separated subset of: tower,sphere327k,spot375k")
     ap.add_argument("--repeat", type=int, default=1, help="runs per measurement, interleaved; the fastest is kept")
     ap.add_argument("--no-imposter", action="store_true", help="skip the tower bake with the imposter on")
-    ap.add_argument("--no-profile", action="store_true",
-                    help="skip cProfile and the prototype when the target is missed")
-    ap.add_argument("--always-profile", action="store_true", help="profile and prototype even when the target is met")
+    ap.add_argument("--no-profile", action="store_true", help="skip the cProfile when the target is missed")
+    ap.add_argument("--always-profile", action="store_true", help="profile even when the target is met")
     ap.add_argument("--json", type=Path, help="also write the results as JSON here")
     args = ap.parse_args(argv)
     only = set(args.only.split(",")) if args.only else None
 
     load_before = os.getloadavg()[0]
     workdir = Path(tempfile.mkdtemp(prefix="bench-bake-"))
+    warm_up()
     results = []
     try:
         for name, src, note in inputs(workdir, only):

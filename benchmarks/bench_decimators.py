@@ -1,22 +1,31 @@
 #!/usr/bin/env python3
-"""Decimator quality and speed at equal triangle counts: ours (pymeshlab quadric edge collapse, as the
-pipeline calls it) against meshoptimizer's ``simplify`` and fast-simplification.
+"""Decimator quality and speed at equal triangle counts: ours (the pipeline's levels, as
+:func:`instlod.bake.pipeline.build_levels` makes them) against meshoptimizer's ``simplify`` and
+fast-simplification.
 
-Every backend gets the same input: the pipeline's cleaned material groups (``load_groups``: duplicate
-vertices merged by position, degenerate and duplicate faces dropped), decimated one group at a time
-as the pipeline does, to 50 % and 10 % of LOD0.  The other backends' per-group targets are rescaled
-until their total is within 0.5 % of ours (at most 4 tries; the achieved counts are printed).
-The error is OUR measure, :func:`instlod.bake.decimate.measure_error` as the pipeline has it (symmetric;
-at the time of writing every vertex and ``--samples`` area-weighted points of each side, distance to the
-other side; edge midpoints were dropped from it), reported as max and RMS in % of the bounding-sphere
-radius.  Time is the CPU time of the decimation
-calls (all single-threaded), per level.
+Every backend gets the same input: the pipeline's cleaned material groups and materials
+(``load_groups``: duplicate vertices merged by position, degenerate and duplicate faces dropped).
+``ours`` is the pipeline itself, ``build_levels(groups, BakeSettings(ratios=--ratios), radius,
+materials=materials)``, so whatever it does per level is what is measured: for textured sources
+(``reunwrap="auto"``, the default) each level is decimated twice, UV-keeping per group and
+positions-only on all groups merged, and the positions-only one is kept (and re-unwrapped) when its
+error_max is under ``PLAIN_ADVANTAGE`` of the other's.  The other backends decimate one group at a time
+to the same ratios; their per-group targets are rescaled until their total is within 0.5 % of ours (at
+most 4 tries; the achieved counts are printed).  A ratio the pipeline gives no level for (its chain
+stopped: too few triangles, or too little reduction) is run unmatched and marked.
+The error is OUR measure, :class:`instlod.bake.decimate.Reference` (what ``measure_error`` and the
+pipeline use; symmetric; every vertex and ``--samples`` area-weighted points of each side, distance to
+the other side), prepared once per mesh, reported as max and RMS in % of the bounding-sphere radius.
+Time is the CPU time of the decimation calls (all single-threaded), per level; for ``ours`` all of the
+pipeline's ``_decimate`` calls for that level (both variants where it tries both).
 
 Backends (no attribute weights anywhere; positions only unless stated):
 
-* ``ours``: :func:`instlod.bake.decimate.decimate_group`: the texture-aware filter (UV seams kept) for
-  groups with UVs, the plain one otherwise; ``QUADRIC`` parameters (boundary preserved, optimal placement).
-* ``pm-plain``: the same, forced to the plain filter (UVs dropped): pymeshlab on positions alone.
+* ``ours``: the pipeline's level (above); the kept variant is shown (``uv`` / ``plain``).
+* ``pm-uv``: :func:`instlod.bake.decimate.decimate_group` per group: the texture-aware filter (UV seams
+  kept) for groups with UVs, the plain one otherwise; ``QUADRIC`` parameters (boundary preserved,
+  optimal placement).  The pipeline's UV-keeping variant alone (= ``ours`` for untextured sources).
+* ``pm-plain``: the same per group, forced to the plain filter (UVs dropped): pymeshlab on positions alone.
 * ``meshopt``: ``meshoptimizer.simplify`` (PyPI ``meshoptimizer``), options 0 (borders not locked but
   only collapsed along themselves), ``target_error`` = FLT_MAX so only the count stops it; vertices stay
   where they were (meshoptimizer never moves a vertex).
@@ -78,7 +87,7 @@ def _compact(material: int, pos: np.ndarray, faces: np.ndarray):
     return Group(material, np.asarray(pos, dtype=np.float64)[used], remap[faces], None, None)
 
 
-def dec_ours(g, target: int):
+def dec_pm_uv(g, target: int):
     from instlod.bake.decimate import decimate_group
 
     return decimate_group(g, target)
@@ -122,7 +131,7 @@ def dec_fast(g, target: int):
     return _compact(g.material, pts, faces)
 
 
-BACKENDS = {"ours": dec_ours, "pm-plain": dec_pm_plain, "meshopt": dec_meshopt,
+BACKENDS = {"ours": None, "pm-uv": dec_pm_uv, "pm-plain": dec_pm_plain, "meshopt": dec_meshopt,
             "meshopt-prune": dec_meshopt_prune, "fast-simpl": dec_fast}
 
 
@@ -157,6 +166,44 @@ def run_matched(fn, groups, ratio: float, want: int | None) -> dict:
     return best
 
 
+def pipeline_levels(groups, materials, ratios, radius: float) -> dict[float, dict]:
+    """ours: the pipeline's ``build_levels`` (default settings but ``ratios``) on the cleaned groups and
+    materials.  Returns ratio -> {"groups", "triangles", "cpu_s" (all ``_decimate`` calls at that ratio),
+    "calls", "variant" ("uv" / "plain": which decimation was kept), "uv_source"}; ratios the chain
+    stopped before are missing."""
+    from instlod.bake import pipeline
+
+    calls = []  # (ratio, plain?, out, cpu)
+    merged = []
+    real_decimate, real_merge = pipeline._decimate, pipeline._merge_plain
+
+    def merge(gs):
+        out = real_merge(gs)
+        merged.append(out)
+        return out
+
+    def decimate(source, ratio):
+        t = time.process_time()
+        out = real_decimate(source, ratio)
+        calls.append((float(ratio), any(source is m for m in merged), out, time.process_time() - t))
+        return out
+
+    pipeline._decimate, pipeline._merge_plain = decimate, merge
+    try:
+        levels = pipeline.build_levels(groups, pipeline.BakeSettings(ratios=tuple(ratios), imposter=False), radius,
+                                       materials=materials)
+    finally:
+        pipeline._decimate, pipeline._merge_plain = real_decimate, real_merge
+    res = {}
+    for lv in levels[1:]:
+        mine = [c for c in calls if c[0] == lv.ratio]
+        kept = [c for c in mine if c[2] is lv.groups]
+        res[lv.ratio] = {"groups": lv.groups, "triangles": _tris(lv.groups), "cpu_s": sum(c[3] for c in mine),
+                         "calls": len(mine), "tries": 1, "variant": ("plain" if kept and kept[0][1] else "uv"),
+                         "uv_source": lv.data.uv_source}
+    return res
+
+
 def make_sphere327k(path: Path) -> Path:
     import trimesh
 
@@ -182,30 +229,39 @@ def warm_up(backends: list[str]) -> None:
     f = np.asarray(m.faces, dtype=np.int64)
     g = Group(0, np.asarray(m.vertices), f, np.asarray(m.vertices)[f][..., :2] * 0.5 + 0.5, None)
     for b in backends:
+        if BACKENDS[b] is None:
+            continue
         BACKENDS[b](g, len(f) // 2)
         BACKENDS[b](dataclasses.replace(g, wedge_uvs=None), len(f) // 2)
 
 
 def bench_mesh(name: str, path: Path, cls: str, ratios, samples: int, backends: list[str]) -> dict:
-    from instlod.bake.decimate import measure_error
+    from instlod.bake.decimate import Reference
     from instlod.bake.load import load_groups
     from instlod.bake.pipeline import bounds_of
 
-    groups = load_groups(path)[0]
+    groups, materials, _ = load_groups(path)
     radius = bounds_of(np.concatenate([g.positions for g in groups]))["radius"]
     n0 = _tris(groups)
+    textured = any(m.texture is not None for m in materials)
     res = {"name": name, "class": cls, "triangles": n0, "groups": len(groups),
-           "textured_groups": sum(g.wedge_uvs is not None for g in groups), "radius": radius, "levels": []}
+           "textured_groups": sum(g.wedge_uvs is not None for g in groups), "textured": textured,
+           "radius": radius, "levels": []}
+    ours = pipeline_levels(groups, materials, ratios, radius)
+    ref_mesh = Reference(groups, samples=samples)
     for ratio in ratios:
-        row = {"ratio": ratio, "target": round(ratio * n0), "backends": {}}
-        ref = run_matched(BACKENDS["ours"], groups, ratio, None)
-        want = ref["triangles"]
+        row = {"ratio": ratio, "target": round(ratio * n0), "backends": {}, "pipeline_level": ratio in ours}
+        ref = ours.get(ratio) or {"groups": groups, "triangles": n0, "cpu_s": 0.0, "calls": 0, "tries": 0,
+                                  "variant": None, "uv_source": None}
+        want = ref["triangles"] if ratio in ours else None
         for b in backends:
             r = ref if b == "ours" else run_matched(BACKENDS[b], groups, ratio, want)
             entry = {"triangles": r["triangles"], "cpu_s": r["cpu_s"], "tries": r["tries"]}
+            if b == "ours":
+                entry.update(calls=r["calls"], variant=r["variant"], uv_source=r["uv_source"])
             if r["triangles"] and r["triangles"] < n0:
                 t = time.process_time()
-                e = measure_error(groups, r["groups"], samples=samples)
+                e = ref_mesh.measure(r["groups"])
                 entry.update(max_rel=e.max / radius, rms_rel=e.rms / radius, measure_s=time.process_time() - t)
             else:
                 entry.update(max_rel=None, rms_rel=None)
@@ -232,41 +288,52 @@ def _pct(x) -> str:
 
 def report(results: list[dict], backends: list[str], samples: int) -> None:
     print(f"## Measured error at equal triangle counts (% of bounding-sphere radius; max / RMS; "
-          f"`measure_error` with {samples:,} area samples each way)\n")
+          f"`Reference.measure` with {samples:,} area samples each way)\n")
     rows = []
     for r in results:
         for lv in r["levels"]:
             cells, best, best_max = [], None, math.inf
+            has = lv.get("pipeline_level", True)
             want = lv["backends"]["ours"]["triangles"]
             for b in backends:
                 e = lv["backends"][b]
-                mark = "" if abs(e["triangles"] - want) <= MATCH_TOL * max(want, 1) else f" ({e['triangles']} tris)"
-                ranked = abs(e["triangles"] - want) <= RANK_TOL * max(want, 1)
+                mark = ("" if not has or abs(e["triangles"] - want) <= MATCH_TOL * max(want, 1)
+                        else f" ({e['triangles']} tris)")
+                ranked = not has or abs(e["triangles"] - want) <= RANK_TOL * max(want, 1)
                 cells.append(f"{_pct(e['max_rel'])} / {_pct(e['rms_rel'])}{mark}")
                 if e["max_rel"] is not None and e["max_rel"] < best_max and ranked:
                     best, best_max = b, e["max_rel"]
             uv = f"{r['textured_groups']}/{r['groups']}"
-            rows.append([r["name"], r["class"], uv, f"{r['triangles']} -> {want}", f"{lv['ratio']:g}", *cells,
-                         best or "-"])
-    print(table(["mesh", "class", "groups with UVs", "triangles (ours)", "ratio", *backends, "lowest max"], rows))
+            kept = lv["backends"]["ours"].get("variant") or "no level"
+            rows.append([r["name"], r["class"], uv, f"{r['triangles']} -> {want if has else '(no level)'}",
+                         f"{lv['ratio']:g}", kept, *cells, best or "-"])
+    print(table(["mesh", "class", "groups with UVs", "triangles (ours)", "ratio", "ours kept", *backends,
+                 "lowest max"], rows))
     print("\nA count in brackets: that backend could not be brought within 0.5 % of ours (it stopped "
           "short, or overshot); it is ranked (here and in the summary) only within 2 %. `-`: not reduced. "
-          "`triangles (ours)` is what our decimator reached, the count all backends are matched to (it "
-          "stops short of the ratio where boundaries are kept, e.g. foliage cards). Groups with UVs get the "
-          "texture-aware filter in `ours` (seams kept, UVs carried); every other column is positions only.")
+          "`triangles (ours)` is what the pipeline's level has, the count all backends are matched to (it "
+          "stops short of the ratio where boundaries are kept, e.g. foliage cards); `(no level)`: the "
+          "pipeline's chain stopped before this ratio (too few triangles or too little reduction), the others "
+          "ran unmatched at the ratio. `ours kept`: `uv` = the UV-keeping decimation (texture-aware filter on "
+          "groups with UVs, seams kept, UVs carried; the only one for untextured sources), `plain` = the "
+          "positions-only decimation of all groups merged (textured sources; the pipeline then re-unwraps it "
+          "and bakes LOD0's colour onto it). `pm-uv` is the UV-keeping decimation alone; every other column "
+          "is positions only.")
 
     print("\n## Decimation time (CPU ms per level, all groups)\n")
     rows = []
     for r in results:
         for lv in r["levels"]:
-            rows.append([r["name"], r["triangles"], f"{lv['ratio']:g}",
+            rows.append([r["name"], r["triangles"], f"{lv['ratio']:g}", lv["backends"]["ours"].get("calls", 0),
                          *[f"{1e3 * lv['backends'][b]['cpu_s']:.1f}" for b in backends]])
-    print(table(["mesh", "LOD0 triangles", "ratio", *backends], rows))
-    print("\n`ours` includes the OBJ hand-off of textured groups (as the pipeline does it); the others get "
-          "numpy arrays directly.")
+    print(table(["mesh", "LOD0 triangles", "ratio", "ours: decimations", *backends], rows))
+    print("\n`ours` = all the pipeline's decimation calls for the level (`ours: decimations`: 2 where it "
+          "tries both variants of a textured source), including the wedge-UV PLY hand-off of textured "
+          "groups, as the pipeline does it; `pm-uv` includes that hand-off too; the others get numpy arrays "
+          "directly. `0` for `ours`: no level at that ratio.")
 
     for ref in [b for b in ("ours", "pm-plain") if b in backends]:
-        what = ("ours (as the pipeline runs it)" if ref == "ours" else
+        what = ("ours (the pipeline's levels)" if ref == "ours" else
                 "pymeshlab on positions alone (the like-for-like geometric comparison)")
         print(f"\n## Summary by class: max error relative to {what}\n")
         print(summary(results, backends, ref))
