@@ -281,3 +281,20 @@ def test_textured_real_mesh_keeps_uvs_and_texture_through_levels(tmp_path):
 def test_instanced_multi_material_real_mesh(tmp_path):
     m = load_mesh(REALASSETS / "CesiumMilkTruck.glb")
     assert m.hygiene["input_triangles"] == 3624 and len(m.materials) == 4
+
+
+def test_gltf_with_external_bin_loads_and_a_missing_bin_is_one_line(tmp_path):
+    import base64
+    import json as _json
+
+    v, f = box()
+    src = write_gltf(tmp_path / "ext.gltf", [(v, f, 0)], [{"mesh": 0}], [(1, 1, 1, 1)])
+    doc = _json.loads(src.read_text())
+    data = base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+    (tmp_path / "ext.bin").write_bytes(data)
+    doc["buffers"][0]["uri"] = "ext.bin"
+    src.write_text(_json.dumps(doc))
+    assert load_mesh(src).lod0.triangles == 12
+    (tmp_path / "ext.bin").unlink()
+    with pytest.raises(InputError, match=r"ext.gltf: references missing file 'ext.bin'"):
+        load_mesh(src)
