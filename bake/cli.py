@@ -23,6 +23,17 @@ class InstlodGroup(click.Group):
             sys.exit(err.exit_code)
 
 
+def require_bake_extra(command: str) -> None:
+    """One clear line, not a traceback, when the runtime-only install runs a bake-side command."""
+    import importlib.util  # noqa: PLC0415
+
+    missing = [m for m in ("pymeshlab", "trimesh", "xatlas", "pyrender", "OpenImageIO")
+               if importlib.util.find_spec(m) is None]
+    if missing:
+        raise InstlodError(f"instlod {command} needs the bake extra (pip install \"instlod[bake]\"); "
+                           f"missing: {', '.join(missing)}")
+
+
 @click.group(cls=InstlodGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="instlod")
 def main():

@@ -150,8 +150,10 @@ def compose_sheet(pack, level_images: list[np.ndarray], atlases: list[np.ndarray
 def command(pack: str, output: str, size: int):
     """Render a contact sheet of PACK: every level from one view with its triangle count and error,
     and the imposter atlas."""
+    from instlod.bake.cli import require_bake_extra  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
+    require_bake_extra("preview")
     p = load_pack(pack)
     images = render_levels(p, size)
     sheet = compose_sheet(p, images, imposter_images(p))

@@ -298,3 +298,15 @@ def test_gltf_with_external_bin_loads_and_a_missing_bin_is_one_line(tmp_path):
     (tmp_path / "ext.bin").unlink()
     with pytest.raises(InputError, match=r"ext.gltf: references missing file 'ext.bin'"):
         load_mesh(src)
+
+
+def test_bake_without_the_bake_extra_is_one_line(monkeypatch, sphere_obj, tmp_path):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pymeshlab" else real(name, *a))
+    r = CliRunner().invoke(main, ["bake", str(sphere_obj), "-o", str(tmp_path / "o.lodpack")])
+    assert r.exit_code == 1
+    assert r.stderr.strip() == ('instlod: error: instlod bake needs the bake extra (pip install "instlod[bake]"); '
+                                "missing: pymeshlab")
+    assert not (tmp_path / "o.lodpack").exists()
