@@ -27,14 +27,13 @@ import functools
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 from instlod.runtime import __version__ as INSTLOD_VERSION
 from instlod.runtime.errors import InputError, InstlodError
-from instlod.runtime.pack import load_pack
+from instlod.runtime.pack import atomic_write, load_pack
 
 CACHE_FORMAT = 1
 #: Distributions whose versions enter the key (their output lands in the pack bytes).
@@ -147,20 +146,7 @@ def record_path(out_dir: Path, rel_out: str) -> Path:
 def write_atomic(path: Path, data: bytes) -> None:
     """Temporary file in the same folder, fsync, rename: readers see the old file or the new one."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(path, [data])
 
 
 def pack_identity(st: os.stat_result, sha256: str) -> dict:

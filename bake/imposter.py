@@ -296,33 +296,6 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
 # Image files
 # ----------------------------------------------------------------------------------------------
 
-def write_image(path: str | os.PathLike, pixels: np.ndarray) -> None:
-    """Write ``pixels`` (H, W[, C]) uint8 or float32 with OpenImageIO; RGBA is written as straight
-    alpha (``oiio:UnassociatedAlpha``), so PNG bytes equal the array's."""
-    import OpenImageIO as oiio  # noqa: PLC0415
-
-    px = np.ascontiguousarray(pixels)
-    if px.ndim == 2:
-        px = px[..., None]  # OIIO reads a 2-D array as one scanline-interleaved channel: wrong strides
-    h, w, c = px.shape
-    fmt = oiio.UINT8 if px.dtype == np.uint8 else oiio.FLOAT
-    spec = oiio.ImageSpec(w, h, c, fmt)
-    if c == 4:
-        spec.attribute("oiio:UnassociatedAlpha", 1)
-    if c == 1 and fmt == oiio.FLOAT:
-        spec.channelnames = ("Z",)
-    out = oiio.ImageOutput.create(str(path))
-    if out is None:
-        raise OSError(f"{path}: OpenImageIO cannot write this format ({oiio.geterror()})")
-    try:
-        if not out.open(str(path), spec):
-            raise OSError(f"{path}: cannot open for writing ({out.geterror()})")
-        if not out.write_image(px):
-            raise OSError(f"{path}: cannot write ({out.geterror()})")
-    finally:
-        out.close()
-
-
 def write_atlas_images(pack: Any, outdir: str | os.PathLike) -> dict[str, Path]:
     """Write a pack's imposter atlases as image files: ``albedo.png`` (RGBA8, straight alpha),
     ``normal.png`` (RGB8, n * 0.5 + 0.5) and ``depth.exr`` (float32 Z, +inf where empty).
@@ -335,6 +308,8 @@ def write_atlas_images(pack: Any, outdir: str | os.PathLike) -> dict[str, Path]:
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     paths = {"albedo": outdir / "albedo.png", "normal": outdir / "normal.png", "depth": outdir / "depth.exr"}
+    from instlod.runtime.render import write_image  # noqa: PLC0415
+
     write_image(paths["albedo"], imp.albedo_atlas)
     write_image(paths["normal"], imp.normal_atlas)
     write_image(paths["depth"], imp.depth_atlas)

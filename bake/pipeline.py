@@ -7,7 +7,6 @@ write (:func:`write_source_pack`, atomic and deterministic).
 """
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -16,6 +15,7 @@ from typing import Callable
 
 import numpy as np
 
+from instlod.bake.cache import file_sha256
 from instlod.bake.decimate import LevelError, Reference, decimate_group
 from instlod.bake.load import Group, groups_to_level, load_groups
 from instlod.bake.mesh import LevelData, MaterialData
@@ -299,14 +299,6 @@ def surface_area(level: LevelData) -> float:
     p = level.positions.astype(np.float64)
     i = level.indices
     return float(0.5 * np.linalg.norm(np.cross(p[i[:, 1]] - p[i[:, 0]], p[i[:, 2]] - p[i[:, 0]]), axis=1).sum())
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 @dataclass

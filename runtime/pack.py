@@ -89,6 +89,26 @@ def _dtype_code(arr: np.ndarray) -> str:
     return code
 
 
+def atomic_write(path: Path, chunks) -> None:
+    """Write ``chunks`` (bytes) to a temporary file in ``path``'s folder, fsync, rename over ``path``:
+    readers see the old file or the new one, never a partial one; a failure leaves no temporary file."""
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            for chunk in chunks:
+                f.write(chunk)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
 def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
                arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, bool] | None = None,
                version: tuple[int, int] = FORMAT_VERSION) -> None:
@@ -130,23 +150,7 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
     head = header + mbytes
     head += b"\x00" * ((-len(head)) % ALIGN)
 
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(head)
-            for p in payloads:
-                f.write(p)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_write(Path(path), [head, *payloads])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -183,19 +183,23 @@ def render(scene, camera, *, lod=None, lod_colors: bool = False, samples: int = 
 
 
 def write_image(path, pixels: np.ndarray) -> None:
-    """Write (H, W, 3 | 4) uint8 to ``path`` (PNG, EXR, ... by extension) with OpenImageIO."""
+    """Write ``pixels`` (H, W[, C]) uint8 or float32 with OpenImageIO; RGBA is written as straight
+    alpha (``oiio:UnassociatedAlpha``), so PNG bytes equal the array's."""
     import OpenImageIO as oiio  # noqa: PLC0415 (optional: only for files)
 
     px = np.ascontiguousarray(pixels)
-    hgt, wid = px.shape[:2]
-    ch = 1 if px.ndim == 2 else px.shape[2]
+    if px.ndim == 2:
+        px = px[..., None]  # OIIO reads a 2-D array as one scanline-interleaved channel: wrong strides
+    h, w, c = px.shape
     fmt = oiio.UINT8 if px.dtype == np.uint8 else oiio.FLOAT
-    spec = oiio.ImageSpec(wid, hgt, ch, fmt)
-    if ch == 4:
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if c == 4:
         spec.attribute("oiio:UnassociatedAlpha", 1)
+    if c == 1 and fmt == oiio.FLOAT:
+        spec.channelnames = ("Z",)
     out = oiio.ImageOutput.create(str(path))
     if out is None:
-        raise OSError(f"{path}: cannot create an image writer ({oiio.geterror()})")
+        raise OSError(f"{path}: OpenImageIO cannot write this format ({oiio.geterror()})")
     try:
         if not out.open(str(path), spec):
             raise OSError(f"{path}: cannot open for writing ({out.geterror()})")
