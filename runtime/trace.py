@@ -460,8 +460,8 @@ def _peel(arr, st: _State, top, o, d, d32, seeds, rays, cursor, origin_inside: b
                 pr = ins[pi]
             _process(arr, st, top, o, d, seeds, pr, pb, np.zeros(pr.size))
     # The top level's frame is the scene's: float32 coordinates there are steps of about
-    # extent * 2^-23, and the peeling step ``eps`` is 8 of them, so origins may be formed in float32.
-    o32 = o.astype(np.float32) if o.dtype != np.float32 else o
+    # extent * 2^-23, and the peeling step ``eps`` is 8 of them.  The peeled origins are formed in
+    # float64 and only then cast: a ray starting 1e6 extents away would otherwise lose its position.
     active = rays
     for _ in range(MAX_PEEL_STEPS):
         lim = st.t[active] - cur[active]
@@ -471,7 +471,7 @@ def _peel(arr, st: _State, top, o, d, d32, seeds, rays, cursor, origin_inside: b
         if active.size == 0:
             break
         da = d32[active]
-        p = o32[active] + cur[active, None].astype(np.float32) * da
+        p = (o[active] + cur[active, None] * d[active]).astype(np.float32)
         r = top.scene.intersect(p, da, np.minimum(lim, 1e37))
         hit = np.flatnonzero(r["geom"] >= 0)
         active = active[hit]
@@ -490,7 +490,7 @@ def _peel(arr, st: _State, top, o, d, d32, seeds, rays, cursor, origin_inside: b
             if jump.size:
                 ra, rr = active[jump], ref[jump]
                 lo32, hi32 = _top_bounds32(top)
-                t_exit = _box_exit(o32[ra], d32[ra], lo32[rr], hi32[rr])
+                t_exit = _box_exit(o[ra], d[ra], lo32[rr].astype(np.float64), hi32[rr].astype(np.float64))
                 nxt[jump] = np.maximum(nxt[jump], t_exit + eps)
         cur[active] = nxt
 
@@ -503,13 +503,14 @@ def _top_bounds32(top):
     return b
 
 
-def _box_exit(o32, d32, lo32, hi32) -> np.ndarray:
-    """(k,) float64 distance at which rays (float32 origins, directions (k, 3)) leave boxes (float32
-    (k, 3)), in float32 arithmetic (the caller adds a margin); NaN-safe for axis-parallel rays."""
+def _box_exit(o, d, lo, hi) -> np.ndarray:
+    """(k,) float64 distance at which rays (origins, directions (k, 3), scene frame) leave boxes
+    ((k, 3) corners: embree's float32 boxes), in float64 so that origins far from the scene keep their
+    precision (the caller adds a margin); NaN-safe for axis-parallel rays."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        inv = np.float32(1.0) / d32
-        a = (lo32 - o32) * inv
-        b = (hi32 - o32) * inv
+        inv = 1.0 / d
+        a = (lo - o) * inv
+        b = (hi - o) * inv
     return np.fmin.reduce(np.fmax(a, b), axis=1).astype(np.float64)
 
 
