@@ -4,7 +4,6 @@ pymeshlab is not thread-safe: call these from one thread per process.
 """
 from __future__ import annotations
 
-import math
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path

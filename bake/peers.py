@@ -125,13 +125,26 @@ def _peak_bytes() -> int:
     return peak()
 
 
-def _median(fn, repeat: int) -> float:
-    ts = []
-    for _ in range(max(1, repeat)):
+def _time_path(first_hit, path: list, t0: float, *, hit_samples, samples: int, accuracy_frames,
+               hit_seed, repeat: int) -> tuple[float, list, float | None]:
+    """Time a peer the way the harness times instlod: (first frame s since ``t0``, per-frame trace s
+    over the rest of the path, median s on the reference's instance-hit rays or None)."""
+    from instlod.runtime.tradeoff import _median_time, sample_rays  # noqa: PLC0415
+
+    o, d = path[0].rays()
+    first_hit(o, d)
+    first_frame_s = time.perf_counter() - t0
+    trace_s = []
+    for cam in path[1:] or path[:1]:
         t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+        o, d = cam.rays()
+        first_hit(o, d)
+        trace_s.append(time.perf_counter() - t)
+    hit_trace_s = None
+    if hit_samples is not None and len(hit_samples):
+        ho, hd = sample_rays(path[max(int(i) for i in accuracy_frames)], hit_samples, samples, hit_seed)
+        hit_trace_s = _median_time(lambda: first_hit(ho, hd), repeat)
+    return first_frame_s, trace_s, hit_trace_s
 
 
 def _result(name, *, first_frame_s, trace_s, hit_trace_s, hit_rays, memory, scene_bytes, triangles,
@@ -162,7 +175,6 @@ def measure_trimesh(scene_file, path: list, *, samples: int, accuracy_frames, se
     from trimesh.ray.ray_pyembree import RayMeshIntersector  # noqa: PLC0415
 
     from instlod.runtime.scenefile import load_scene_file  # noqa: PLC0415
-    from instlod.runtime.tradeoff import sample_rays  # noqa: PLC0415
 
     rss0 = _rss_bytes()
     t0 = time.perf_counter()
@@ -191,19 +203,9 @@ def measure_trimesh(scene_file, path: list, *, samples: int, accuracy_frames, se
     def first_hit(o, d):
         return rmi.intersects_first(o, d)
 
-    o, d = path[0].rays()
-    first_hit(o, d)
-    first_frame_s = time.perf_counter() - t0
-    trace_s = []
-    for cam in path[1:] or path[:1]:
-        t = time.perf_counter()
-        o, d = cam.rays()
-        first_hit(o, d)
-        trace_s.append(time.perf_counter() - t)
-    hit_trace_s = None
-    if hit_samples is not None and len(hit_samples):
-        ho, hd = sample_rays(path[max(int(i) for i in accuracy_frames)], hit_samples, samples, hit_seed)
-        hit_trace_s = _median(lambda: first_hit(ho, hd), repeat)
+    first_frame_s, trace_s, hit_trace_s = _time_path(
+        first_hit, path, t0, hit_samples=hit_samples, samples=samples, accuracy_frames=accuracy_frames,
+        hit_seed=hit_seed, repeat=repeat)
     memory = _peak_bytes() - rss0 if isolated else None
     scene_bytes = int(vertices.nbytes + faces.nbytes + EMBREE_BYTES_PER_VERTEX * len(vertices)
                       + EMBREE_BYTES_PER_TRIANGLE * len(faces))
@@ -288,7 +290,6 @@ def measure_mitsuba(scene_file, path: list, *, samples: int, accuracy_frames, se
 
     from instlod.runtime.embree import default_threads  # noqa: PLC0415
     from instlod.runtime.scenefile import load_scene_file  # noqa: PLC0415
-    from instlod.runtime.tradeoff import sample_rays  # noqa: PLC0415
 
     mi.set_variant("llvm_ad_rgb")
     threads = threads or default_threads()
@@ -347,19 +348,9 @@ def measure_mitsuba(scene_file, path: list, *, samples: int, accuracy_frames, se
         v = np.array(si.prim_uv.y, dtype=np.float64)
         return t, inst, np.array(si.prim_index, dtype=np.int64), u, v
 
-    o, d = path[0].rays()
-    intersect(o, d)
-    first_frame_s = time.perf_counter() - t0
-    trace_s = []
-    for cam in path[1:] or path[:1]:
-        t = time.perf_counter()
-        o, d = cam.rays()
-        intersect(o, d)
-        trace_s.append(time.perf_counter() - t)
-    hit_trace_s = None
-    if hit_samples is not None and len(hit_samples):
-        ho, hd = sample_rays(path[max(int(i) for i in accuracy_frames)], hit_samples, samples, hit_seed)
-        hit_trace_s = _median(lambda: intersect(ho, hd), repeat)
+    first_frame_s, trace_s, hit_trace_s = _time_path(
+        intersect, path, t0, hit_samples=hit_samples, samples=samples, accuracy_frames=accuracy_frames,
+        hit_seed=hit_seed, repeat=repeat)
     memory = _peak_bytes() - rss0 if isolated else None
 
     def trace_fn(o, d, keys):

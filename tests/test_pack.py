@@ -1,7 +1,6 @@
 """The .lodpack container: round trip, laziness, determinism, refusal of what it does not know."""
 import hashlib
 import json
-import struct
 
 import numpy as np
 import pytest

@@ -7,7 +7,6 @@ reader and checks every field, so a reader change that breaks version 1.1 files 
 """
 from pathlib import Path
 
-import numpy as np
 
 HERE = Path(__file__).resolve().parent
 
