@@ -205,17 +205,9 @@ def pipeline_levels(groups, materials, ratios, radius: float) -> dict[float, dic
 
 
 def make_sphere327k(path: Path) -> Path:
-    import trimesh
+    from bench_bake import make_sphere327k as make  # noqa: PLC0415 (the same input as the bake benchmark)
 
-    m = trimesh.creation.icosphere(subdivisions=7)
-    v = m.vertices
-    rng = np.random.default_rng(7)
-    k = rng.normal(size=(24, 3)) * 3.0
-    phase = rng.uniform(0.0, 2 * np.pi, 24)
-    amp = rng.uniform(0.005, 0.02, 24)
-    d = (amp * np.sin(v @ k.T + phase)).sum(axis=1)
-    trimesh.Trimesh(v * (1.0 + d)[:, None], m.faces, process=False).export(path)
-    return path
+    return make(path)
 
 
 def warm_up(backends: list[str]) -> None:

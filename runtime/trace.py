@@ -188,15 +188,7 @@ def card_texels(imp, views: np.ndarray, points_obj: np.ndarray) -> tuple[np.ndar
     dlt = points_obj - imp.center
     x = np.einsum("ki,ki->k", dlt, r) / imp.half_extent
     y = np.einsum("ki,ki->k", dlt, u) / imp.half_extent
-    t = imp.tile
-    col = np.floor((x + 1.0) * t / 2.0).astype(np.int64)
-    row = np.floor((1.0 - y) * t / 2.0).astype(np.int64)
-    inside = (col >= 0) & (col < t) & (row >= 0) & (row < t)
-    col = np.clip(col, 0, t - 1)
-    row = np.clip(row, 0, t - 1)
-    alb = imp.albedo[views, row, col]
-    alpha = np.where(inside, alb[:, 3].astype(np.float32) / 255.0, 0.0).astype(np.float32)
-    return _SRGB_TO_LINEAR[alb[:, :3]], alpha, imp.normal[views, row, col]
+    return card_texels_xy(imp, views, x, y)
 
 
 # ----------------------------------------------------------------------------------------------
