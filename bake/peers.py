@@ -125,6 +125,43 @@ def _peak_bytes() -> int:
     return peak()
 
 
+def _layered_trace(hits, pl, o: np.ndarray, d: np.ndarray, keys: np.ndarray, *, rel_step: float,
+                   abs_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """A peer's nearest accepted hits with the runtime's alpha rule: ``hits(o, d)`` gives (t (k,) inf on
+    a miss, instance (k,) -1 off instances, triangle within its pack's LOD0, u, v); a rejected
+    (transparent) hit continues ``t * (1 + rel_step) + abs_step`` further.  Returns (instance (n,)
+    int64, distance (n,) float64, inf for none)."""
+    n = o.shape[0]
+    inst = np.full(n, -1, np.int64)
+    dist = np.full(n, np.inf)
+    live = np.arange(n)
+    cur = o.astype(np.float64).copy()
+    travelled = np.zeros(n)
+    for layer in range(MAX_LAYERS):
+        t, ii, prim, uu, vv = hits(cur[live], d[live])
+        hit = np.isfinite(t)
+        live, t, ii, prim, uu, vv = live[hit], t[hit], ii[hit], prim[hit], uu[hit], vv[hit]
+        if live.size == 0:
+            break
+        keep = np.ones(live.size, bool)
+        on_inst = np.flatnonzero(ii >= 0)
+        grp = pl.group_of(ii[on_inst])
+        for gi in np.unique(grp):
+            rows = on_inst[grp == gi]
+            keep[rows] = _alpha_accept(pl.groups[gi].pack, prim[rows], uu[rows], vv[rows], keys[live[rows]], layer)
+        done = live[keep]
+        dist[done] = travelled[done] + t[keep]
+        inst[done] = ii[keep]
+        rej = live[~keep]
+        step = t[~keep] * (1.0 + rel_step) + abs_step
+        cur[rej] += step[:, None] * d[rej]
+        travelled[rej] += step
+        live = rej
+        if live.size == 0:
+            break
+    return inst, dist
+
+
 def _time_path(first_hit, path: list, t0: float, *, hit_samples, samples: int, accuracy_frames,
                hit_seed, repeat: int) -> tuple[float, list, float | None]:
     """Time a peer the way the harness times instlod: (first frame s since ``t0``, per-frame trace s
@@ -210,44 +247,22 @@ def measure_trimesh(scene_file, path: list, *, samples: int, accuracy_frames, se
     scene_bytes = int(vertices.nbytes + faces.nbytes + EMBREE_BYTES_PER_VERTEX * len(vertices)
                       + EMBREE_BYTES_PER_TRIANGLE * len(faces))
 
+    def hits(o, d):
+        tri = first_hit(o, d)
+        t = np.full(len(o), np.inf)
+        inst = np.full(len(o), -1, np.int64)
+        prim = np.full(len(o), -1, np.int64)
+        u, v = np.zeros(len(o)), np.zeros(len(o))
+        h = np.flatnonzero(tri >= 0)
+        t[h], u[h], v[h] = _ray_triangle(o[h], d[h], vertices[faces[tri[h]]])
+        on_inst = h[tri[h] < inst_tris]
+        inst[on_inst] = np.searchsorted(starts, tri[on_inst], side="right") - 1
+        prim[on_inst] = tri[on_inst] - starts[inst[on_inst]]
+        return t, inst, prim, u, v
+
     def trace_fn(o, d, keys):
-        n = o.shape[0]
-        inst = np.full(n, -1, np.int64)
-        dist = np.full(n, np.inf)
-        live = np.arange(n)
-        cur = o.astype(np.float64).copy()
-        travelled = np.zeros(n)
-        for layer in range(MAX_LAYERS):
-            tri = first_hit(cur[live], d[live])
-            hit = tri >= 0
-            live, tri = live[hit], tri[hit]
-            if live.size == 0:
-                break
-            t, u, v = _ray_triangle(cur[live], d[live], vertices[faces[tri]])
-            on_inst = tri < inst_tris
-            ii = np.searchsorted(starts, tri[on_inst], side="right") - 1
-            keep = np.ones(live.size, bool)
-            grp = pl.group_of(ii)
-            idx_inst = np.flatnonzero(on_inst)
-            for gi in np.unique(grp):
-                sel = grp == gi
-                rows = idx_inst[sel]
-                local = tri[rows] - starts[ii[sel]]
-                keep[rows] = _alpha_accept(pl.groups[gi].pack, local, u[rows], v[rows],
-                                           keys[live[rows]], layer)
-            done = live[keep]
-            dist[done] = travelled[done] + t[keep]
-            ids = np.full(live.size, -1, np.int64)
-            ids[idx_inst] = ii
-            inst[done] = ids[keep]
-            rej = live[~keep]
-            step = t[~keep] + 1e-6 * float(mesh.scale) + 1e-7 * t[~keep]
-            cur[rej] += step[:, None] * d[rej]
-            travelled[rej] += step
-            live = rej
-            if live.size == 0:
-                break
-        return inst, dist
+        # continuation step past a rejected (transparent) hit: t * (1 + 1e-7) + 1e-6 * the mesh's size
+        return _layered_trace(hits, pl, o, d, keys, rel_step=1e-7, abs_step=1e-6 * float(mesh.scale))
 
     acc = []
     want = sorted(set(int(i) for i in accuracy_frames))
@@ -354,35 +369,7 @@ def measure_mitsuba(scene_file, path: list, *, samples: int, accuracy_frames, se
     memory = _peak_bytes() - rss0 if isolated else None
 
     def trace_fn(o, d, keys):
-        n = o.shape[0]
-        inst = np.full(n, -1, np.int64)
-        dist = np.full(n, np.inf)
-        live = np.arange(n)
-        cur = o.astype(np.float64).copy()
-        travelled = np.zeros(n)
-        for layer in range(MAX_LAYERS):
-            t, ii, prim, uu, vv = intersect(cur[live], d[live])
-            hit = np.isfinite(t)
-            live, t, ii, prim, uu, vv = live[hit], t[hit], ii[hit], prim[hit], uu[hit], vv[hit]
-            if live.size == 0:
-                break
-            keep = np.ones(live.size, bool)
-            on_inst = np.flatnonzero(ii >= 0)
-            grp = pl.group_of(ii[on_inst])
-            for gi in np.unique(grp):
-                rows = on_inst[grp == gi]
-                keep[rows] = _alpha_accept(pl.groups[gi].pack, prim[rows], uu[rows], vv[rows], keys[live[rows]], layer)
-            done = live[keep]
-            dist[done] = travelled[done] + t[keep]
-            inst[done] = ii[keep]
-            rej = live[~keep]
-            step = t[~keep] * (1.0 + 1e-6) + 1e-6 * extent
-            cur[rej] += step[:, None] * d[rej]
-            travelled[rej] += step
-            live = rej
-            if live.size == 0:
-                break
-        return inst, dist
+        return _layered_trace(intersect, pl, o, d, keys, rel_step=1e-6, abs_step=1e-6 * extent)
 
     acc = [_accuracy(trace_fn, path[k], samples, seed) for k in sorted(set(int(i) for i in accuracy_frames))]
     lod0 = int(sum(g.n * g.pack.levels[0].triangles for g in pl.groups))
