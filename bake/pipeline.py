@@ -2,7 +2,7 @@
 
 One driver (:func:`bake_file`) calls the stages in order and states each exit condition:
 load (:mod:`instlod.bake.load`) -> levels (:func:`build_levels`: decimate + measure, stopping when a
-level would not reduce or would exceed ``max_error``) -> imposter (:mod:`instlod.bake.imposter`) ->
+level would not reduce or would exceed ``max_error``) -> imposter (:mod:`instlod.bake.atlas`) ->
 write (:func:`write_source_pack`, atomic and deterministic).
 """
 from __future__ import annotations
@@ -354,7 +354,7 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
 
     imposter = None
     if settings.imposter:
-        from instlod.bake.imposter import bake_imposter  # noqa: PLC0415 (pyrender/OSMesa)
+        from instlod.bake.atlas import bake_imposter  # noqa: PLC0415 (pyrender/OSMesa)
 
         t = time.perf_counter()
         imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),

@@ -119,7 +119,7 @@ class StageTimer(contextlib.AbstractContextManager):
     def __init__(self):
         import pymeshlab
 
-        from instlod.bake import appearance, decimate, imposter, load, pipeline
+        from instlod.bake import appearance, atlas, decimate, load, pipeline
 
         self.seconds: dict[str, float] = defaultdict(float)
         self.cpu: dict[str, float] = defaultdict(float)
@@ -137,7 +137,7 @@ class StageTimer(contextlib.AbstractContextManager):
             (pipeline, "groups_to_level", "split"),
             (pipeline, "_with_appearance", "appearance"),  # uv check; re-unwrap + colour bake when kept plain
             (pipeline, "write_source_pack", "write"),
-            (imposter, "bake_imposter", "imposter"),
+            (atlas, "bake_imposter", "imposter"),
             (pymeshlab.MeshSet, "meshing_decimation_quadric_edge_collapse", "dec.filter"),
             (pymeshlab.MeshSet, "meshing_decimation_quadric_edge_collapse_with_texture", "dec.filter"),
             (decimate, "_write_ply_wedge", "dec.ply_write"),

@@ -191,7 +191,7 @@ def iou(a, b):
 
 
 def timed_bake(lod0, materials, center, radius, tile, repeat):
-    from instlod.bake.imposter import bake_imposter
+    from instlod.bake.atlas import bake_imposter
 
     times, result = [], None
     for _ in range(repeat):
@@ -213,7 +213,7 @@ def main(argv=None):
 
     import trimesh
 
-    from instlod.bake.imposter import bake_imposter
+    from instlod.bake.atlas import bake_imposter
     from instlod.bake.mesh import LevelData, MaterialData
 
     t0 = time.perf_counter()

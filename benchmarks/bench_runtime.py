@@ -128,7 +128,7 @@ def measure_raw_embree(kind, threads, repeat):
     """The selected levels of every instance (cards included) flattened into ONE embree scene, traced
     with embreex directly on all W x H rays (no masks, no peeling): the throughput ceiling."""
     from instlod.runtime.embree import TriangleScene
-    from instlod.runtime.scene import card_meshes, flatten_level
+    from instlod.runtime.arrangement import card_meshes, flatten_level
     base = _rss()
     sc, cam, lod = build_scene(kind, "flat", 2000, threads)
     sc.update(cam, lod)

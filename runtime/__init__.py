@@ -6,7 +6,7 @@ install and import it alone.
 from instlod.runtime.errors import InstlodError, PackFormatError, InputError
 from instlod.runtime.pack import load_pack, Pack, Level, Material, FORMAT_NAME, FORMAT_VERSION
 
-__version__ = "0.1.0"
+from instlod import __version__
 
 __all__ = [
     "InstlodError", "PackFormatError", "InputError",

@@ -1,6 +1,6 @@
 """Thin wrappers over embreex: build a triangle scene once, intersect float32 ray batches.
 
-Facts this module is built around (measured here, see ``/work/shared/ENVIRONMENT.md``):
+Facts this module is built around (measured on a 2-core x86_64 machine; `docs/runtime.md` has the figures):
 
 * embreex takes float32 only, has no instancing, and a scene commits once at its first ``run()``;
   geometry added later is ignored.  So a :class:`TriangleScene` is immutable: build a new one.

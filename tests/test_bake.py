@@ -7,7 +7,7 @@ from click.testing import CliRunner
 
 from meshes import REALASSETS, box, uv_sphere, write_gltf, write_obj, write_ply, write_stl
 
-from instlod.bake.cli import main
+from instlod.cli.main import main
 from instlod.bake.load import load_mesh
 from instlod.bake.pipeline import BakeSettings, bake_file
 from instlod.runtime import InputError, load_pack

@@ -629,7 +629,7 @@ def test_two_concurrent_batches_into_one_folder_give_valid_packs(tmp_path):
 # ----------------------------------------------------------------------------------------------
 
 def test_cli_batch_prints_json_and_exits_6_on_a_failure(tmp_path):
-    from instlod.bake.cli import main
+    from instlod.cli.main import main
 
     write_obj(tmp_path / "a.obj")
     (tmp_path / "bad.stl").write_bytes(b"\0" * 30)

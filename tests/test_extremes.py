@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from instlod.bake.pipeline import BakeSettings, bake_file
-from instlod.runtime import tradeoff as tr
+from instlod.harness import tradeoff as tr
 from instlod.runtime.camera import Camera
 from instlod.runtime.lod import LodSettings, up_rotation, yaw_matrices
 from instlod.runtime.pack import load_pack
@@ -457,7 +457,7 @@ def test_an_imposter_threshold_that_coincides_with_a_mesh_threshold(packs):
 def test_mesh_levels_with_the_same_error_pick_the_coarser(tmp_path):
     """Two levels measured at the same error: the coarser is taken from the first distance where
     either is allowed (the finer never shows)."""
-    from test_runtime_helpers import box_pack  # noqa: PLC0415 (the helpers write packs directly)
+    from packs import box_pack  # noqa: PLC0415 (the helpers write packs directly)
 
     p = box_pack(tmp_path / "tie.lodpack", n_levels=3, errors=[0.0, 0.05, 0.05])
     lod = LodSettings(error_px=1.0, imposter_px=0.0, **EAGER)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from instlod.bake.imposter import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, dilate, write_atlas_images
+from instlod.bake.atlas import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, dilate, write_atlas_images
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.runtime.errors import InstlodError, PackFormatError
 from instlod.runtime.pack import load_pack, write_pack
@@ -643,7 +643,7 @@ def test_preview_writes_a_sheet_of_every_level_and_the_atlas(tmp_path):
     from click.testing import CliRunner
     from PIL import Image
 
-    from instlod.bake.cmd_preview import command
+    from instlod.cli.cmd_preview import command
 
     lod0 = level(sphere(0.5, subdivisions=3))
     lod1 = level(sphere(0.5, subdivisions=1))
@@ -666,7 +666,7 @@ def test_preview_writes_a_sheet_of_every_level_and_the_atlas(tmp_path):
 def test_preview_of_a_missing_pack_is_one_line_naming_it(tmp_path):
     from click.testing import CliRunner
 
-    from instlod.bake.cmd_preview import command
+    from instlod.cli.cmd_preview import command
 
     result = CliRunner().invoke(command, [str(tmp_path / "nope.lodpack"), "-o", str(tmp_path / "s.png")])
     assert isinstance(result.exception, InstlodError)

@@ -5,27 +5,15 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from test_runtime_helpers import box_pack
+from packs import box_pack, box_scene_file
 
-from instlod.bake.cli import main
+from instlod.cli.main import main
 from instlod.runtime.scenefile import load_scene_file
 
 
 @pytest.fixture()
 def scene_dir(tmp_path):
-    box_pack(tmp_path / "box.lodpack", n_levels=2, errors=[0.0, 0.05], imposter=True)
-    x, y = np.meshgrid(np.arange(5) * 3.0, np.arange(5) * 3.0)
-    np.save(tmp_path / "pos.npy", np.column_stack([x.ravel(), y.ravel(), np.zeros(25)]))
-    np.save(tmp_path / "heights.npy", np.zeros((6, 6)))
-    doc = {"up": "+Z", "packs": {"box": "box.lodpack"},
-           "instances": [{"pack": "box", "positions_file": "pos.npy", "yaw_deg": 30.0, "on_terrain": True},
-                         {"pack": "box", "positions": [[40.0, 40.0, 0.0], [-30.0, 5.0, 0.0]],
-                          "scale": [2.0, 1.0], "yaw_deg": [0.0, 45.0]}],
-           "terrain": {"heights_file": "heights.npy", "origin": [-10.0, -10.0], "spacing": 5.0},
-           "camera": {"position": [-6.0, -6.0, 4.0], "look_at": [6.0, 6.0, 0.0], "fov_y_deg": 60,
-                      "width": 48, "height": 32, "projection": "perspective"},
-           "lod": {"mode": "error", "error_px": 1.0, "imposter_px": 16, "hysteresis": 0.1}}
-    (tmp_path / "scene.json").write_text(json.dumps(doc))
+    box_scene_file(tmp_path)
     return tmp_path
 
 

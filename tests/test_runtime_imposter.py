@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from test_runtime_helpers import box_mesh, imposter_entry, make_pack
+from packs import box_mesh, imposter_entry, make_pack
 
 from instlod.runtime.scene import Scene
 
@@ -89,10 +89,10 @@ def test_cards_are_trimmed_to_the_views_alpha_bounds(tmp_path):
     h = sc.trace(o, d)
     assert h.instance.tolist() == [0, 1, -1]  # the card, the box behind beside it, nothing
     # The card is two triangles spanning only the alpha box (within the projection's skew).
-    chunk = next(b for b in sc.blocks if b is not None and b.kind == "chunk")
+    chunk = next(b for b in sc._backend.blocks if b is not None and b.kind == "chunk")
     card_geom = next(g for g in chunk.geoms if g.level == 1)
     assert card_geom.tris_per == 2
-    from instlod.runtime.scene import card_corners
+    from instlod.runtime.arrangement import card_corners
     imp = pack.imposter
     corners = card_corners(imp, np.array([sc.groups[0].card_view[0]]), np.array([sc.groups[0].card_azimuth[0]]))
     width = np.ptp(corners[0, :, 0])

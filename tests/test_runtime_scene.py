@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from test_runtime_helpers import box_mesh, box_pack, make_pack
+from packs import box_mesh, box_pack, make_pack
 
 from instlod.runtime.camera import Camera
 from instlod.runtime.lod import LodSettings
@@ -199,7 +199,7 @@ def test_a_flat_level_change_rebuilds_only_the_chunks_it_touches(box):
     sc.add_group(box, grid_positions(8, 3.0))
     lod = LodSettings(mode="distance", distances=(4.0, 50.0), imposter_px=0, hysteresis=0.0)
     sc.update(Camera.look_at([-1, -1, 1], [8, 8, 0]), lod)
-    n_chunks = sum(1 for c in sc.chunks if c.block >= 0)
+    n_chunks = sum(1 for c in sc._backend.chunks if c.block >= 0)
     u = sc.update(Camera.look_at([22, 22, 1], [8, 8, 0]), lod)  # only the corners near the two spots change
     assert 0 < u["rebuilt_chunks"] < n_chunks
     assert u["changed_instances"] < 64

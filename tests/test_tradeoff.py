@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from test_runtime_helpers import box_pack
+from packs import box_pack
 
-from instlod.bake.cli import main
-from instlod.runtime import tradeoff as tr
+from instlod.cli.main import main
+from instlod.harness import tradeoff as tr
 from instlod.runtime.camera import Camera
 from instlod.runtime.lod import LodSettings
 from instlod.runtime.render import sample_offsets
@@ -210,7 +210,8 @@ def test_bench_writes_the_table_the_rows_and_the_plot(scene_file, tmp_path):
         assert x["memory_bytes"] is None  # not isolated: not measured
     assert (out / "tradeoff.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / "tradeoff.md").read_text()
-    assert "| error_px | imposter_px |" in md and "| floor |" in md and "Targets" in md
+    assert "| error_px | imposter_px |" in md and "| floor |" in md
+    assert "Targets" not in md  # the project's targets are for benchmarks/bench_tradeoff.py, not users
     meta = json.loads((out / "run.json").read_text())
     assert meta["samples"] == 16 and meta["accuracy_frames"] == [0, 2] and meta["width"] == 48
 
@@ -224,7 +225,7 @@ def test_bench_in_fresh_processes_measures_memory(scene_file):
 
 
 def test_bench_peers_agree_with_the_reference(scene_file):
-    from instlod.bake.peers import available
+    from instlod.harness.peers import available
 
     r = bench(scene_file, "--budgets", "0", "--width", "32", "--height", "24", "--frames", "2",
               "--accuracy-frames", "1", "--no-isolate", "--peers", "--json")
@@ -256,7 +257,7 @@ def test_the_harness_and_the_command_import_no_plotting_or_peer_library():
     import subprocess
     import sys
 
-    code = ("import sys, instlod.runtime.tradeoff, instlod.bake.cmd_bench, instlod.bake.peers\n"
+    code = ("import sys, instlod.harness.tradeoff, instlod.cli.cmd_bench, instlod.harness.peers\n"
             "bad = [m for m in ('matplotlib', 'trimesh', 'mitsuba', 'drjit', 'pymeshlab') if m in sys.modules]\n"
             "assert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,4 +1,4 @@
-"""Helpers for the runtime tests (no tests here): tiny packs written directly with ``write_pack``."""
+"""Tiny packs written directly with ``write_pack`` (no bake), and scene files around them, for the tests."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -92,3 +92,25 @@ def box_pack(path: Path, n_levels: int = 3, errors=None, imposter: bool = False)
         alpha = np.full((8, 8), 255, np.uint8)
         imp = imposter_entry((0.0, 0.5, 0.0), 0.9, alpha)
     return make_pack(path, levels, errors=errors, imposter=imp)
+
+
+def box_scene_file(folder: Path, *, imposter: bool = True) -> Path:
+    """``folder/scene.json``: 25 boxes of ``folder/box.lodpack`` (2 levels, errors 0 and 0.05, an
+    imposter) on a 5 x 5 grid 3 units apart on flat terrain, two more scaled and turned, a 48 x 32
+    perspective camera looking across them; the positions and heights as ``.npy`` files beside it."""
+    import json  # noqa: PLC0415
+
+    box_pack(folder / "box.lodpack", n_levels=2, errors=[0.0, 0.05], imposter=imposter)
+    x, y = np.meshgrid(np.arange(5) * 3.0, np.arange(5) * 3.0)
+    np.save(folder / "pos.npy", np.column_stack([x.ravel(), y.ravel(), np.zeros(25)]))
+    np.save(folder / "heights.npy", np.zeros((6, 6)))
+    doc = {"up": "+Z", "packs": {"box": "box.lodpack"},
+           "instances": [{"pack": "box", "positions_file": "pos.npy", "yaw_deg": 30.0, "on_terrain": True},
+                         {"pack": "box", "positions": [[40.0, 40.0, 0.0], [-30.0, 5.0, 0.0]],
+                          "scale": [2.0, 1.0], "yaw_deg": [0.0, 45.0]}],
+           "terrain": {"heights_file": "heights.npy", "origin": [-10.0, -10.0], "spacing": 5.0},
+           "camera": {"position": [-6.0, -6.0, 4.0], "look_at": [6.0, 6.0, 0.0], "fov_y_deg": 60,
+                      "width": 48, "height": 32, "projection": "perspective"},
+           "lod": {"mode": "error", "error_px": 1.0, "imposter_px": 16, "hysteresis": 0.1}}
+    (folder / "scene.json").write_text(json.dumps(doc))
+    return folder / "scene.json"

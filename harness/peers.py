@@ -10,7 +10,7 @@
 
 Both read LOD0 from the same packs and place it with the runtime's own transforms (after snapping
 onto the terrain), and shoot the runtime's camera rays (``Camera.rays``) with the same stratified
-samples as ``instlod bench`` (:func:`instlod.runtime.tradeoff.stratified_offsets`), so their coverage
+samples as ``instlod bench`` (:func:`instlod.harness.tradeoff.stratified_offsets`), so their coverage
 is comparable with the reference's.  Neither library alpha-tests during traversal, so MASK
 materials (the demo's leaf cards) are tested here, after each hit, exactly as the runtime does (the
 texel nearest the hit's UV against the cutoff; BLEND: a hash against alpha), and rejected rays are
@@ -88,7 +88,7 @@ def _alpha_accept(pack, tri: np.ndarray, u: np.ndarray, v: np.ndarray, key: np.n
 
 
 def _sample_rays(camera, samples: int, seed: int):
-    from instlod.runtime.tradeoff import stratified_offsets  # noqa: PLC0415
+    from instlod.harness.tradeoff import stratified_offsets  # noqa: PLC0415
 
     px = np.arange(camera.width * camera.height, dtype=np.int64)
     return camera.rays(stratified_offsets(px, samples, seed), px)
@@ -114,13 +114,13 @@ def _accuracy(trace_fn, camera, samples: int, seed: int, batch: int = 1 << 18) -
 
 
 def _rss_bytes() -> int:
-    from instlod.runtime.tradeoff import _rss_bytes as rss  # noqa: PLC0415
+    from instlod.harness.tradeoff import _rss_bytes as rss  # noqa: PLC0415
 
     return rss()
 
 
 def _peak_bytes() -> int:
-    from instlod.runtime.tradeoff import _peak_rss_bytes as peak  # noqa: PLC0415
+    from instlod.harness.tradeoff import _peak_rss_bytes as peak  # noqa: PLC0415
 
     return peak()
 
@@ -166,7 +166,7 @@ def _time_path(first_hit, path: list, t0: float, *, hit_samples, samples: int, a
                hit_seed, repeat: int) -> tuple[float, list, float | None]:
     """Time a peer the way the harness times instlod: (first frame s since ``t0``, per-frame trace s
     over the rest of the path, median s on the reference's instance-hit rays or None)."""
-    from instlod.runtime.tradeoff import _median_time, sample_rays  # noqa: PLC0415
+    from instlod.harness.tradeoff import _median_time, sample_rays  # noqa: PLC0415
 
     o, d = path[0].rays()
     first_hit(o, d)
@@ -206,7 +206,7 @@ def _stack(frames: list) -> dict:
 def measure_trimesh(scene_file, path: list, *, samples: int, accuracy_frames, seed: int,
                     hit_samples: np.ndarray | None, hit_seed: int = 0, threads: int | None = None, repeat: int = 3,
                     isolated: bool = True) -> dict:
-    """The trimesh peer (see the module docstring); figures as :func:`instlod.runtime.tradeoff.
+    """The trimesh peer (see the module docstring); figures as :func:`instlod.harness.tradeoff.
     measure_setting`'s, plus ``accuracy`` {"coverage", "depth"} stacked over ``accuracy_frames``."""
     import trimesh  # noqa: PLC0415
     from trimesh.ray.ray_pyembree import RayMeshIntersector  # noqa: PLC0415

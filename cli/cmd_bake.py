@@ -47,7 +47,7 @@ def _ratios(ctx, param, value):
 def command(inputs, output, ratios, max_error, imposter, imposter_tile, hausdorff_samples, reunwrap, hull,
             baked_texture_px, jobs, force, scheduler, as_json, quiet):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
-    from instlod.bake.cli import require_bake_extra  # noqa: PLC0415
+    from instlod.cli.main import require_bake_extra  # noqa: PLC0415
 
     require_bake_extra("bake")
     from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415

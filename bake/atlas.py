@@ -5,7 +5,7 @@ for the reader in :mod:`instlod.runtime.imposter` (whose functions this module u
 reader cannot disagree).  Stages, called in order by :func:`bake_imposter`:
 
 1. :func:`frame` -- the orthographic half-extent that holds the bounding sphere plus a margin;
-2. :func:`render_views` -- three pyrender passes per view through :mod:`instlod.bake.render`:
+2. :func:`render_views` -- three pyrender passes per view through :mod:`instlod.bake.offscreen`:
    albedo and normal with 4x MSAA (premultiplied RGBA), depth single-sampled at texel centres;
 3. :func:`straighten` -- premultiplied -> straight colour and unit normals, eye depth -> depth from
    the centre plane (+inf where alpha == 0);
@@ -63,7 +63,7 @@ def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.n
     """Render every view.  Returns premultiplied albedo (V, T, T, 4) uint8 and premultiplied encoded
     normals (V, T, T, 4) uint8 (4x MSAA), and the depth from the centre plane along f at each texel
     centre (V, T, T) float64 (+inf where the centre sees nothing)."""
-    from instlod.bake import render  # noqa: PLC0415 (pyrender/OpenGL: imported only when baking)
+    from instlod.bake import offscreen  # noqa: PLC0415 (pyrender/OpenGL: imported only when baking)
 
     distance = 3.0 * sphere
     znear, zfar = distance - 2.0 * sphere, distance + 2.0 * sphere
@@ -71,14 +71,14 @@ def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.n
     albedo = np.empty((n, tile, tile, 4), np.uint8)
     normal = np.empty((n, tile, tile, 4), np.uint8)
     depth = np.empty((n, tile, tile), np.float64)
-    with render.Renderer(tile, tile) as r:
-        scene = render.build_scene(lod0, materials, origin=center)
+    with offscreen.Renderer(tile, tile) as r:
+        scene = offscreen.build_scene(lod0, materials, origin=center)
         for k, v in enumerate(views):
-            pose = render.camera_pose(v, distance)
+            pose = offscreen.camera_pose(v, distance)
             kw = dict(half_width=half_extent, half_height=half_extent, znear=znear, zfar=zfar)
-            albedo[k], _ = r.render_ortho(scene, pose, mode=render.MODE_ALBEDO, **kw)
-            normal[k], _ = r.render_ortho(scene, pose, mode=render.MODE_NORMAL, **kw)
-            _, eye = r.render_ortho(scene, pose, mode=render.MODE_ALBEDO, multisample=False, **kw)
+            albedo[k], _ = r.render_ortho(scene, pose, mode=offscreen.MODE_ALBEDO, **kw)
+            normal[k], _ = r.render_ortho(scene, pose, mode=offscreen.MODE_NORMAL, **kw)
+            _, eye = r.render_ortho(scene, pose, mode=offscreen.MODE_ALBEDO, multisample=False, **kw)
             depth[k] = eye - distance
     return albedo, normal, depth
 

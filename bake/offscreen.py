@@ -2,45 +2,13 @@
 and ``instlod preview``.
 
 Importing this module sets ``PYOPENGL_PLATFORM=osmesa`` (unless it is already set) before OpenGL is
-imported, and fixes the two measured defects of pyrender on OSMesa (see /work/shared/ENVIRONMENT.md):
+imported.  Every draw goes through one small shader of ours; :data:`MODE_ALBEDO` (unlit base colour,
+sRGB bytes as in glTF), :data:`MODE_NORMAL` (object-space normal encoded ``n * 0.5 + 0.5``) and
+:data:`MODE_LIT` (for previews).  Alpha: OPAQUE -> 1; MASK -> fragments below the cutoff are discarded;
+BLEND -> alpha as is.  Pixels come out straight (not premultiplied) alpha.
 
-* the OSMesa platform reports no framebuffer support, so pyrender silently drops RGBA and MSAA:
-  :func:`_enable_framebuffers` makes ``OSMesaPlatform.supports_framebuffers`` return True;
-* pyrender linearises an orthographic depth buffer with the perspective formula:
-  :func:`ortho_depth` undoes it.
-
-pyrender's own shaders know nothing of alpha cut-outs (no ``discard``) and write depth for
-fully transparent fragments, so every draw here goes through one small shader of ours (installed as
-the renderer's program cache, used with ``RenderFlags.FLAT``).  The shader's mode and the material's
-alpha mode travel in ``material.emissive_factor`` = (mode, alpha mode code, alpha cutoff), a uniform
-pyrender sets for every primitive.  The shader writes PREMULTIPLIED colour; BLEND materials are
-composited with premultiplied "over" (``glBlendFuncSeparate(ONE, ONE_MINUS_SRC_ALPHA, ONE,
-ONE_MINUS_SRC_ALPHA)``, patched in for the duration of a render), so the MSAA resolve and blending
-both yield premultiplied pixels: :func:`unpremultiply` turns them straight.  In colour passes BLEND
-primitives write no depth (they are unsorted; alpha 'over' is order-independent, colour is not).
-
-Modes (:data:`MODE_ALBEDO`, :data:`MODE_NORMAL`, :data:`MODE_LIT`):
-
-* albedo: unlit base colour = factor x texture, sRGB-encoded bytes as in glTF (the linear factor is
-  folded into a premultiplied copy of the texture on the CPU, per texel: :func:`bake_base_color`);
-* normal: object-space unit normal, encoded RGB = n * 0.5 + 0.5, facing the camera on the back side of
-  a double-sided material; the geometric normal when the level has no normals;
-* lit: albedo x (0.3 + 0.7 max(n.l, 0)) with a light above and behind the camera, for previews.
-
-Alpha: OPAQUE -> 1; MASK -> fragments with alpha < cutoff are discarded, others get 1; BLEND -> alpha
-as is (fragments below 0.5/255 are discarded, so they write no depth).
-
-Other pyrender behaviours worked around here (measured with pyrender-maintained 1.0.1 on OSMesa):
-
-* its program cache keys on ``OpenGL.contextdata.getContext()``, which changes between renders under
-  OSMesa: every render recompiled every shader (a third of the bake time).  Ours keys on the defines;
-* it draws ``scene.mesh_nodes`` (a set, hash order) and counts a BLEND material with an opaque factor
-  and texture alpha > 0 as solid, so blending order was wrong and varied between processes.  The
-  renderer draws :attr:`SceneData.draw_order` (OPAQUE and MASK groups, then BLEND, in group order);
-* the resolved depth of its 4x multisampled buffer is one sample's, up to 0.4 pixel off the pixel
-  centre; ``render_ortho(multisample=False)`` disables multisample rasterisation for a depth pass;
-* attributes are interpolated at the pixel centre even where a triangle covers only part of a pixel
-  (extrapolated normals and UVs at silhouettes): our shader uses ``centroid`` interpolation.
+The pyrender and OSMesa defects this module works around, and how, are in ``docs/imposters.md``
+("The offscreen renderer").
 
 Everything runs in the calling thread; OSMesa contexts are not thread-safe, so parallel baking must use
 processes.  Always ``delete()`` a :class:`Renderer` (or use it as a context manager).

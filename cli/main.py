@@ -41,7 +41,7 @@ def main():
 
 
 def _register():
-    from instlod.bake import cmd_bake, cmd_info  # noqa: PLC0415
+    from instlod.cli import cmd_bake, cmd_info  # noqa: PLC0415
 
     main.add_command(cmd_bake.command)
     main.add_command(cmd_info.command)
@@ -49,9 +49,9 @@ def _register():
 
     for name in ("cmd_preview", "cmd_render", "cmd_bench"):
         try:
-            mod = importlib.import_module(f"instlod.bake.{name}")
+            mod = importlib.import_module(f"instlod.cli.{name}")
         except ModuleNotFoundError as err:
-            if err.name != f"instlod.bake.{name}":
+            if err.name != f"instlod.cli.{name}":
                 raise
             continue
         main.add_command(mod.command)

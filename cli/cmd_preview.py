@@ -3,7 +3,7 @@
 Row 1: every level rendered from the same view (orthographic, framed on the pack's bounding sphere,
 simple headlight shading), labelled with its triangle count and measured error.  Row 2: the imposter
 atlas (albedo, then the encoded normals, both over a checkerboard by their alpha), labelled with its convention.
-Rendering goes through :mod:`instlod.bake.render` (pyrender on OSMesa); text and the sheet are drawn
+Rendering goes through :mod:`instlod.bake.offscreen` (pyrender on OSMesa); text and the sheet are drawn
 with pillow.
 """
 from __future__ import annotations
@@ -46,21 +46,21 @@ def level_data(pack, index: int):
 
 def render_levels(pack, size: int) -> list[np.ndarray]:
     """Every level of ``pack`` as (size, size, 3) uint8 over the sheet background, same view."""
-    from instlod.bake import render  # noqa: PLC0415 (pyrender/OSMesa)
+    from instlod.bake import offscreen  # noqa: PLC0415 (pyrender/OSMesa)
     from instlod.runtime.imposter import view_directions  # noqa: PLC0415
 
     view = view_directions([PREVIEW_ELEVATION_DEG], [PREVIEW_AZIMUTH_DEG])[0]
     radius = pack.radius if pack.radius > 0 else 1.0
     half = radius * 1.04
     distance = 3.0 * radius
-    pose = render.camera_pose(view, distance)
+    pose = offscreen.camera_pose(view, distance)
     out = []
-    with render.Renderer(size, size) as r:
+    with offscreen.Renderer(size, size) as r:
         for i in range(len(pack.levels)):
             data, mats = level_data(pack, i)
-            scene = render.build_scene(data, mats, origin=pack.center)
+            scene = offscreen.build_scene(data, mats, origin=pack.center)
             rgba, _ = r.render_ortho(scene, pose, half_width=half, half_height=half, znear=distance - 2 * radius,
-                                     zfar=distance + 2 * radius, mode=render.MODE_LIT)
+                                     zfar=distance + 2 * radius, mode=offscreen.MODE_LIT)
             out.append(_over(rgba, np.array(_BACKGROUND, np.float64), premultiplied=True))
     return out
 
@@ -150,7 +150,7 @@ def compose_sheet(pack, level_images: list[np.ndarray], atlases: list[np.ndarray
 def command(pack: str, output: str, size: int):
     """Render a contact sheet of PACK: every level from one view with its triangle count and error,
     and the imposter atlas."""
-    from instlod.bake.cli import require_bake_extra  # noqa: PLC0415
+    from instlod.cli.main import require_bake_extra  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
     require_bake_extra("preview")
