@@ -12,9 +12,9 @@ Both read LOD0 from the same packs and place it with the runtime's own transform
 onto the terrain), and shoot the runtime's camera rays (``Camera.rays``) with the same stratified
 samples as ``instlod bench`` (:func:`instlod.harness.tradeoff.stratified_offsets`), so their coverage
 is comparable with the reference's.  Neither library alpha-tests during traversal, so MASK
-materials (the demo's leaf cards) are tested here, after each hit, exactly as the runtime does (the
-texel nearest the hit's UV against the cutoff; BLEND: a hash against alpha), and rejected rays are
-continued from just behind the hit.
+and BLEND materials (the demo's leaf cards) are tested here, after each hit, by the runtime's own
+rule (:func:`instlod.runtime.materials.accept_mesh_hits`), and rejected rays are continued from just
+behind the hit.
 
 These are benchmark extras (``pip install instlod[benchmarks]``), never runtime dependencies; both
 are imported lazily, inside the functions, and :func:`available` says which are installed.
@@ -25,6 +25,8 @@ import importlib.util
 import time
 
 import numpy as np
+
+from instlod.runtime.materials import accept_mesh_hits
 
 #: Alpha layers a peer ray may pass through before it gives up (as the runtime's MAX_ALPHA_LAYERS).
 MAX_LAYERS = 64
@@ -62,29 +64,6 @@ class _Placements:
 
     def group_of(self, instance: np.ndarray) -> np.ndarray:
         return np.searchsorted(self.first, instance, side="right") - 1
-
-
-def _alpha_accept(pack, tri: np.ndarray, u: np.ndarray, v: np.ndarray, key: np.ndarray, layer: int
-                  ) -> np.ndarray:
-    """(k,) bool: keep these LOD0 hits of ``pack`` (triangles ``tri``, barycentrics ``u``, ``v`` of
-    vertices 1 and 2) under its materials' alpha modes (the runtime's rule)."""
-    from instlod.runtime.embree import hash_uniform  # noqa: PLC0415
-    from instlod.runtime.trace import pack_look  # noqa: PLC0415
-
-    look = pack_look(pack)
-    keep = np.ones(tri.size, bool)
-    if not look.alpha_test.any() or tri.size == 0:
-        return keep
-    mat = look.face_materials(0)[tri]
-    test = np.flatnonzero(look.alpha_test[mat])
-    if test.size == 0:
-        return keep
-    uv = look.uvs_at(0, tri[test], u[test].astype(np.float32), v[test].astype(np.float32))
-    alpha = look.texel(mat[test], uv)[:, 3]
-    mode = look.mode[mat[test]]
-    h = hash_uniform(key[test], layer, 0xBEE)
-    keep[test] = np.where(mode == 1, alpha >= look.cutoff[mat[test]], h < alpha)
-    return keep
 
 
 def _sample_rays(camera, samples: int, seed: int):
@@ -137,7 +116,7 @@ def _layered_trace(hits, pl, o: np.ndarray, d: np.ndarray, keys: np.ndarray, *, 
     live = np.arange(n)
     cur = o.astype(np.float64).copy()
     travelled = np.zeros(n)
-    for layer in range(MAX_LAYERS):
+    for _ in range(MAX_LAYERS):
         t, ii, prim, uu, vv = hits(cur[live], d[live])
         hit = np.isfinite(t)
         live, t, ii, prim, uu, vv = live[hit], t[hit], ii[hit], prim[hit], uu[hit], vv[hit]
@@ -148,7 +127,8 @@ def _layered_trace(hits, pl, o: np.ndarray, d: np.ndarray, keys: np.ndarray, *, 
         grp = pl.group_of(ii[on_inst])
         for gi in np.unique(grp):
             rows = on_inst[grp == gi]
-            keep[rows] = _alpha_accept(pl.groups[gi].pack, prim[rows], uu[rows], vv[rows], keys[live[rows]], layer)
+            keep[rows] = accept_mesh_hits(pl.groups[gi].pack, 0, prim[rows], uu[rows].astype(np.float32),
+                                          vv[rows].astype(np.float32), keys[live[rows]], ii[rows])
         done = live[keep]
         dist[done] = travelled[done] + t[keep]
         inst[done] = ii[keep]

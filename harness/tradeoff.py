@@ -33,7 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from instlod.runtime.camera import Camera
-from instlod.runtime.embree import hash_uniform
+from instlod.runtime.hashes import hash_uniform
 from instlod.runtime.lod import LodSettings, horizontal_axes, up_vector, yaw_matrices
 from instlod.runtime.render import SKY_COLOR, sample_offsets, shade, sun_direction, to_srgb8
 from instlod.runtime.trace import trace_camera

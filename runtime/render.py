@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from instlod.runtime.embree import hash_uniform
+from instlod.runtime.hashes import hash_uniform
 from instlod.runtime.lod import horizontal_axes, up_vector
 from instlod.runtime.trace import trace_camera
 
