@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from instlod.bake.mesh import LevelData, MaterialData
+from instlod.bake.texels import dilate
 
 #: A level's UVs are unusable when more than this fraction of its surface area lies on triangles whose
 #: UV triangle is flipped against LOD0's majority orientation or collapsed to (near) zero area.
@@ -176,28 +177,6 @@ def sample_materials(lod0: LevelData, materials: list[MaterialData], prim: np.nd
     return out
 
 
-def dilate(rgba: np.ndarray, filled: np.ndarray, iterations: int = 16) -> np.ndarray:
-    """Spread colour into unfilled texels (alpha stays 0 there) so bilinear filtering and mipmaps never
-    pull in a background colour.  rgba (H, W, 4) float, filled (H, W) bool."""
-    rgb = rgba[..., :3].copy()
-    done = filled.copy()
-    for _ in range(iterations):
-        if done.all():
-            break
-        acc = np.zeros_like(rgb)
-        cnt = np.zeros(done.shape)
-        for dr, dc in ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1)):
-            src = np.roll(np.roll(done, dr, 0), dc, 1)
-            acc += np.roll(np.roll(rgb, dr, 0), dc, 1) * src[..., None]
-            cnt += src
-        new = ~done & (cnt > 0)
-        rgb[new] = acc[new] / cnt[new][:, None]
-        done |= new
-    out = rgba.copy()
-    out[..., :3] = rgb
-    return out
-
-
 def bake_level_appearance(level: LevelData, lod0: LevelData, materials: list[MaterialData], *,
                           size: int, offset: float) -> tuple[LevelData, MaterialData]:
     """Re-unwrap ``level`` with xatlas and bake LOD0's base colour into one texture.
@@ -221,7 +200,8 @@ def bake_level_appearance(level: LevelData, lod0: LevelData, materials: list[Mat
     filled = np.zeros(size * size, bool)
     rgba[flat[hit]] = sample_materials(lod0, materials, prim[hit], b0[hit])
     filled[flat[hit]] = True
-    img = dilate(rgba.reshape(size, size, 4), filled.reshape(size, size))
+    vals, _ = dilate(rgba[:, :3].reshape(1, size, size, 3), filled.reshape(1, size, size))
+    img = np.concatenate([vals[0], rgba[:, 3].reshape(size, size, 1)], axis=-1)  # alpha stays 0 where unfilled
     tex = np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
     any_alpha = any(m.alpha_mode != "OPAQUE" for m in materials)
     mat = MaterialData(name="baked", base_color_factor=(1.0, 1.0, 1.0, 1.0),

@@ -17,48 +17,28 @@ Stages of :func:`run_batch`, in order:
    cache record.  The batch process is the only writer of the output folder; a bake killed at any
    moment leaves the previous pack or none.
 
+Where bakes run is :mod:`instlod.bake.runners`; installing and cleaning is :mod:`instlod.bake.install`.
 Nothing here imports Dask unless a scheduler address is given.
 """
 from __future__ import annotations
 
-import errno
 import os
-import pickle
-import shutil
-import signal
 import sys
-import tempfile
-import threading
 import time
-import traceback
-import uuid
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
+from instlod import __version__ as INSTLOD_VERSION
 from instlod.bake import cache
-from instlod.runtime import __version__ as INSTLOD_VERSION
+from instlod.bake.install import STALE_TEMP_SECONDS, WorkDir, clean_stale, install_pack
+from instlod.bake.runners import DEFAULT_BAKE_FN, Task, one_line, run_dask, run_local
 from instlod.runtime.errors import InputError, InstlodError
-from instlod.runtime.pack import load_pack
-
-try:
-    import fcntl
-except ImportError:  # pragma: no cover (Windows: stale work folders are then judged by age alone)
-    fcntl = None
 
 #: Extensions a folder is searched for (compared case-insensitively).
 SUPPORTED = (".glb", ".gltf", ".obj", ".ply", ".stl")
 #: Exit code of a batch in which some assets failed (see instlod.runtime.errors).
 EXIT_BATCH_FAILED = 6
-#: A ``*.lodpack.tmp-*`` file older than this (seconds) is a leftover of a killed bake.  A live
-#: writer holds its temporary file for the time of one write, far less than this.
-STALE_TEMP_SECONDS = 600.0
-#: The bake a worker runs, as "module:function" with bake_file's signature (a hook for tests).
-DEFAULT_BAKE_FN = "instlod.bake.pipeline:bake_file"
-#: Imported once by the forkserver so that each per-asset child starts warm.  Only imports: nothing
-#: here creates an OpenGL context or samples a mesh (both must happen in the child).
-PRELOAD = ["numpy", "trimesh", "pymeshlab", "instlod.bake.load", "instlod.bake.decimate",
-           "instlod.bake.pipeline", "instlod.runtime.pack"]
 
 Echo = Callable[[str], None]
 
@@ -219,383 +199,6 @@ class BatchResult:
         return "\n".join(lines)
 
 
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
-
-
-def _levels_of(pack) -> list[dict]:
-    return [{"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
-             "error_max": lv.error_max, "error_rms": lv.error_rms} for lv in pack.levels]
-
-
-# ----------------------------------------------------------------------------------------------
-# The bake of one asset (runs in a fresh process)
-# ----------------------------------------------------------------------------------------------
-
-def _resolve(ref: str) -> Callable:
-    import importlib  # noqa: PLC0415
-
-    module, _, attr = ref.partition(":")
-    return getattr(importlib.import_module(module), attr)
-
-
-def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN) -> dict:
-    """Bake ``src`` into the file ``partial``; never raises for a bad asset.
-
-    Returns {"status": "ok"|"failed", "seconds", "error", "traceback", "instlod", "toolchain"}.
-    """
-    t0 = time.perf_counter()
-    res: dict[str, Any] = {"status": "ok", "error": None, "traceback": None, "instlod": INSTLOD_VERSION,
-                           "toolchain": cache.toolchain()}
-    try:
-        _resolve(bake_fn)(Path(src), Path(partial), settings)
-    except InstlodError as err:
-        res.update(status="failed", error=_one_line(err))
-    except MemoryError:
-        res.update(status="failed", error=f"{src}: out of memory while baking")
-    except Exception as err:  # a bug in a stage, not bad input: keep the traceback for the report
-        res.update(status="failed", error=_one_line(f"{src}: internal error ({type(err).__name__}: {err})"),
-                   traceback=traceback.format_exc())
-    res["seconds"] = time.perf_counter() - t0
-    return res
-
-
-def _child_entry(conn, job: dict) -> None:
-    """Target of a local per-asset process: bake, send the result, exit."""
-    try:
-        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"]))
-    finally:
-        conn.close()
-
-
-def _child_main(argv: list[str]) -> int:
-    """``python -m instlod.bake.batch --child JOB RESULT``: the per-asset process of a Dask task."""
-    job_file, result_file = argv
-    with open(job_file, "rb") as f:
-        job = pickle.load(f)  # written by our own task, in a private temporary folder
-    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"])
-    cache.write_atomic(Path(result_file), pickle.dumps(res))
-    return 0
-
-
-def _died(src: str, code: int | None) -> str:
-    if code is not None and code < 0:
-        try:
-            name = signal.Signals(-code).name
-        except ValueError:
-            name = "unknown signal"
-        return f"{src}: the bake process crashed (killed by signal {-code}, {name})"
-    return f"{src}: the bake process exited with code {code} without a result"
-
-
-# ----------------------------------------------------------------------------------------------
-# Runners: yield (task, result) as bakes finish
-# ----------------------------------------------------------------------------------------------
-
-@dataclass
-class _Task:
-    index: int
-    asset: Asset
-    key: cache.CacheKey
-    reason: str
-    partial: Path
-    started: float = 0.0
-    proc: Any = None
-    conn: Any = None
-
-
-def _mp_context():
-    import multiprocessing as mp  # noqa: PLC0415
-
-    if "forkserver" in mp.get_all_start_methods():
-        ctx = mp.get_context("forkserver")
-        ctx.set_forkserver_preload(PRELOAD)
-        return ctx
-    return mp.get_context("spawn")
-
-
-def _run_local(tasks: list[_Task], settings: Any, *, jobs: int, bake_fn: str,
-               timeout_s: float | None) -> Iterator[tuple[_Task, dict]]:
-    """At most ``jobs`` per-asset processes at a time; a dead or timed-out child fails its asset."""
-    from multiprocessing.connection import wait  # noqa: PLC0415
-
-    ctx = _mp_context()
-    queue = list(reversed(tasks))
-    running: list[_Task] = []
-    try:
-        while queue or running:
-            while queue and len(running) < jobs:
-                t = queue.pop()
-                recv, send = ctx.Pipe(duplex=False)
-                job = {"src": str(t.asset.src.resolve()), "partial": str(t.partial), "settings": settings,
-                       "bake_fn": bake_fn}
-                t.proc = ctx.Process(target=_child_entry, args=(send, job), daemon=True,
-                                     name=f"instlod-bake-{t.index}")
-                t.started = time.perf_counter()
-                t.proc.start()
-                send.close()
-                t.conn = recv
-                running.append(t)
-            wait_s = None
-            if timeout_s is not None:
-                wait_s = max(0.0, min(t.started + timeout_s for t in running) - time.perf_counter()) + 0.05
-            ready = set(wait([t.conn for t in running] + [t.proc.sentinel for t in running], wait_s))
-            now = time.perf_counter()
-            for t in list(running):
-                res = None
-                if t.conn in ready or t.proc.sentinel in ready:
-                    try:
-                        if t.conn.poll():
-                            res = t.conn.recv()
-                    except (EOFError, OSError):
-                        res = None
-                    if res is None:
-                        t.proc.join(5)
-                        if t.proc.exitcode is None:  # pipe closed but still alive: give it time
-                            continue
-                        res = {"status": "failed", "error": _died(t.asset.display, t.proc.exitcode),
-                               "seconds": now - t.started}
-                    else:
-                        t.proc.join(30)
-                elif timeout_s is not None and now - t.started > timeout_s:
-                    t.proc.kill()
-                    t.proc.join(5)
-                    res = {"status": "failed", "seconds": now - t.started,
-                           "error": f"{t.asset.display}: the bake took longer than {timeout_s:g} s and was stopped"}
-                if res is not None:
-                    t.conn.close()
-                    running.remove(t)
-                    yield t, res
-    finally:
-        for t in running:
-            if t.proc.is_alive():
-                t.proc.kill()
-            t.proc.join(5)
-            t.conn.close()
-
-
-def _dask_task(job: dict) -> dict:
-    """Runs on a Dask worker: bake in a fresh subprocess, return the result and the pack's bytes.
-
-    A subprocess because Dask's worker processes are daemonic (no multiprocessing children), and
-    because a fresh process per asset is what makes packs reproducible (see the module doc).  At most
-    one bake runs per worker process at a time whatever its thread count.
-    """
-    import subprocess  # noqa: PLC0415
-
-    with _DASK_LOCK, tempfile.TemporaryDirectory(prefix="instlod-dask-") as tmp:
-        tmp = Path(tmp)
-        job = dict(job, partial=str(tmp / "pack.partial"))
-        (tmp / "job.pickle").write_bytes(pickle.dumps(job))
-        t0 = time.perf_counter()
-        try:
-            proc = subprocess.run([sys.executable, "-m", "instlod.bake.batch", "--child",
-                                   str(tmp / "job.pickle"), str(tmp / "result.pickle")],
-                                  stdin=subprocess.DEVNULL, capture_output=True, timeout=job.get("timeout_s"))
-        except subprocess.TimeoutExpired:
-            return {"status": "failed", "seconds": time.perf_counter() - t0,
-                    "error": f"{job['display']}: the bake took longer than {job['timeout_s']:g} s and was stopped"}
-        try:
-            res = pickle.loads((tmp / "result.pickle").read_bytes())
-        except FileNotFoundError:
-            err = _died(job["display"], proc.returncode)
-            tail = _one_line(proc.stderr.decode("utf-8", "replace")[-300:])
-            return {"status": "failed", "seconds": time.perf_counter() - t0,
-                    "error": err + (f" ({tail})" if tail and proc.returncode > 0 else "")}
-        if res["status"] == "ok":
-            res["data"] = Path(job["partial"]).read_bytes()
-        return res
-
-
-#: One bake at a time per Dask worker process, whatever its thread count.
-_DASK_LOCK = threading.Lock()
-
-
-def _version_mismatch(res: dict, key: cache.CacheKey) -> str:
-    """What differs between a worker's versions and this process's ("" if nothing)."""
-    if res.get("instlod") != key.instlod:
-        return f"instlod is {res.get('instlod')}, here {key.instlod}"
-    theirs = res.get("toolchain") or {}
-    diff = [f"{n} is {theirs.get(n)}, here {v}" for n, v in sorted(key.toolchain.items()) if theirs.get(n) != v]
-    return "; ".join(diff)
-
-
-def _run_dask(tasks: list[_Task], settings: Any, *, scheduler: str, bake_fn: str,
-              timeout_s: float | None) -> Iterator[tuple[_Task, dict]]:
-    """Submit one task per asset to the cluster; write what the workers return locally.
-
-    Workers read the sources at the same absolute paths as this process (a shared or identical
-    checkout); they need no access to the output folder: each returns its pack's bytes, and this
-    process installs them exactly as a local bake's.
-    """
-    try:
-        import distributed  # noqa: PLC0415 (only with --scheduler)
-    except ImportError as err:
-        raise InstlodError("--scheduler needs Dask: pip install 'dask[distributed]'") from err
-    try:
-        client = distributed.Client(scheduler, timeout="30s", set_as_default=False)
-    except (OSError, TimeoutError) as err:
-        raise InstlodError(f"cannot reach the Dask scheduler at {scheduler} ({err})") from err
-    futures = {}
-    try:
-        for t in tasks:
-            job = {"src": str(t.asset.src.resolve()), "display": t.asset.display, "settings": settings,
-                   "bake_fn": bake_fn, "timeout_s": timeout_s}
-            t.started = time.perf_counter()
-            # A unique key: two clients baking the same content must not share a task (paths differ).
-            fut = client.submit(_dask_task, job, key=f"instlod-bake-{t.key.key[:12]}-{uuid.uuid4().hex[:12]}",
-                                pure=False)
-            futures[fut] = t
-        for fut in distributed.as_completed(list(futures), loop=client.loop):
-            t = futures.pop(fut)
-            try:
-                res = fut.result()
-            except Exception as err:  # KilledWorker (it crashed the worker), CancelledError, ...
-                res = {"status": "failed", "seconds": time.perf_counter() - t.started,
-                       "error": _one_line(f"{t.asset.display}: the Dask task failed ({type(err).__name__}: {err})")}
-            fut.release()
-            if res["status"] == "ok":
-                mismatch = _version_mismatch(res, t.key)
-                if mismatch:
-                    res = {"status": "failed", "seconds": res["seconds"],
-                           "error": f"{t.asset.display}: the worker's {mismatch}: its pack would not match "
-                                    f"the cache key; install the same versions on the cluster"}
-            if res["status"] == "ok":
-                with open(t.partial, "wb") as f:
-                    f.write(res.pop("data"))
-                    f.flush()
-                    os.fsync(f.fileno())
-            yield t, res
-    finally:
-        for fut in futures:
-            fut.cancel()
-        client.close()
-
-
-# ----------------------------------------------------------------------------------------------
-# Installing a pack; cleaning what killed bakes left
-# ----------------------------------------------------------------------------------------------
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def install_pack(partial: Path, final: Path) -> tuple[dict, list[dict]]:
-    """Check the freshly baked ``partial`` completely, then rename it to ``final``.
-
-    Returns (identity for the cache record, levels).  Raises :class:`PackFormatError` if the bake
-    produced something the reader refuses; ``final`` is then untouched.
-    """
-    pack = load_pack(partial)
-    for name in pack.manifest["blobs"]:
-        pack.blob(name)
-    for lv in pack.levels:
-        lv.positions  # noqa: B018 (validates shapes and index ranges)
-    levels = _levels_of(pack)
-    digest = cache.file_sha256(partial)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    with open(partial, "rb") as f:
-        os.chmod(partial, 0o644)
-        try:
-            os.replace(partial, final)
-        except OSError as err:
-            if err.errno != errno.EXDEV:
-                raise
-            fd, tmp = tempfile.mkstemp(prefix=final.name + ".tmp-", dir=final.parent)
-            with os.fdopen(fd, "wb") as out:
-                shutil.copyfileobj(f, out)
-                out.flush()
-                os.fsync(out.fileno())
-            os.chmod(tmp, 0o644)
-            with open(tmp, "rb") as f2:
-                os.replace(tmp, final)
-                return cache.pack_identity(os.fstat(f2.fileno()), digest), levels
-        st = os.fstat(f.fileno())  # our file, even if another process replaces ``final`` meanwhile
-    _fsync_dir(final.parent)
-    return cache.pack_identity(st, digest), levels
-
-
-def _is_stale_temp(name: str) -> bool:
-    return ".lodpack.tmp-" in name or ".json.tmp-" in name or ".partial.tmp-" in name
-
-
-def clean_stale(out_dir: Path, *, older_than_s: float = STALE_TEMP_SECONDS) -> int:
-    """Remove what killed bakes left in ``out_dir``; returns how many files and folders went.
-
-    * ``*.lodpack.tmp-*`` (the pack writer's temporary files) and ``*.json.tmp-*`` (records) older than
-      ``older_than_s``;
-    * work folders ``.instlod-cache/work-*`` whose owner is gone (its lock is free).
-    """
-    removed = 0
-    if not out_dir.is_dir():
-        return 0
-    now = time.time()
-    for root, dirs, files in os.walk(out_dir):
-        rootp = Path(root)
-        if rootp == out_dir / cache.CACHE_DIR:
-            for d in [d for d in dirs if d.startswith("work-")]:
-                dirs.remove(d)
-                if _work_dir_abandoned(rootp / d, now, older_than_s):
-                    shutil.rmtree(rootp / d, ignore_errors=True)
-                    removed += 1
-        for name in files:
-            if _is_stale_temp(name):
-                p = rootp / name
-                try:
-                    if now - p.stat().st_mtime >= older_than_s:
-                        p.unlink()
-                        removed += 1
-                except OSError:
-                    pass
-    return removed
-
-
-def _work_dir_abandoned(d: Path, now: float, older_than_s: float) -> bool:
-    """True if no live batch owns ``d``: its lock is free (and, so as not to race an owner between
-    creating and locking it, the lock file is not brand new)."""
-    lock = d / ".lock"
-    try:
-        if fcntl is None or not lock.exists():
-            return now - d.stat().st_mtime >= older_than_s
-        if now - lock.stat().st_mtime < min(older_than_s, 60.0):
-            return False
-        fd = os.open(lock, os.O_RDWR)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return False  # a live batch holds it
-    finally:
-        os.close(fd)  # releases the lock we may have taken
-    return True
-
-
-class _WorkDir:
-    """``OUT/.instlod-cache/work-*``: where this batch's bakes write before install; locked while alive."""
-
-    def __init__(self, out_dir: Path):
-        base = out_dir / cache.CACHE_DIR
-        base.mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix="work-", dir=base))
-        self._fd = os.open(self.path / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
-        if fcntl is not None:
-            fcntl.flock(self._fd, fcntl.LOCK_EX)
-
-    def close(self) -> None:
-        shutil.rmtree(self.path, ignore_errors=True)
-        os.close(self._fd)
-
-
 # ----------------------------------------------------------------------------------------------
 # Progress
 # ----------------------------------------------------------------------------------------------
@@ -689,7 +292,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
 
     records: list[AssetRecord | None] = [None] * len(assets)
     prog = _Progress(len(assets), progress, echo)
-    work = _WorkDir(out_dir)
+    work = WorkDir(out_dir)
     try:
         tasks = []
         for i, a in enumerate(assets):
@@ -698,7 +301,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
             try:
                 key = cache.compute_key(a.src, settings)
             except Exception as err:  # a bad reference (InputError) or a loader bug: this asset only
-                rec.error = _one_line(err if isinstance(err, InstlodError) else
+                rec.error = one_line(err if isinstance(err, InstlodError) else
                                       f"{a.display}: internal error reading its references "
                                       f"({type(err).__name__}: {err})")
                 rec.seconds = time.perf_counter() - t0
@@ -713,14 +316,14 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 records[i] = rec
                 prog.update(rec)
                 continue
-            tasks.append(_Task(i, a, key, "forced" if hit else reason, work.path / f"{i}.partial"))
+            tasks.append(Task(i, a, key, "forced" if hit else reason, work.path / f"{i}.partial"))
 
         if tasks:
             # Longest first (input size as the proxy): the batch ends sooner than in name order.
             tasks.sort(key=lambda t: (-t.key.nbytes, t.index))
-            runner = (_run_dask(tasks, settings, scheduler=scheduler, bake_fn=bake_fn, timeout_s=timeout_s)
+            runner = (run_dask(tasks, settings, scheduler=scheduler, bake_fn=bake_fn, timeout_s=timeout_s)
                       if scheduler else
-                      _run_local(tasks, settings, jobs=n_jobs, bake_fn=bake_fn, timeout_s=timeout_s))
+                      run_local(tasks, settings, jobs=n_jobs, bake_fn=bake_fn, timeout_s=timeout_s))
             for t, res in runner:
                 records[t.index] = rec = _finish(t, res, out_dir)
                 prog.update(rec)
@@ -731,7 +334,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                        jobs=n_jobs, scheduler=scheduler, removed_stale=removed)
 
 
-def _finish(t: _Task, res: dict, out_dir: Path) -> AssetRecord:
+def _finish(t: Task, res: dict, out_dir: Path) -> AssetRecord:
     a = t.asset
     error = res.get("error")
     if error:  # the child was given the absolute path; name the file as the user did
@@ -745,16 +348,10 @@ def _finish(t: _Task, res: dict, out_dir: Path) -> AssetRecord:
         identity, levels = install_pack(t.partial, out_dir / a.rel_out)
         cache.write_record(out_dir, a.rel_out, t.key, identity, source=a.display, levels=levels)
     except InstlodError as err:
-        rec.error = _one_line(f"{a.display}: the bake wrote a pack the reader refuses ({err})")
+        rec.error = one_line(f"{a.display}: the bake wrote a pack the reader refuses ({err})")
         return rec
     except OSError as err:  # disk full, permissions: this asset fails, the batch goes on
-        rec.error = _one_line(f"{out_dir / a.rel_out}: cannot install the pack ({err.strerror or err})")
+        rec.error = one_line(f"{out_dir / a.rel_out}: cannot install the pack ({err.strerror or err})")
         return rec
     rec.status, rec.levels, rec.error = "ok", levels, None
     return rec
-
-
-if __name__ == "__main__":
-    if sys.argv[1:2] == ["--child"]:
-        sys.exit(_child_main(sys.argv[2:]))
-    sys.exit("usage: python -m instlod.bake.batch --child JOB RESULT (internal: the per-asset bake of a Dask task)")

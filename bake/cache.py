@@ -33,7 +33,7 @@ from typing import Any, Mapping
 
 from instlod.runtime import __version__ as INSTLOD_VERSION
 from instlod.runtime.errors import InputError, InstlodError
-from instlod.runtime.pack import atomic_write, load_pack
+from instlod.runtime.pack import atomic_write, canonical_json, load_pack
 
 CACHE_FORMAT = 1
 #: Distributions whose versions enter the key (their output lands in the pack bytes).
@@ -41,12 +41,6 @@ TOOLCHAIN = ("numpy", "pymeshlab", "trimesh", "xatlas", "openimageio", "pyrender
              "pillow")
 #: Folder (inside the output folder) holding the sidecar records and the batch's work folders.
 CACHE_DIR = ".instlod-cache"
-
-
-def canonical_json(obj: Any) -> bytes:
-    """Sorted keys, no whitespace, ASCII, no NaN: the same value always gives the same bytes."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False).encode("ascii")
 
 
 def file_sha256(path: Path) -> str:

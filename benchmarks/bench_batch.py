@@ -26,28 +26,16 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from meshes import uv_sphere  # noqa: E402 (the tests' one sphere builder)
 REAL = ROOT.parent / "shared" / "realassets"
 INSTLOD = Path(sys.executable).with_name("instlod")
 
 
 def noisy_sphere(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """A bumpy UV sphere with about 4 n^2 triangles (bumps give the decimator real work)."""
-    rng = np.random.default_rng(seed)
-    th = np.linspace(0, np.pi, n)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, 2 * n, endpoint=False)
-    r = 1.0 + 0.05 * rng.standard_normal((len(th), len(ph)))
-    ring = np.stack([r * np.sin(th)[:, None] * np.cos(ph), r * np.sin(th)[:, None] * np.sin(ph),
-                     r * np.cos(th)[:, None] * np.ones_like(ph)], axis=-1).reshape(-1, 3)
-    pos = np.concatenate([[[0, 0, 1]], ring, [[0, 0, -1]]])
-    m, rings = len(ph), len(th)
-    j = np.arange(m)
-    faces = [np.stack([np.zeros(m, int), 1 + j, 1 + (j + 1) % m], 1)]
-    for i in range(rings - 1):
-        a, b = 1 + i * m + j, 1 + i * m + (j + 1) % m
-        faces += [np.stack([a, a + m, b + m], 1), np.stack([a, b + m, b], 1)]
-    last, base = len(pos) - 1, 1 + (rings - 1) * m
-    faces.append(np.stack([np.full(m, last), base + (j + 1) % m, base + j], 1))
-    return pos, np.concatenate(faces)
+    """A bumpy UV sphere with about 4 n^2 triangles (bumps give the decimator real work): the tests'
+    sphere (``tests/meshes.py``) with 5 % radial noise."""
+    return uv_sphere(n - 1, 2 * n, bumps=0.05, seed=seed)
 
 
 def write_assets(folder: Path, count: int, n: int) -> int:

@@ -29,12 +29,16 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from instlod.runtime.embree import TriangleScene, box_meshes
 from instlod.runtime.lod import card_facing
 from instlod.runtime.pack import Pack
+
+if TYPE_CHECKING:  # pragma: no cover
+    from instlod.runtime.scene import InstanceGroup
 
 #: Imposter cards reach at most this many half-extents from the imposter centre: a card's corners
 #: are ``q + tau f`` with ``|q| <= sqrt(2) h`` on the view plane and ``|tau| <= |q| / |f . n|``, and the

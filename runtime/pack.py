@@ -76,7 +76,9 @@ def _refuse_constant(name: str) -> None:
 # Writing
 # ----------------------------------------------------------------------------------------------
 
-def _canonical_json(obj: Any) -> bytes:
+def canonical_json(obj: Any) -> bytes:
+    """Sorted keys, no whitespace, ASCII, no NaN: the same value always gives the same bytes (the pack
+    manifest, the batch's cache keys and records)."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
                       allow_nan=False).encode("utf-8")
 
@@ -145,7 +147,7 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
     full["format"] = FORMAT_NAME
     full["version"] = f"{version[0]}.{version[1]}"
     full["blobs"] = blobs
-    mbytes = _canonical_json(full)
+    mbytes = canonical_json(full)
     header = HEADER.pack(MAGIC, version[0], version[1], 0, len(mbytes), hashlib.sha256(mbytes).digest())
     head = header + mbytes
     head += b"\x00" * ((-len(head)) % ALIGN)

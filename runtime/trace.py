@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from instlod.runtime.embree import thread_pool
-from instlod.runtime.hits import CameraHits, Hits, RawHits, concat_hits, resolve
+from instlod.runtime.hits import CameraHits, Hits, concat_hits, resolve
 from instlod.runtime.traverse import _State, _traverse, _traverse_camera, identify
 
 __all__ = ["trace", "trace_camera", "ray_seeds", "Hits", "CameraHits", "concat_hits", "camera_masks",

@@ -11,16 +11,23 @@ import numpy as np
 REALASSETS = Path(__file__).resolve().parents[2] / "shared" / "realassets"
 
 
-def uv_sphere(n_lat: int = 16, n_lon: int = 32, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """A closed UV sphere: (n, 3) float64 positions, (m, 3) int64 CCW faces (outward)."""
-    verts = [(0.0, radius, 0.0)]
-    for i in range(1, n_lat):
-        th = np.pi * i / n_lat
-        for j in range(n_lon):
-            ph = 2 * np.pi * j / n_lon
-            verts.append((radius * np.sin(th) * np.cos(ph), radius * np.cos(th), radius * np.sin(th) * np.sin(ph)))
-    verts.append((0.0, -radius, 0.0))
-    v = np.array(verts)
+def uv_sphere(n_lat: int = 16, n_lon: int = 32, radius: float = 1.0, center=(0.0, 0.0, 0.0), *,
+              bumps: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The one test sphere: a closed UV sphere about +Y, ``n_lat`` bands of ``n_lon`` quads (poles:
+    fans), every face counter-clockwise seen from outside.
+
+    ``bumps``: each ring vertex's radius is ``radius * (1 + bumps * N(0, 1))`` with normal draws from
+    ``numpy.random.default_rng(seed)`` (real work for a decimator).  Returns (positions (V, 3) float64,
+    faces (F, 3) int64) with V = n_lon (n_lat - 1) + 2 and F = 2 n_lon (n_lat - 1).
+    """
+    th = np.pi * np.arange(1, n_lat) / n_lat
+    ph = 2 * np.pi * np.arange(n_lon) / n_lon
+    r = np.full((n_lat - 1, n_lon), float(radius))
+    if bumps:
+        r = r * (1.0 + bumps * np.random.default_rng(seed).standard_normal((n_lat - 1, n_lon)))
+    ring = np.stack([r * np.sin(th)[:, None] * np.cos(ph), r * np.cos(th)[:, None] * np.ones_like(ph),
+                     r * np.sin(th)[:, None] * np.sin(ph)], axis=-1).reshape(-1, 3)
+    v = np.concatenate([[[0.0, radius, 0.0]], ring, [[0.0, -radius, 0.0]]]) + np.asarray(center, float)
     faces = []
     for j in range(n_lon):
         faces.append((0, 1 + (j + 1) % n_lon, 1 + j))
@@ -35,6 +42,17 @@ def uv_sphere(n_lat: int = 16, n_lon: int = 32, radius: float = 1.0) -> tuple[np
     for j in range(n_lon):
         faces.append((last, r0 + j, r0 + (j + 1) % n_lon))
     return v, np.array(faces, dtype=np.int64)
+
+
+def icosphere(radius: float = 1.0, center=(0.0, 0.0, 0.0), subdivisions: int = 4
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An icosphere with vertex normals (trimesh's): (positions (V, 3) float32, indices (F, 3) uint32,
+    normals (V, 3) float32), counter-clockwise outward."""
+    import trimesh  # noqa: PLC0415
+
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return ((s.vertices + np.asarray(center)).astype(np.float32), s.faces.astype(np.uint32),
+            s.vertex_normals.astype(np.float32))
 
 
 def box(lo=(-1, -1, -1), hi=(1, 1, 1)) -> tuple[np.ndarray, np.ndarray]:

@@ -63,14 +63,19 @@ def test_baked_colour_of_each_face_is_its_lod0_material():
         np.testing.assert_array_equal(mat.texture[r, c], expect.astype(np.uint8))
 
 
-def test_dilation_fills_neighbours_with_the_filled_colour_and_keeps_alpha_zero():
-    img = np.zeros((5, 5, 4))
-    img[2, 2] = (0.2, 0.4, 0.6, 1.0)
-    filled = np.zeros((5, 5), bool)
-    filled[2, 2] = True
-    out = appearance.dilate(img, filled, iterations=4)
-    np.testing.assert_allclose(out[..., :3], np.broadcast_to([0.2, 0.4, 0.6], (5, 5, 3)))
-    assert out[..., 3].sum() == 1.0
+def test_baked_texture_is_dilated_and_keeps_alpha_zero_where_nothing_was_baked():
+    """The re-unwrapped level's texture: uncovered texels take covered colours (no black seams under
+    filtering), and their alpha stays 0."""
+    v, f = box()
+    lod0 = groups_to_level([Group(0, v, f, None, None)], "none")
+    mats = [MaterialData(name="red", base_color_factor=(0.8, 0.2, 0.4, 1.0))]
+    level = LevelData(lod0.positions, lod0.indices, lod0.normals, None, [(0, 0, 12)])
+    _, mat = appearance.bake_level_appearance(level, lod0, mats, size=64, offset=0.01)
+    tex = mat.texture
+    covered = tex[..., 3] > 0
+    assert covered.any() and (~covered).any()
+    assert (tex[~covered, 3] == 0).all()
+    np.testing.assert_array_equal(np.unique(tex[..., :3].reshape(-1, 3), axis=0), [[204, 51, 102]])
 
 
 def test_convex_hull_is_closed_and_outward():

@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from instlod.bake import batch, cache
+from meshes import uv_sphere
+
+from instlod.bake import batch, cache, install, runners
 from instlod.bake.batch import discover, run_batch
 from instlod.bake.load import source_dependencies
 from instlod.bake.pipeline import BakeSettings, bake_file
@@ -32,21 +34,8 @@ PY = sys.executable
 # ----------------------------------------------------------------------------------------------
 
 def sphere(n: int = 10, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(positions (v, 3) float64, faces (f, 3) int64) of a UV sphere, counter-clockwise outward."""
-    th = np.linspace(0, np.pi, n)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, 2 * n, endpoint=False)
-    ring = np.stack([np.sin(th)[:, None] * np.cos(ph), np.sin(th)[:, None] * np.sin(ph),
-                     np.cos(th)[:, None] * np.ones_like(ph)], axis=-1).reshape(-1, 3)
-    pos = np.concatenate([[[0, 0, 1]], ring, [[0, 0, -1]]]) * scale
-    m, rings = len(ph), len(th)
-    j = np.arange(m)
-    faces = [np.stack([np.zeros(m, int), 1 + j, 1 + (j + 1) % m], 1)]
-    for i in range(rings - 1):
-        a, b = 1 + i * m + j, 1 + i * m + (j + 1) % m
-        faces += [np.stack([a, a + m, b + m], 1), np.stack([a, b + m, b], 1)]
-    last, base = len(pos) - 1, 1 + (rings - 1) * m
-    faces.append(np.stack([np.full(m, last), base + (j + 1) % m, base + j], 1))
-    return pos, np.concatenate(faces)
+    """The test sphere (:func:`meshes.uv_sphere`) with n - 1 bands of 2 n quads, radius ``scale``."""
+    return uv_sphere(n - 1, 2 * n, radius=scale)
 
 
 def write_obj(path: Path, scale: float = 1.0, mtllib: str | None = None) -> Path:
@@ -429,9 +418,9 @@ def test_an_upgraded_library_is_named_as_the_reason(tmp_path):
 
 def test_a_dask_worker_with_other_versions_is_refused():
     key = cache.CacheKey("k", "0.1.0", {}, (), 0, {"pymeshlab": "2025.7"})
-    assert batch._version_mismatch({"instlod": "0.1.0", "toolchain": {"pymeshlab": "2025.7"}}, key) == ""
-    assert batch._version_mismatch({"instlod": "0.2.0", "toolchain": {}}, key) == "instlod is 0.2.0, here 0.1.0"
-    assert batch._version_mismatch({"instlod": "0.1.0", "toolchain": {"pymeshlab": "2026.1"}}, key) == \
+    assert runners._version_mismatch({"instlod": "0.1.0", "toolchain": {"pymeshlab": "2025.7"}}, key) == ""
+    assert runners._version_mismatch({"instlod": "0.2.0", "toolchain": {}}, key) == "instlod is 0.2.0, here 0.1.0"
+    assert runners._version_mismatch({"instlod": "0.1.0", "toolchain": {"pymeshlab": "2026.1"}}, key) == \
         "pymeshlab is 2026.1, here 2025.7"
 
 
@@ -513,9 +502,9 @@ def test_clean_stale_removes_old_temp_files_and_abandoned_work_folders(tmp_path)
     starting = out / cache.CACHE_DIR / "work-starting"  # created, not yet locked by its batch
     starting.mkdir()
     (starting / ".lock").write_bytes(b"")
-    live = batch._WorkDir(out)  # held by a running batch
+    live = install.WorkDir(out)  # held by a running batch
     try:
-        assert batch.clean_stale(out, older_than_s=600) == 2
+        assert install.clean_stale(out, older_than_s=600) == 2
         assert not old.exists() and not dead.exists()
         assert fresh.exists() and keep.exists() and live.path.exists() and starting.exists()
     finally:

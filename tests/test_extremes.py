@@ -22,6 +22,8 @@ import math
 import numpy as np
 import pytest
 
+from meshes import uv_sphere
+
 from instlod.bake.pipeline import BakeSettings, bake_file
 from instlod.harness import tradeoff as tr
 from instlod.runtime.camera import Camera
@@ -52,25 +54,6 @@ def write_obj(path, vertices, faces):
     return path
 
 
-def sphere(n_lat=16, n_lon=32, radius=1.0, centre=(0.0, 1.0, 0.0)):
-    """A UV sphere (object space, +Y up), outward counter-clockwise faces."""
-    th = np.linspace(0.0, np.pi, n_lat + 1)
-    ph = np.linspace(0.0, 2 * np.pi, n_lon, endpoint=False)
-    t, p = np.meshgrid(th, ph, indexing="ij")
-    v = np.stack([radius * np.sin(t) * np.cos(p), radius * np.cos(t), radius * np.sin(t) * np.sin(p)], -1)
-    v = v.reshape(-1, 3) + centre
-    f = []
-    for i in range(n_lat):
-        for j in range(n_lon):
-            a, b = i * n_lon + j, i * n_lon + (j + 1) % n_lon
-            c, d = a + n_lon, b + n_lon
-            if i > 0:
-                f.append([a, c, b])
-            if i < n_lat - 1:
-                f.append([b, c, d])
-    return v, np.array(f)
-
-
 def strut(radius, y0, y1, sides=8, segments=40):
     """A thin vertical cylinder (no caps) of ``radius`` from ``y0`` to ``y1``."""
     ys = np.linspace(y0, y1, segments + 1)
@@ -88,7 +71,7 @@ def strut(radius, y0, y1, sides=8, segments=40):
 def mast_mesh():
     """A unit-radius ball on the ground (centre y = 1) with a 2 cm strut from y = 1.8 to 5: the
     decimator's 10 % level erases the strut (its measured error is then the strut's length)."""
-    vs, fs = sphere()
+    vs, fs = uv_sphere(center=(0.0, 1.0, 0.0))
     vc, fc = strut(0.01, 1.8, 5.0)
     return np.concatenate([vs, vc]), np.concatenate([fs, fc + len(vs)])
 

@@ -11,7 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from instlod.bake.atlas import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, dilate, write_atlas_images
+from meshes import icosphere
+
+from instlod.bake.atlas import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, write_atlas_images
+from instlod.bake.texels import dilate
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.runtime.errors import InstlodError, PackFormatError
 from instlod.runtime.pack import load_pack, write_pack
@@ -22,15 +25,6 @@ T = 64  # tile for most tests (fast); one test uses the default 128
 # ----------------------------------------------------------------------------------------------
 # Meshes and packs
 # ----------------------------------------------------------------------------------------------
-
-def sphere(radius=1.0, center=(0.0, 0.0, 0.0), subdivisions=4):
-    """(positions, indices, normals) of an icosphere, counter-clockwise outward."""
-    import trimesh
-
-    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
-    return ((s.vertices + np.asarray(center)).astype(np.float32), s.faces.astype(np.uint32),
-            s.vertex_normals.astype(np.float32))
-
 
 def box(half=(0.5, 0.5, 0.5), center=(0.0, 0.0, 0.0)):
     """(positions, indices, normals) of a box with split vertices and flat normals (24 vertices)."""
@@ -189,7 +183,7 @@ SPHERE_R = 0.8
 
 @pytest.fixture(scope="module")
 def sphere_pack(tmp_path_factory):
-    lod0 = level(sphere(SPHERE_R, SPHERE_C))
+    lod0 = level(icosphere(SPHERE_R, SPHERE_C))
     mat = MaterialData(name="blue", base_color_factor=(0.2, 0.5, 1.0, 1.0))
     return make_pack(tmp_path_factory.mktemp("sphere") / "s.lodpack", lod0, [mat], center=SPHERE_C,
                      radius=SPHERE_R, tile=128)
@@ -214,7 +208,7 @@ MARKER_R = 0.08
 @pytest.fixture(scope="module")
 def marker_pack(tmp_path_factory):
     """Only a small sphere off-centre; the imposter is centred on the origin with radius 1."""
-    lod0 = level(sphere(MARKER_R, MARKER, subdivisions=3))
+    lod0 = level(icosphere(MARKER_R, MARKER, subdivisions=3))
     return make_pack(tmp_path_factory.mktemp("marker") / "m.lodpack", lod0,
                      [MaterialData(base_color_factor=(1.0, 0.0, 0.0, 1.0))], center=np.zeros(3), radius=1.0)
 
@@ -488,7 +482,7 @@ def test_dilate_first_ring_is_the_mean_of_the_filled_neighbours():
 
 
 def test_dilation_never_brings_background_colour(tmp_path):
-    p, i, n = sphere(1.0)
+    p, i, n = icosphere(1.0)
     top = i[p[i].mean(axis=1)[:, 1] >= 0]
     bottom = i[p[i].mean(axis=1)[:, 1] < 0]
     red = MaterialData(name="red", base_color_factor=(1.0, 0.0, 0.0, 1.0))
@@ -522,7 +516,7 @@ def _bake_in_worker(tile):
     tex = np.zeros((4, 4, 4), np.uint8)
     tex[...] = (250, 250, 20, 100)
     lod0 = level(box((0.4, 0.2, 0.3)) + (np.zeros((24, 2), np.float32),),
-                 sphere(0.3, (0.2, 0.3, 0.0), 3) + (np.zeros((642, 2), np.float32),), card(0.5, z=0.1))
+                 icosphere(0.3, (0.2, 0.3, 0.0), 3) + (np.zeros((642, 2), np.float32),), card(0.5, z=0.1))
     mats = [MaterialData(name="a", base_color_factor=(0.8, 0.3, 0.1, 1.0)),
             MaterialData(name="b", base_color_factor=(0.1, 0.6, 0.9, 0.5), alpha_mode="BLEND"),
             MaterialData(name="c", alpha_mode="BLEND", double_sided=True, texture=tex)]
@@ -645,8 +639,8 @@ def test_preview_writes_a_sheet_of_every_level_and_the_atlas(tmp_path):
 
     from instlod.cli.cmd_preview import command
 
-    lod0 = level(sphere(0.5, subdivisions=3))
-    lod1 = level(sphere(0.5, subdivisions=1))
+    lod0 = level(icosphere(0.5, subdivisions=3))
+    lod1 = level(icosphere(0.5, subdivisions=1))
     make_pack(tmp_path / "p.lodpack", lod0, [MaterialData(base_color_factor=(1.0, 0.5, 0.0, 1.0))],
               center=np.zeros(3), radius=0.5, tile=32, levels=[lod1])
     out = tmp_path / "sheet.png"

@@ -98,8 +98,17 @@ print("ok")
 
 
 def test_regular_wheel_holds_every_part_and_imports_from_its_install(tmp_path):
+    # Built from a copy of the tracked files: setuptools writes build/ beside the sources.
+    import shutil  # noqa: PLC0415
+
+    files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
+    src = tmp_path / "src"
+    for rel in filter(None, files.decode().split("\0")):
+        (src / rel).parent.mkdir(parents=True, exist_ok=True)
+        if (ROOT / rel).is_file():
+            shutil.copy2(ROOT / rel, src / rel)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
-                    "-w", str(tmp_path), str(ROOT)], check=True)
+                    "-w", str(tmp_path), str(src)], check=True)
     wheel = next(tmp_path.glob("instlod-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     assert {"instlod/__init__.py", "instlod/runtime/pack.py", "instlod/runtime/__init__.py",
