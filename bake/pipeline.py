@@ -2,7 +2,7 @@
 
 One driver (:func:`bake_file`) calls the stages in order and states each exit condition:
 load (:mod:`instlod.bake.load`) -> levels (:func:`build_levels`: decimate + measure, stopping when a
-level would not reduce or would exceed ``max_error``) -> imposter (:mod:`instlod.bake.atlas`) ->
+level would not reduce or would exceed ``error_max_rel``) -> imposter (:mod:`instlod.bake.atlas`) ->
 write (:func:`write_source_pack`, atomic and deterministic).
 """
 from __future__ import annotations
@@ -35,9 +35,9 @@ class BakeSettings:
     """Everything that changes a pack's bytes (and so the cache key).
 
     ratios : triangle fractions of LOD0 for LOD1, LOD2, ... (strictly decreasing, in (0, 1)).
-    max_error : if set, ignore ``ratios``: halve the triangle count level after level while the measured
-        error_max stays <= max_error * bounding-sphere radius (a relative, unitless number).
-    imposter, imposter_tile : bake the 8x2-view atlas, tiles of ``imposter_tile`` texels a side.
+    error_max_rel : if set, ignore ``ratios``: halve the triangle count level after level while the measured
+        error_max stays <= error_max_rel * bounding-sphere radius (a relative, unitless number).
+    imposter, imposter_tile_px : bake the 8x2-view atlas, tiles of ``imposter_tile_px`` texels a side.
     hausdorff_samples : face samples each way for the measured error (vertices and edges are added).
     reunwrap : for textured sources, "auto": each reduced level is decimated twice, keeping UVs and on
         positions alone; the positions-only level (re-unwrapped with xatlas, LOD0's colour baked onto it)
@@ -50,9 +50,9 @@ class BakeSettings:
     """
 
     ratios: tuple[float, ...] = (0.5, 0.1)
-    max_error: float | None = None
+    error_max_rel: float | None = None
     imposter: bool = True
-    imposter_tile: int = 128
+    imposter_tile_px: int = 128
     hausdorff_samples: int = 30_000
     reunwrap: str = "auto"
     hull: bool = False
@@ -63,15 +63,15 @@ class BakeSettings:
         object.__setattr__(self, "ratios", r)
         if any(not (0.0 < x < 1.0) for x in r) or any(b >= a for a, b in zip(r, r[1:])):
             raise InputError(f"--ratios must be strictly decreasing numbers in (0, 1), not {list(r)}")
-        if self.max_error is not None and not (0.0 < self.max_error < 10.0 and math.isfinite(self.max_error)):
-            raise InputError(f"--max-error must be a number in (0, 10) (relative to the bounding-sphere "
-                             f"radius), not {self.max_error}")
+        if self.error_max_rel is not None and not (0.0 < self.error_max_rel < 10.0 and math.isfinite(self.error_max_rel)):
+            raise InputError(f"--error-max-rel must be a number in (0, 10) (relative to the bounding-sphere "
+                             f"radius), not {self.error_max_rel}")
         if self.reunwrap not in ("auto", "always", "never"):
             raise InputError(f"--reunwrap must be auto, always or never, not {self.reunwrap!r}")
         if not (16 <= self.baked_texture_px <= 8192):
             raise InputError(f"--baked-texture-px must be between 16 and 8192, not {self.baked_texture_px}")
-        if not (8 <= self.imposter_tile <= 2048):
-            raise InputError(f"--imposter-tile must be between 8 and 2048 texels, not {self.imposter_tile}")
+        if not (8 <= self.imposter_tile_px <= 2048):
+            raise InputError(f"--imposter-tile-px must be between 8 and 2048 texels, not {self.imposter_tile_px}")
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -173,13 +173,13 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
     lod0_data = groups_to_level(groups, "source")
     levels = [BuiltLevel(groups, lod0_data, LevelError(0.0, 0.0, 0), 1.0)]
     n0 = _triangles(groups)
-    if settings.max_error is not None:
+    if settings.error_max_rel is not None:
         ladder = []
         r = 0.5
         while r * n0 >= MIN_TRIANGLES and len(ladder) < 30:
             ladder.append(r)
             r /= 2
-        limit = settings.max_error * radius
+        limit = settings.error_max_rel * radius
     else:
         ladder = list(settings.ratios)
         limit = math.inf
@@ -358,9 +358,9 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
 
         t = time.perf_counter()
         imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),
-                                 radius=bounds["radius"], tile=settings.imposter_tile)
+                                 radius=bounds["radius"], tile=settings.imposter_tile_px)
         seconds["imposter"] = time.perf_counter() - t
-        say("imposter", seconds["imposter"], f"16 views, {settings.imposter_tile} px tiles")
+        say("imposter", seconds["imposter"], f"16 views, {settings.imposter_tile_px} px tiles")
 
     t = time.perf_counter()
     source = {"name": src.name, "sha256": file_sha256(src)}

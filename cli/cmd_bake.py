@@ -26,12 +26,12 @@ def _ratios(ctx, param, value):
                    "Default: <input stem>.lodpack in the current folder.")
 @click.option("--ratios", callback=_ratios, default=None,
               help="Triangle fractions of LOD0 for LOD1, LOD2... [default: 0.5,0.1]")
-@click.option("--max-error", type=float, default=None,
+@click.option("--error-max-rel", type=float, default=None,
               help="Instead of --ratios: halve the triangles per level while the measured error stays "
                    "within this fraction of the bounding-sphere radius (e.g. 0.01 = 1 %).")
 @click.option("--imposter/--no-imposter", default=True, show_default=True, help="Bake the 8x2-view imposter atlas.")
-@click.option("--imposter-tile", type=int, default=128, show_default=True, help="Imposter tile size, texels a side.")
-@click.option("--samples", "hausdorff_samples", type=int, default=30_000, show_default=True,
+@click.option("--imposter-tile-px", type=int, default=128, show_default=True, help="Imposter tile size, texels a side.")
+@click.option("--error-samples", "hausdorff_samples", type=int, default=30_000, show_default=True,
               help="Face samples each way for the measured Hausdorff error.")
 @click.option("--reunwrap", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
               help="Re-unwrap reduced levels with xatlas and bake LOD0's colour onto them: where their UVs "
@@ -44,7 +44,7 @@ def _ratios(ctx, param, value):
 @click.option("--scheduler", default=None, help="Run the batch on a Dask cluster, e.g. tcp://HOST:PORT.")
 @click.option("--json", "as_json", is_flag=True, help="Print a machine-readable summary on stdout.")
 @click.option("-q", "--quiet", is_flag=True, help="No progress lines.")
-def command(inputs, output, ratios, max_error, imposter, imposter_tile, hausdorff_samples, reunwrap, hull,
+def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, hausdorff_samples, reunwrap, hull,
             baked_texture_px, jobs, force, scheduler, as_json, quiet):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
     from instlod.cli.main import require_bake_extra  # noqa: PLC0415
@@ -52,7 +52,7 @@ def command(inputs, output, ratios, max_error, imposter, imposter_tile, hausdorf
     require_bake_extra("bake")
     from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
 
-    kwargs = dict(max_error=max_error, imposter=imposter, imposter_tile=imposter_tile,
+    kwargs = dict(error_max_rel=error_max_rel, imposter=imposter, imposter_tile_px=imposter_tile_px,
                   hausdorff_samples=hausdorff_samples, reunwrap=reunwrap, hull=hull,
                   baked_texture_px=baked_texture_px)
     if ratios is not None:

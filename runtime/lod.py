@@ -213,7 +213,7 @@ class LodSettings:
     hysteresis : band around every boundary, as a fraction of it (0.1 = 10 %), inside which an instance
         keeps its level.
     distances : ascending world-unit thresholds (distance mode).
-    move_threshold : re-select only after the camera moved this far (world units) since the last
+    move_threshold_world : re-select only after the camera moved this far (world units) since the last
         selection...
     turn_threshold_deg : ...or turned by this many degrees (or changed resolution, field of view or
         projection).
@@ -228,7 +228,7 @@ class LodSettings:
     imposter_px: float = 16.0
     hysteresis: float = 0.1
     distances: tuple = ()
-    move_threshold: float = 1.0
+    move_threshold_world: float = 1.0
     turn_threshold_deg: float = 2.0
     frustum_cull: bool = False
     card_turn_deg: float = 5.0
@@ -248,8 +248,8 @@ class LodSettings:
             raise ValueError("lod mode 'distance' needs a non-empty list of distances")
         if any(not (math.isfinite(x) and x >= 0) for x in d) or any(b <= a for a, b in zip(d, d[1:])):
             raise ValueError(f"distances must be strictly increasing finite numbers >= 0, not {list(d)}")
-        if not (self.move_threshold >= 0 and self.turn_threshold_deg >= 0 and self.card_turn_deg >= 0):
-            raise ValueError("move_threshold, turn_threshold_deg and card_turn_deg must be >= 0")
+        if not (self.move_threshold_world >= 0 and self.turn_threshold_deg >= 0 and self.card_turn_deg >= 0):
+            raise ValueError("move_threshold_world, turn_threshold_deg and card_turn_deg must be >= 0")
 
 
 @dataclass(frozen=True)

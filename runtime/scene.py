@@ -271,7 +271,7 @@ class Scene:
         pos, fwd, key, s = self._last_view
         if key != camera.key() or s != settings:
             return True
-        if np.linalg.norm(camera.position - pos) > settings.move_threshold:
+        if np.linalg.norm(camera.position - pos) > settings.move_threshold_world:
             return True
         cosang = float(np.clip(camera.forward @ fwd, -1.0, 1.0))
         return math.degrees(math.acos(cosang)) > settings.turn_threshold_deg
@@ -306,7 +306,7 @@ class Scene:
     def update(self, camera, settings: LodSettings | None = None, *, force: bool = False) -> dict:
         """Select levels for ``camera`` and rebuild what changed, in one step.
 
-        Re-selects only if the camera moved more than ``settings.move_threshold`` or turned more than
+        Re-selects only if the camera moved more than ``settings.move_threshold_world`` or turned more than
         ``settings.turn_threshold_deg`` since the last selection (or its lens, resolution or the
         settings changed), or ``force``.  Returns this update's figures: ``reselected``, ``update_s``
         (selection), ``build_s`` (embree building, including the one-time preparation of the scene on

@@ -24,7 +24,7 @@ _TOP_KEYS = {"up", "packs", "instances", "camera", "lod", "terrain", "arrangemen
 _GROUP_KEYS = {"pack", "positions", "positions_file", "yaw_deg", "yaw_deg_file", "scale", "scale_file",
                "on_terrain", "terrain_offset", "name", "comment"}
 _CAMERA_KEYS = {"position", "look_at", "up", "fov_y_deg", "width", "height", "projection", "half_height"}
-_LOD_KEYS = {"mode", "error_px", "imposter_px", "hysteresis", "distances", "move_threshold",
+_LOD_KEYS = {"mode", "error_px", "imposter_px", "hysteresis", "distances", "move_threshold_world",
              "turn_threshold_deg", "frustum_cull", "card_turn_deg"}
 _TERRAIN_KEYS = {"heights", "heights_file", "origin", "spacing", "stride", "color"}
 _RENDER_KEYS = {"samples", "ambient", "sun_elevation_deg", "sun_azimuth_deg"}
@@ -245,7 +245,7 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
 
     lod_doc = rd.obj(doc.get("lod", {}), "lod", _LOD_KEYS)
     kw = {}
-    for key in ("error_px", "imposter_px", "hysteresis", "move_threshold", "turn_threshold_deg", "card_turn_deg"):
+    for key in ("error_px", "imposter_px", "hysteresis", "move_threshold_world", "turn_threshold_deg", "card_turn_deg"):
         if key in lod_doc:
             kw[key] = float(rd.number(lod_doc[key], f"lod.{key}"))
     if "mode" in lod_doc:

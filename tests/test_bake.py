@@ -88,7 +88,7 @@ def test_mesh_too_small_to_reduce_gets_one_level(tmp_path):
 
 
 def test_max_error_mode_keeps_levels_within_the_target(sphere_obj, tmp_path):
-    s = bake_file(sphere_obj, tmp_path / "e.lodpack", BakeSettings(imposter=False, max_error=0.02,
+    s = bake_file(sphere_obj, tmp_path / "e.lodpack", BakeSettings(imposter=False, error_max_rel=0.02,
                                                                    hausdorff_samples=20_000))
     pack = load_pack(tmp_path / "e.lodpack")
     assert len(pack.levels) >= 3

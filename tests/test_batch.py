@@ -18,7 +18,7 @@ from click.testing import CliRunner
 
 from meshes import uv_sphere
 
-from instlod.bake import batch, cache, install, runners
+from instlod.bake import cache, install, runners
 from instlod.bake.batch import discover, run_batch
 from instlod.bake.load import source_dependencies
 from instlod.bake.pipeline import BakeSettings, bake_file
@@ -623,7 +623,7 @@ def test_cli_batch_prints_json_and_exits_6_on_a_failure(tmp_path):
     write_obj(tmp_path / "a.obj")
     (tmp_path / "bad.stl").write_bytes(b"\0" * 30)
     res = CliRunner().invoke(main, ["bake", str(tmp_path), "-o", str(tmp_path / "out") + "/", "--no-imposter",
-                                    "--samples", "2000", "-j", "2", "--json"])
+                                    "--error-samples", "2000", "-j", "2", "--json"])
     assert res.exit_code == 6, res.output
     doc = json.loads(res.stdout)
     assert {Path(a["source"]).name: a["status"] for a in doc["assets"]} == {"a.obj": "ok", "bad.stl": "failed"}

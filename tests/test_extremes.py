@@ -38,7 +38,7 @@ DEPTH_RTOL = 1e-5
 #: Colour tolerance (linear RGB) of that check.
 COLOUR_ATOL = 2e-3
 #: Every update re-selects (move and turn thresholds are world units and degrees: zero here).
-EAGER = dict(move_threshold=0.0, turn_threshold_deg=0.0)
+EAGER = dict(move_threshold_world=0.0, turn_threshold_deg=0.0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -82,9 +82,9 @@ def packs(tmp_path_factory):
     v, f = mast_mesh()
     src = write_obj(d / "mast.obj", v, f)
     tri = write_obj(d / "tri.obj", [[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 1.0, 0.0]], [[0, 1, 2]])
-    bake_file(src, d / "mast.lodpack", BakeSettings(imposter=True, imposter_tile=64))
+    bake_file(src, d / "mast.lodpack", BakeSettings(imposter=True, imposter_tile_px=64))
     bake_file(src, d / "lod0.lodpack", BakeSettings(imposter=False, ratios=()))
-    bake_file(tri, d / "tri.lodpack", BakeSettings(imposter=True, imposter_tile=32))
+    bake_file(tri, d / "tri.lodpack", BakeSettings(imposter=True, imposter_tile_px=32))
     return {"mast": load_pack(d / "mast.lodpack"), "lod0": load_pack(d / "lod0.lodpack"),
             "tri": load_pack(d / "tri.lodpack")}
 

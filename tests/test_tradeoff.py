@@ -151,9 +151,9 @@ def test_the_camera_path_dollies_forward_and_yaws():
 
 
 def test_a_setting_of_budget_0_is_full_detail():
-    base = LodSettings(error_px=1.0, imposter_px=16.0, move_threshold=3.0)
+    base = LodSettings(error_px=1.0, imposter_px=16.0, move_threshold_world=3.0)
     ref = tr.Setting(0.0, 32.0, 0.1).lod(base)
-    assert ref.mode == "full" and ref.move_threshold == 3.0
+    assert ref.mode == "full" and ref.move_threshold_world == 3.0
     lod = tr.Setting(2.0, 8.0, 0.2).lod(LodSettings(mode="distance", distances=(5.0,)))
     assert (lod.mode, lod.error_px, lod.imposter_px, lod.hysteresis) == ("error", 2.0, 8.0, 0.2)
     with pytest.raises(ValueError, match="error_px must be a finite number >= 0, not -1"):

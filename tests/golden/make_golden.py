@@ -22,7 +22,7 @@ def main():
     v, f = box((0, 0, 0), (1, 2, 1))
     src = write_obj(HERE / "box.obj", v, f)
     try:
-        bake_file(src, HERE / "v1.1-box.lodpack", BakeSettings(imposter_tile=16, hausdorff_samples=1000))
+        bake_file(src, HERE / "v1.1-box.lodpack", BakeSettings(imposter_tile_px=16, hausdorff_samples=1000))
     finally:
         src.unlink()
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from packs import box_pack, box_scene_file
+from packs import box_scene_file
 
 from instlod.cli.main import main
 from instlod.runtime.scenefile import load_scene_file

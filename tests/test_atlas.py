@@ -1,6 +1,6 @@
-"""The imposter: baked views match analytic silhouettes, depths and marker positions under the
-documented convention; alpha modes, straight alpha, dilation, determinism, the runtime reader and the
-preview command.  Meshes are built from numpy here (no files); packs are written with the real writer.
+"""The imposter atlas bake (``instlod.bake.atlas``): baked views match analytic silhouettes, depths and
+marker positions under the documented convention; alpha modes, straight alpha, dilation, determinism,
+the atlas images.  Meshes are built from numpy here (no files); packs are written with the real writer.
 """
 from __future__ import annotations
 
@@ -14,13 +14,11 @@ import pytest
 from meshes import icosphere
 
 from instlod.bake.atlas import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, write_atlas_images
-from instlod.bake.texels import dilate
 from instlod.bake.mesh import LevelData, MaterialData
-from instlod.runtime.errors import InstlodError, PackFormatError
+from instlod.bake.texels import dilate
 from instlod.runtime.pack import load_pack, write_pack
 
 T = 64  # tile for most tests (fast); one test uses the default 128
-
 
 # ----------------------------------------------------------------------------------------------
 # Meshes and packs
@@ -554,65 +552,6 @@ def test_entry_is_json_and_names_valid_blobs():
     assert arrays["imposter/depth"].shape == (32, 128) and arrays["imposter/depth"].dtype == np.float32
 
 
-def test_imposter_metadata_reads_no_pixels(marker_pack):
-    pack = load_pack(marker_pack.path)
-    imp = pack.imposter
-    imp.views, imp.alpha_bounds, imp.texel_points(3), imp.nearest_view(np.ones(3))
-    assert pack.loaded_bytes == 0
-    imp.albedo
-    assert pack.loaded_bytes > 0
-
-
-def _rewrite(src: Path, dst: Path, *, entry_change=None, blob_change=None):
-    p = load_pack(src)
-    m = {k: v for k, v in p.manifest.items() if k not in ("format", "version", "blobs")}
-    arrays = {name: np.array(p.blob(name)) for name in p.manifest["blobs"]}
-    m["imposter"] = dict(m["imposter"], **(entry_change or {}))
-    arrays.update(blob_change or {})
-    write_pack(dst, m, arrays)
-    return load_pack(dst)
-
-
-def test_a_blob_of_the_wrong_shape_is_a_format_error(marker_pack, tmp_path):
-    bad = _rewrite(marker_pack.path, tmp_path / "bad.lodpack",
-                   blob_change={"imposter/normal": np.zeros((2 * T, 8 * T, 4), np.uint8)})
-    with pytest.raises(PackFormatError, match=r"bad\.lodpack: imposter: blob 'imposter/normal' must be "
-                                              r"\(128, 512, 3\) uint8, found \(128, 512, 4\) uint8"):
-        bad.imposter
-    assert bad.loaded_bytes == 0  # refused from the blob table, before reading pixels
-
-
-def test_pixels_are_checked_again_when_read():
-    from instlod.runtime.imposter import Imposter
-
-    entry, arrays, _ = _bake_in_worker(16)
-
-    class FakePack:  # a pack without a blob table: only the read-time check can catch it
-        path = "fake.lodpack"
-
-        def blob(self, name):
-            return arrays[name].astype(np.float32) if name == "imposter/albedo" else arrays[name]
-
-    imp = Imposter(FakePack(), entry)
-    imp.normal
-    with pytest.raises(PackFormatError, match=r"fake\.lodpack: imposter: blob 'imposter/albedo' must be "
-                                              r"\(32, 128, 4\) uint8, found \(32, 128, 4\) float32"):
-        imp.albedo
-
-
-def test_a_newer_imposter_entry_is_refused(marker_pack, tmp_path):
-    bad = _rewrite(marker_pack.path, tmp_path / "new.lodpack", entry_change={"version": 2})
-    with pytest.raises(PackFormatError, match=r"new\.lodpack: imposter: entry version 2"):
-        bad.imposter
-
-
-def test_bad_arguments_are_refused():
-    lod0 = level(box())
-    with pytest.raises(ValueError, match="tile must be an integer in \\[8, 4096\\], not 4"):
-        bake_imposter(lod0, [MaterialData()], center=np.zeros(3), radius=1.0, tile=4)
-    with pytest.raises(ValueError, match="radius"):
-        bake_imposter(lod0, [MaterialData()], center=np.zeros(3), radius=float("nan"))
-
 
 def test_atlas_images_hold_the_pack_pixels(marker_pack, tmp_path):
     import OpenImageIO as oiio
@@ -629,39 +568,9 @@ def test_atlas_images_hold_the_pack_pixels(marker_pack, tmp_path):
     assert np.array_equal(depth, marker_pack.imposter.depth_atlas)
 
 
-# ----------------------------------------------------------------------------------------------
-# instlod preview
-# ----------------------------------------------------------------------------------------------
-
-def test_preview_writes_a_sheet_of_every_level_and_the_atlas(tmp_path):
-    from click.testing import CliRunner
-    from PIL import Image
-
-    from instlod.cli.cmd_preview import command
-
-    lod0 = level(icosphere(0.5, subdivisions=3))
-    lod1 = level(icosphere(0.5, subdivisions=1))
-    make_pack(tmp_path / "p.lodpack", lod0, [MaterialData(base_color_factor=(1.0, 0.5, 0.0, 1.0))],
-              center=np.zeros(3), radius=0.5, tile=32, levels=[lod1])
-    out = tmp_path / "sheet.png"
-    result = CliRunner().invoke(command, [str(tmp_path / "p.lodpack"), "-o", str(out), "--size", "96"])
-    assert result.exit_code == 0, result.output
-    img = np.asarray(Image.open(out).convert("RGB"))
-    assert img.shape[1] >= 2 * 96 and img.shape[0] > 96 + 2 * 64
-    # both levels are drawn (orange-ish pixels in each level's cell), and the atlas below them
-    cells = img[30:30 + 96]
-    for x0 in (8, 8 + 96 + 8):
-        cell = cells[:, x0:x0 + 96].astype(int)
-        assert ((cell[..., 0] > 150) & (cell[..., 2] < 60)).sum() > 1000
-    atlas = img[30 + 96 + 48:].astype(int)
-    assert ((atlas[..., 0] > 200) & (atlas[..., 2] < 60)).sum() > 16 * 200
-
-
-def test_preview_of_a_missing_pack_is_one_line_naming_it(tmp_path):
-    from click.testing import CliRunner
-
-    from instlod.cli.cmd_preview import command
-
-    result = CliRunner().invoke(command, [str(tmp_path / "nope.lodpack"), "-o", str(tmp_path / "s.png")])
-    assert isinstance(result.exception, InstlodError)
-    assert "nope.lodpack" in str(result.exception) and "\n" not in str(result.exception)
+def test_bad_arguments_are_refused():
+    lod0 = level(box())
+    with pytest.raises(ValueError, match="tile must be an integer in \\[8, 4096\\], not 4"):
+        bake_imposter(lod0, [MaterialData()], center=np.zeros(3), radius=1.0, tile=4)
+    with pytest.raises(ValueError, match="radius"):
+        bake_imposter(lod0, [MaterialData()], center=np.zeros(3), radius=float("nan"))

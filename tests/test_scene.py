@@ -173,7 +173,7 @@ def test_levels_and_atlases_are_read_only_once_used_and_culled_instances_cost_no
 def test_reselection_waits_until_the_camera_moves_or_turns_past_a_threshold(box):
     sc = Scene()
     sc.add_group(box, grid_positions(4, 3.0))
-    lod = LodSettings(move_threshold=1.0, turn_threshold_deg=2.0)
+    lod = LodSettings(move_threshold_world=1.0, turn_threshold_deg=2.0)
     cam = Camera.look_at([-5, -5, 2], [5, 5, 0])
     assert sc.update(cam, lod)["reselected"]
     assert not sc.update(Camera.look_at([-5.5, -5, 2], [4.5, 5, 0]), lod)["reselected"]  # moved 0.5
