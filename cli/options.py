@@ -9,7 +9,7 @@ import click
 
 #: The runtime's arrangements (``instlod.runtime.scene.ARRANGEMENTS``; a test keeps the two equal, so
 #: that this module need not import the runtime at start-up).
-ARRANGEMENTS = ("combined", "flat", "instanced")
+ARRANGEMENTS = ("native", "combined", "flat", "instanced")
 
 threads = click.option(
     "--threads", type=click.IntRange(1, 1024), default=None,
@@ -17,7 +17,8 @@ threads = click.option(
 
 arrangement = click.option(
     "--arrangement", type=click.Choice(ARRANGEMENTS), default=None,
-    help="How instances are arranged for tracing [default: the scene file's, else combined].")
+    help="How instances are traced: native (the compiled tracer) or an embreex arrangement "
+         "[default: the scene file's, else native where it is built, else combined].")
 
 as_json = click.option("--json", "as_json", is_flag=True,
                        help="Print a machine-readable JSON document on stdout (schema in docs/cli.md).")

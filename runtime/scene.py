@@ -14,13 +14,17 @@ import time
 
 import numpy as np
 
-from instlod.runtime.arrangement import ARRANGEMENTS, CARD_REACH, Arrangement, PeeledArrangement
+from instlod.runtime import native
+from instlod.runtime.arrangement import CARD_REACH, Arrangement, PeeledArrangement
 from instlod.runtime.embree import default_threads
 from instlod.runtime.lod import (LodSettings, PackLevels, check_rotations, frustum_visible, select_levels,
                                  up_rotation, up_vector, yaw_matrices)
 from instlod.runtime.pack import Pack
 from instlod.runtime.render import render
-from instlod.runtime.trace import trace
+from instlod.runtime.trace import occluded, trace
+
+#: Arrangements: the compiled tracer, then the embreex ones (:mod:`instlod.runtime.arrangement`).
+ARRANGEMENTS = ("native", "combined", "flat", "instanced")
 
 #: float32 unit roundoff.
 _F32_EPS = 2.0 ** -23
@@ -125,8 +129,10 @@ class Scene:
     Parameters
     ----------
     up : world up axis, ``"+Z"`` (default), ``"+Y"``, ``"+X"`` or negated.
-    arrangement : ``"combined"`` (default), ``"flat"`` or ``"instanced"`` (see
-        :mod:`instlod.runtime.arrangement`).
+    arrangement : ``"native"``: the compiled two-level tracer (:mod:`instlod.runtime.native`), the
+        default wherever it is built; ``"combined"``, ``"flat"`` or ``"instanced"``: the embreex
+        arrangements (:mod:`instlod.runtime.arrangement`; ``"combined"`` is the default where the
+        compiled tracer is not available, which is said once on stderr).  None: the default.
     deep_min_triangles : in ``"combined"``, mesh levels with at least this many triangles are traced
         through shared object-space blocks; lighter ones are flattened into chunks.
     chunk_instances : target number of instances per chunk cell.
@@ -134,11 +140,20 @@ class Scene:
     origin : (3,) float64 world local origin; default the centre of the instances' box.
     """
 
-    def __init__(self, *, up: str = "+Z", arrangement: str = "combined", deep_min_triangles: int = 1024,
+    def __init__(self, *, up: str = "+Z", arrangement: str | None = None, deep_min_triangles: int = 1024,
                  chunk_instances: int = 2048, threads: int | None = None, origin=None):
         up_vector(up)  # validates
+        if arrangement is None:
+            ok, why = native.available()
+            arrangement = "native" if ok else "combined"
+            if not ok:
+                native.warn_once(why)
         if arrangement not in ARRANGEMENTS:
             raise ValueError(f"arrangement must be one of {ARRANGEMENTS}, not {arrangement!r}")
+        if arrangement == "native":
+            ok, why = native.available()
+            if not ok:
+                raise native.NativeError(f"arrangement 'native' is not available here: {why}")
         self.up = up
         self.arrangement = arrangement
         self.threads = threads or default_threads()
@@ -146,7 +161,8 @@ class Scene:
         self.terrain = None
         self._origin_given = None if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
         self._final = False
-        self._backend = PeeledArrangement(self, arrangement, deep_min_triangles, chunk_instances)
+        self._backend = (native.NativeArrangement(self) if arrangement == "native" else
+                         PeeledArrangement(self, arrangement, deep_min_triangles, chunk_instances))
         self._last_view = None           # (position, forward, key, settings) of the last selection
         self.settings: LodSettings | None = None
         self.last_update: dict = {}
@@ -237,12 +253,9 @@ class Scene:
                 g.card_hi = np.zeros((g.n, 3), np.float32)
             lo_all.append(g.reach_lo)
             hi_all.append(g.reach_hi)
-        self._backend.prepare()
         lo = np.concatenate(lo_all) if lo_all else np.zeros((0, 3))
         hi = np.concatenate(hi_all) if hi_all else np.zeros((0, 3))
         del lo_all, hi_all
-        for g in self.groups:
-            del g.reach_lo, g.reach_hi
         if self.terrain is not None:
             t_lo, t_hi = self.terrain.bounds()
             lo = np.concatenate([lo, (t_lo - self._origin)[None]])
@@ -255,6 +268,9 @@ class Scene:
         # Offsets and margins (scene-relative units): float32 steps at the scene's magnitude.
         self._eps = 8.0 * _F32_EPS * self._extent
         self._margin = 8.0 * self._eps
+        self._backend.prepare()
+        for g in self.groups:
+            del g.reach_lo, g.reach_hi
         if self.terrain is not None:
             self._backend.prepare_terrain(self.terrain, self._terrain_frame)
         self._final = True
@@ -367,6 +383,13 @@ class Scene:
         """
         return trace(self.arrangement_snapshot(), origins, directions, t_max=t_max, seeds=seeds,
                      threads=threads or self.threads, attributes=attributes)
+
+    def occluded(self, origins, directions, t_max, *, seeds=None, threads: int | None = None) -> np.ndarray:
+        """Line of sight: (n,) bool, True where something lies on the ray within ``t_max`` (world units;
+        (n,) or a number).  Rays as :meth:`trace`'s; an occlusion query is cheaper than a trace (it
+        stops at the first hit).  A viewshed is ``~occluded(eye, target - eye, |target - eye|)``."""
+        return occluded(self.arrangement_snapshot(), origins, directions, t_max, seeds=seeds,
+                        threads=threads or self.threads)
 
     def render(self, camera, **kwargs):
         """Render ``camera`` (updating the selection first); see :func:`instlod.runtime.render.render`."""

@@ -139,8 +139,8 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         parse_up(up)
     except ValueError as err:
         raise rd.fail(str(err)) from None
-    arr = arrangement or doc.get("arrangement", "combined")
-    if arr not in ARRANGEMENTS:
+    arr = arrangement or doc.get("arrangement")
+    if arr is not None and arr not in ARRANGEMENTS:
         raise rd.fail(f"arrangement must be one of {', '.join(ARRANGEMENTS)}, not {arr!r}")
 
     packs_doc = doc.get("packs")

@@ -11,16 +11,53 @@ from __future__ import annotations
 import numpy as np
 
 from instlod.runtime.embree import thread_pool
-from instlod.runtime.hits import CameraHits, Hits, concat_hits, resolve
+from instlod.runtime.hits import CameraHits, Hits, RawHits, concat_hits, resolve
 from instlod.runtime.traverse import _State, _traverse, _traverse_camera, identify
 
-__all__ = ["trace", "trace_camera", "ray_seeds", "Hits", "CameraHits", "concat_hits", "camera_masks",
+__all__ = ["trace", "trace_camera", "occluded", "ray_seeds", "Hits", "CameraHits", "concat_hits", "camera_masks",
            "screen_rects", "rect_mask"]
 
 
 def _resolve(arr, st, o_rel, d, attributes):
     terrain_color = arr.terrain.terrain.color if arr.terrain is not None else None
     return resolve(arr.groups, arr.up, arr.origin, terrain_color, identify(arr, st), o_rel, d, attributes)
+
+
+def _native(arr) -> bool:
+    return getattr(arr, "kind", None) == "native"
+
+
+#: Rays per call of the compiled tracer (bounds the memory of one call; its threads share each call).
+NATIVE_BATCH_RAYS = 1 << 18
+
+
+def _native_camera(arr, camera, *, get_off, seeds, threads, t_max, consume, batch_rays, attributes):
+    """trace_camera with the compiled tracer: every pixel, in 4 x 4 tiles (coherent packets)."""
+    w, h = camera.width, camera.height
+    ty, tx = np.divmod(np.arange(h * w, dtype=np.int64), w)
+    order = np.lexsort((tx % 4, ty % 4, tx // 4, ty // 4))
+    pixels = order.astype(np.int64)  # pixel indices, tile by tile
+    s = int(np.asarray(get_off(pixels[:1])).shape[-2])
+    per = max(16, (max(batch_rays, 16 * s) // s) // 16 * 16)
+    results = []
+    for i in range(0, pixels.size, per):
+        px = pixels[i:i + per]
+        o, d = camera.rays(np.asarray(get_off(px), dtype=np.float64), px)
+        n = o.shape[0]
+        tmax = np.full(n, np.inf) if t_max is None else np.full(n, float(t_max))
+        raw = arr.trace_raw(o, d, tmax, ray_seeds(px, s, seeds), threads)
+        hits = resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, o - arr.origin, d, attributes)
+        if consume is not None:
+            consume(px, s, hits)
+        else:
+            results.append(hits)
+    if consume is not None:
+        return None
+    if not results:
+        raw = RawHits.misses(0)
+        results = [resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, np.zeros((0, 3)),
+                           np.zeros((0, 3)), attributes)]
+    return CameraHits(pixels, s, concat_hits(results))
 
 
 def ray_seeds(pixels: np.ndarray, samples: int, seeds=None) -> np.ndarray:
@@ -95,15 +132,19 @@ def trace_camera(arr, camera, *, offsets=None, seeds=None, threads: int = 1, t_m
 
     Returns
     -------
-    :class:`CameraHits`, or None with ``consume``.
+    :class:`CameraHits`, or None with ``consume``.  (The compiled tracer shoots every pixel, tile by
+    tile; the embreex one only the pixels some box can cover, in row order.)
     """
-    flat, deep, terrain, rect_c, order = camera_masks(arr, camera)
-    pixels = np.flatnonzero(flat | deep | terrain)
     if callable(offsets):
         get_off = offsets
     else:
         off0 = np.array([[0.5, 0.5]]) if offsets is None else np.asarray(offsets, dtype=np.float64)
         get_off = lambda px: np.broadcast_to(off0, (px.size,) + off0.shape)  # noqa: E731
+    if _native(arr):
+        return _native_camera(arr, camera, get_off=get_off, seeds=seeds, threads=threads, t_max=t_max,
+                              consume=consume, batch_rays=max(batch_rays, NATIVE_BATCH_RAYS), attributes=attributes)
+    flat, deep, terrain, rect_c, order = camera_masks(arr, camera)
+    pixels = np.flatnonzero(flat | deep | terrain)
     s = int(np.asarray(get_off(pixels[:1] if pixels.size else np.zeros(1, np.int64))).shape[-2])
     per = max(1, min(batch_rays // s, -(-pixels.size // max(threads, 1))))
     batches = [pixels[i:i + per] for i in range(0, pixels.size, per)]
@@ -191,6 +232,47 @@ def rect_mask(camera, lo: np.ndarray, hi: np.ndarray, cam_rel: np.ndarray) -> np
     return (cover > 0.5).reshape(-1)
 
 
+def _rays(origins, directions, t_max, seeds):
+    """Checked rays: (origins (n, 3) float64, unit directions (n, 3), tmax (n,) float64 (-1 where the
+    direction is zero: not traced), seeds (n,) uint64, good (n,) bool).  Raises ValueError for shapes
+    that are not (n, 3), and for NaN or infinite origins, directions or t_max."""
+    o = np.asarray(origins, dtype=np.float64)
+    dd = np.asarray(directions, dtype=np.float64)
+    if o.ndim != 2 or o.shape[1] != 3 or dd.shape != o.shape:
+        raise ValueError(f"origins and directions must both be (n, 3), not {o.shape} and {dd.shape}")
+    n = o.shape[0]
+    if not (np.isfinite(o).all() and np.isfinite(dd).all()):
+        bad = int(np.flatnonzero(~(np.isfinite(o).all(axis=1) & np.isfinite(dd).all(axis=1)))[0])
+        raise ValueError(f"ray origins and directions must be finite (ray {bad} is not): nothing traced")
+    length = np.linalg.norm(dd, axis=1)
+    good = (length > 0) & np.isfinite(length)
+    d = np.divide(dd, length[:, None], out=np.zeros_like(dd), where=good[:, None])
+    if t_max is None:
+        tmax = np.full(n, np.inf)
+    else:
+        tmax = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,)).copy()
+        if np.isnan(tmax).any():
+            raise ValueError("t_max must not be NaN: nothing traced")
+    tmax = np.where(good, tmax, -1.0)
+    seeds = np.arange(n, dtype=np.uint64) if seeds is None else np.broadcast_to(
+        np.asarray(seeds).astype(np.uint64), (n,))
+    return o, d, tmax, seeds, good
+
+
+def occluded(arr, origins, directions, t_max, *, seeds=None, threads: int = 1) -> np.ndarray:
+    """(n,) bool: something (an instance at its current level, or the terrain) lies on each ray within
+    ``t_max`` (n,) or a number, world units.  The same rays and alpha rule as :func:`trace`."""
+    o, d, tmax, seeds, good = _rays(origins, directions, t_max, seeds)
+    if _native(arr):
+        n = o.shape[0]
+        parts = [slice(i, min(i + NATIVE_BATCH_RAYS, n)) for i in range(0, n, NATIVE_BATCH_RAYS)]
+        if not parts:
+            return np.zeros(0, bool)
+        return np.concatenate([arr.occluded(o[p], d[p], tmax[p], seeds[p], threads) for p in parts])
+    hits = trace(arr, o, d, t_max=np.where(good, tmax, 0.0), seeds=seeds, threads=threads, attributes=False)
+    return hits.hit & good
+
+
 def trace(arr, origins, directions, *, t_max=None, seeds=None, threads: int = 1, attributes: bool = True) -> Hits:
     """Nearest hits of arbitrary rays.
 
@@ -209,19 +291,14 @@ def trace(arr, origins, directions, *, t_max=None, seeds=None, threads: int = 1,
     -------
     :class:`Hits`.
     """
-    o = np.asarray(origins, dtype=np.float64)
-    dd = np.asarray(directions, dtype=np.float64)
-    if o.ndim != 2 or o.shape[1] != 3 or dd.shape != o.shape:
-        raise ValueError(f"origins and directions must both be (n, 3), not {o.shape} and {dd.shape}")
+    o, d, tmax, seeds, good = _rays(origins, directions, t_max, seeds)
     n = o.shape[0]
-    length = np.linalg.norm(dd, axis=1)
-    good = (length > 0) & np.isfinite(length) & np.isfinite(o).all(axis=1)
-    d = np.divide(dd, length[:, None], out=np.zeros_like(dd), where=good[:, None])
-    tmax = np.full(n, np.inf) if t_max is None else np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,)).copy()
-    tmax = np.where(good, tmax, -1.0)
-    seeds = np.arange(n, dtype=np.uint64) if seeds is None else np.broadcast_to(
-        np.asarray(seeds).astype(np.uint64), (n,))
     o_rel = np.where(good[:, None], o - arr.origin, 0.0)
+    if _native(arr):
+        parts = [slice(i, min(i + NATIVE_BATCH_RAYS, n)) for i in range(0, n, NATIVE_BATCH_RAYS)] or [slice(0, 0)]
+        return concat_hits([resolve(arr.groups, arr.up, arr.origin, arr.terrain_color,
+                                    arr.trace_raw(o[p], d[p], tmax[p], seeds[p], threads), o_rel[p], d[p],
+                                    attributes) for p in parts])
     per = max(1, min(BATCH_RAYS, -(-n // max(threads, 1))))
     parts = [slice(i, min(i + per, n)) for i in range(0, n, per)] or [slice(0, 0)]
 

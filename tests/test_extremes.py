@@ -35,6 +35,8 @@ from instlod.runtime.scene import Scene
 FAR = np.array([1e7, -1e7, 0.0])
 #: Depth tolerance of that check, relative.
 DEPTH_RTOL = 1e-5
+#: ... and on silhouette pixels (grazing hits).
+EDGE_RTOL = 5e-5
 #: Colour tolerance (linear RGB) of that check.
 COLOUR_ATOL = 2e-3
 #: Every update re-selects (move and turn thresholds are world units and degrees: zero here).
@@ -161,7 +163,14 @@ def assert_same_image(a, b, depth_scale=1.0, depth_shift=0.0, max_mismatch=0.0):
     assert (~same).mean() <= max_mismatch, f"{(~same).sum()} of {same.size} pixels differ"
     hit = np.isfinite(a.depth) & same
     np.testing.assert_array_equal(hit, np.isfinite(b.depth) & same)
-    np.testing.assert_allclose(b.depth[hit] / depth_scale, a.depth[hit] + depth_shift, rtol=DEPTH_RTOL, atol=1e-6)
+    # Silhouette pixels (a 4-neighbour shows another instance or nothing) are hit at grazing incidence,
+    # where float32 rounding of the object-space ray moves the depth most: EDGE_RTOL there.
+    inst = np.pad(a.instance, 1, constant_values=-2)
+    edge = ((inst[1:-1, 1:-1] != inst[:-2, 1:-1]) | (inst[1:-1, 1:-1] != inst[2:, 1:-1])
+            | (inst[1:-1, 1:-1] != inst[1:-1, :-2]) | (inst[1:-1, 1:-1] != inst[1:-1, 2:]))
+    inner = hit & ~edge
+    np.testing.assert_allclose(b.depth[inner] / depth_scale, a.depth[inner] + depth_shift, rtol=DEPTH_RTOL, atol=1e-6)
+    np.testing.assert_allclose(b.depth[hit] / depth_scale, a.depth[hit] + depth_shift, rtol=EDGE_RTOL, atol=1e-6)
     np.testing.assert_allclose(a.image[same], b.image[same], atol=COLOUR_ATOL)
 
 

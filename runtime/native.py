@@ -1,0 +1,514 @@
+"""The compiled tracer (``runtime/native/tracer.cpp``), loaded with ctypes, and the arrangement that uses it.
+
+The library is built by ``pip install`` / ``make setup`` (``setup.py``: a C++17 shared object with no
+Python API and no Embree at build time) and opens, at run time, the libembree4 that the embreex wheel
+ships (``embreex.libs/libembree4-*.so.4``).  Where either is missing, :func:`available` says why, and
+:class:`~instlod.runtime.scene.Scene` falls back to the embreex arrangement (it says so once).
+``INSTLOD_NATIVE=0`` turns the compiled tracer off.
+
+The arrangement (``docs/runtime.md``): one Embree instance array per instance group, pointing at its
+pack's proxy (a user geometry bounding every level and card of the pack); the proxy's callback traces
+the instance's current level (an Embree scene per (pack, level), built the first time an instance uses
+it and released when none does) or the imposter card facing the ray.  Changing levels writes one int16
+per instance and rebuilds nothing; only a level used for the first time costs a build.
+"""
+from __future__ import annotations
+
+import ctypes
+import glob
+import math
+import os
+import threading
+import time
+from importlib import machinery
+from pathlib import Path
+
+import numpy as np
+
+from instlod.runtime.errors import InstlodError
+from instlod.runtime.hits import RawHits
+from instlod.runtime.materials import ALPHA_CODES, pack_look
+
+#: Where ``setup.py`` puts the compiled library: ``instlod/runtime/_native<EXT_SUFFIX>``.
+_LIB_STEM = "_native"
+_F32_EPS = 2.0 ** -23
+
+
+class NativeError(InstlodError, RuntimeError):
+    """The compiled tracer or Embree refused an operation (the message is Embree's, when it has one)."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------
+
+_load_lock = threading.Lock()
+_state: dict = {}
+
+
+def _library_path() -> Path | None:
+    here = Path(__file__).resolve().parent
+    for suffix in machinery.EXTENSION_SUFFIXES:
+        p = here / (_LIB_STEM + suffix)
+        if p.is_file():
+            return p
+    return None
+
+
+def embree_library_path() -> Path | None:
+    """The libembree4 the embreex wheel bundles (``embreex.libs/libembree4*.so*``), or None."""
+    try:
+        import embreex  # noqa: PLC0415
+    except ImportError:
+        return None
+    libs = Path(embreex.__file__).resolve().parent.parent / "embreex.libs"
+    found = sorted(glob.glob(str(libs / "libembree4*.so*")))
+    return Path(found[0]) if found else None
+
+
+def _declare(lib) -> None:
+    c = ctypes
+    P, D, F, I16, I32, I64, U8, U16, U32, U64 = (c.c_void_p, c.POINTER(c.c_double), c.POINTER(c.c_float),
+                                                  c.POINTER(c.c_int16), c.POINTER(c.c_int32),
+                                                  c.POINTER(c.c_int64), c.POINTER(c.c_uint8),
+                                                  c.POINTER(c.c_uint16), c.POINTER(c.c_uint32),
+                                                  c.POINTER(c.c_uint64))
+    sigs = {
+        "inl_last_error": (c.c_char_p, []),
+        "inl_abi_version": (c.c_int, []),
+        "inl_device_new": (P, [c.c_char_p, c.c_char_p]),
+        "inl_device_version": (c.c_long, [P]),
+        "inl_scene_new": (P, [P, D, D, D]),
+        "inl_scene_free": (None, [P]),
+        "inl_pack_new": (c.c_int, [P, c.c_int, c.c_int, c.POINTER(c.c_int), F, F, c.POINTER(c.c_int), c.c_int,
+                                   c.POINTER(c.c_int), c.POINTER(c.c_int), c.POINTER(U8), F, F]),
+        "inl_pack_imposter": (c.c_int, [P, c.c_int, c.c_int, c.c_int, F, F, F, F, c.c_float, U8]),
+        "inl_level_build": (c.c_int, [P, c.c_int, c.c_int, F, c.c_size_t, U32, c.c_size_t, F, U16]),
+        "inl_level_release": (c.c_int, [P, c.c_int, c.c_int]),
+        "inl_group_new": (c.c_int, [P, c.c_int, c.c_size_t, F, c.c_int64]),
+        "inl_group_set_levels": (c.c_int, [P, c.c_int, I16]),
+        "inl_terrain": (c.c_int, [P, F, c.c_size_t, U32, c.c_size_t]),
+        "inl_commit": (c.c_int, [P]),
+        "inl_trace": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, D, I32, I64, I16, I64, F, F, F, I16, U8]),
+        "inl_occluded": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, U8]),
+        "inl_scene_bytes": (c.c_long, [P, c.POINTER(c.c_long), c.POINTER(c.c_long)]),
+    }
+    for name, (res, args) in sigs.items():
+        fn = getattr(lib, name)
+        fn.restype = res
+        fn.argtypes = args
+
+
+def _load() -> dict:
+    """{"lib", "device", "reason", "embree"}: loaded once per process (thread-safe)."""
+    with _load_lock:
+        if _state:
+            return _state
+        _state.update(lib=None, device=None, reason=None, embree=None)
+        if os.environ.get("INSTLOD_NATIVE", "1").strip().lower() in ("0", "no", "off", "false"):
+            _state["reason"] = "INSTLOD_NATIVE=0"
+            return _state
+        lib_path = _library_path()
+        if lib_path is None:
+            _state["reason"] = "the compiled tracer is not built (pip install . or make setup builds it)"
+            return _state
+        emb = embree_library_path()
+        if emb is None:
+            _state["reason"] = "no libembree4 found beside embreex (embreex.libs/libembree4*.so*)"
+            return _state
+        try:
+            lib = ctypes.CDLL(str(lib_path))
+            _declare(lib)
+        except (OSError, AttributeError) as err:
+            _state["reason"] = f"cannot load {lib_path.name}: {err}"
+            return _state
+        threads = os.environ.get("INSTLOD_BUILD_THREADS")
+        config = f"threads={int(threads)}" if threads else ""
+        dev = lib.inl_device_new(str(emb).encode(), config.encode())
+        if not dev:
+            _state["reason"] = f"Embree at {emb}: {lib.inl_last_error().decode(errors='replace')}"
+            return _state
+        _state.update(lib=lib, device=dev, embree=str(emb), version=int(lib.inl_device_version(dev)))
+        return _state
+
+
+def available() -> tuple[bool, str | None]:
+    """(True, None) if the compiled tracer can be used here, else (False, why not)."""
+    st = _load()
+    return st["lib"] is not None, st["reason"]
+
+
+def _lib():
+    st = _load()
+    if st["lib"] is None:
+        raise NativeError(f"the compiled tracer is not available: {st['reason']}")
+    return st["lib"], st["device"]
+
+
+def _ptr(a: np.ndarray, ctype):
+    return a.ctypes.data_as(ctypes.POINTER(ctype))
+
+
+def _check(lib, status: int, what: str) -> None:
+    if status != 0:
+        raise NativeError(f"{what}: {lib.inl_last_error().decode(errors='replace')}")
+
+
+# ----------------------------------------------------------------------------------------------
+# A readers-writer lock: traces share a scene, changes to it are exclusive
+# ----------------------------------------------------------------------------------------------
+
+class _RWLock:
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._readers = 0
+        self._writer = False
+
+    def read(self):
+        lock = self
+
+        class _R:
+            def __enter__(self_):
+                with lock._cond:
+                    while lock._writer:
+                        lock._cond.wait()
+                    lock._readers += 1
+
+            def __exit__(self_, *exc):
+                with lock._cond:
+                    lock._readers -= 1
+                    lock._cond.notify_all()
+        return _R()
+
+    def write(self):
+        lock = self
+
+        class _W:
+            def __enter__(self_):
+                with lock._cond:
+                    while lock._writer or lock._readers:
+                        lock._cond.wait()
+                    lock._writer = True
+
+            def __exit__(self_, *exc):
+                with lock._cond:
+                    lock._writer = False
+                    lock._cond.notify_all()
+        return _W()
+
+
+# ----------------------------------------------------------------------------------------------
+# The scene held by the compiled tracer
+# ----------------------------------------------------------------------------------------------
+
+def _c(a, dtype) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+class NativeScene:
+    """One Embree top level and what it instances.  Owned by :class:`NativeArrangement`."""
+
+    def __init__(self, origin: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+        self.lib, dev = _lib()
+        self._o = _c(origin, np.float64)
+        h = self.lib.inl_scene_new(dev, _ptr(self._o, ctypes.c_double), _ptr(_c(lo, np.float64), ctypes.c_double),
+                                   _ptr(_c(hi, np.float64), ctypes.c_double))
+        if not h:
+            raise NativeError(f"cannot create a scene: {self.lib.inl_last_error().decode(errors='replace')}")
+        self.handle = h
+        self.lock = _RWLock()
+
+    def __del__(self):
+        h = getattr(self, "handle", None)
+        if h:
+            self.lib.inl_scene_free(h)
+            self.handle = None
+
+    def add_pack(self, pack, lo: np.ndarray, hi: np.ndarray) -> int:
+        """The pack's materials and proxy bounds (object space float32 ``lo``, ``hi`` (3,)); its id."""
+        look = pack_look(pack)
+        mats = pack.materials
+        tex_index, textures = [], []
+        for m in mats:
+            if m.texture_blob is not None and ALPHA_CODES[m.alpha_mode] != 0:
+                tex = m.base_color_texture
+                textures.append(_c(tex[..., 3], np.uint8))
+                tex_index.append(len(textures) - 1)
+            else:
+                tex_index.append(-1)
+        modes = _c(look.mode, np.int32)
+        ti = np.array(tex_index, dtype=np.int32)
+        tw = np.array([t.shape[1] for t in textures] or [0], dtype=np.int32)
+        th = np.array([t.shape[0] for t in textures] or [0], dtype=np.int32)
+        tptr = (ctypes.POINTER(ctypes.c_uint8) * max(1, len(textures)))(*[_ptr(t, ctypes.c_uint8) for t in textures])
+        pid = self.lib.inl_pack_new(self.handle, len(pack.levels), len(mats), _ptr(modes, ctypes.c_int),
+                                    _ptr(_c(look.cutoff, np.float32), ctypes.c_float),
+                                    _ptr(_c(look.factor[:, 3], np.float32), ctypes.c_float),
+                                    _ptr(ti, ctypes.c_int), len(textures), _ptr(tw, ctypes.c_int),
+                                    _ptr(th, ctypes.c_int), tptr, _ptr(_c(lo, np.float32), ctypes.c_float),
+                                    _ptr(_c(hi, np.float32), ctypes.c_float))
+        if pid < 0:
+            _check(self.lib, -1, f"{pack.path}: cannot hand the pack to the tracer")
+        return int(pid)
+
+    def attach_imposter(self, pid: int, imp) -> None:
+        """The imposter's views and texel alpha (read now: the first time an instance shows it)."""
+        views = _c(imp.views, np.float32)
+        right = _c(imp._right, np.float32)
+        up = _c(imp._up, np.float32)
+        alpha = _c(imp.albedo[..., 3], np.uint8)
+        st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
+                                        _ptr(views, ctypes.c_float), _ptr(right, ctypes.c_float),
+                                        _ptr(up, ctypes.c_float), _ptr(_c(imp.center, np.float32), ctypes.c_float),
+                                        float(imp.half_extent), _ptr(alpha, ctypes.c_uint8))
+        _check(self.lib, st, "cannot hand the imposter to the tracer")
+
+    def build_level(self, pid: int, pack, level: int) -> None:
+        lv = pack.levels[level]
+        pos = _c(lv.positions, np.float32)
+        idx = _c(lv.indices, np.uint32)
+        look = pack_look(pack)
+        uvs = fm = None
+        if look.alpha_test.any():
+            fm = _c(look.face_materials(level), np.uint16)
+            if lv.uvs is not None:
+                uvs = _c(lv.uvs, np.float32)
+        # Read what resolving hits will need now, so that a pack file replaced later cannot fail a frame.
+        lv.normals  # noqa: B018
+        lv.uvs  # noqa: B018
+        st = self.lib.inl_level_build(self.handle, pid, level, _ptr(pos, ctypes.c_float), pos.shape[0],
+                                      _ptr(idx, ctypes.c_uint32), idx.shape[0],
+                                      None if uvs is None else _ptr(uvs, ctypes.c_float),
+                                      None if fm is None else _ptr(fm, ctypes.c_uint16))
+        _check(self.lib, st, f"{pack.path}: cannot build level {level}")
+
+    def release_level(self, pid: int, level: int) -> None:
+        _check(self.lib, self.lib.inl_level_release(self.handle, pid, level), "cannot release a level")
+
+    def add_group(self, pid: int, xfm: np.ndarray, first: int) -> int:
+        x = _c(xfm, np.float32)
+        gid = self.lib.inl_group_new(self.handle, pid, x.shape[0], _ptr(x, ctypes.c_float), int(first))
+        if gid < 0:
+            _check(self.lib, -1, "cannot create an instance group")
+        return int(gid)
+
+    def set_levels(self, gid: int, levels: np.ndarray) -> None:
+        lv = _c(levels, np.int16)
+        _check(self.lib, self.lib.inl_group_set_levels(self.handle, gid, _ptr(lv, ctypes.c_int16)), "set levels")
+
+    def set_terrain(self, verts: np.ndarray, idx: np.ndarray) -> None:
+        v = _c(verts, np.float32)
+        i = _c(idx, np.uint32)
+        _check(self.lib, self.lib.inl_terrain(self.handle, _ptr(v, ctypes.c_float), v.shape[0],
+                                              _ptr(i, ctypes.c_uint32), i.shape[0]), "terrain")
+
+    def commit(self) -> None:
+        _check(self.lib, self.lib.inl_commit(self.handle), "commit")
+
+    def trace(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray, seeds: np.ndarray, threads: int) -> RawHits:
+        """Nearest hits of rays ``o`` (n, 3) float64 world, unit ``d`` (n, 3), ``tmax`` (n,) float64
+        (<= 0: not traced), ``seeds`` (n,) uint64."""
+        n = o.shape[0]
+        raw = RawHits(np.empty(n), np.empty(n, bool), np.empty(n, np.int32), np.empty(n, np.int64),
+                      np.empty(n, np.int16), np.empty(n, np.int64), np.empty(n, np.float32),
+                      np.empty(n, np.float32), np.empty((n, 3), np.float32), np.ones(n, bool),
+                      np.empty(n, np.int16))
+        if n == 0:
+            return raw
+        oo, dd, tm, sd = _c(o, np.float64), _c(d, np.float64), _c(tmax, np.float64), _c(seeds, np.uint64)
+        terrain = np.empty(n, np.uint8)
+        with self.lock.read():
+            st = self.lib.inl_trace(self.handle, n, _ptr(oo, ctypes.c_double), _ptr(dd, ctypes.c_double),
+                                    _ptr(tm, ctypes.c_double), _ptr(sd, ctypes.c_uint64), int(threads),
+                                    _ptr(raw.t, ctypes.c_double), _ptr(raw.group, ctypes.c_int32),
+                                    _ptr(raw.inst, ctypes.c_int64), _ptr(raw.level, ctypes.c_int16),
+                                    _ptr(raw.tri, ctypes.c_int64), _ptr(raw.u, ctypes.c_float),
+                                    _ptr(raw.v, ctypes.c_float), _ptr(raw.ng, ctypes.c_float),
+                                    _ptr(raw.view, ctypes.c_int16), _ptr(terrain, ctypes.c_uint8))
+        _check(self.lib, st, "trace")
+        raw.terrain = terrain.astype(bool)
+        raw.ng_object = ~raw.terrain
+        return raw
+
+    def occluded(self, o, d, tmax, seeds, threads: int) -> np.ndarray:
+        n = o.shape[0]
+        out = np.zeros(n, np.uint8)
+        if n == 0:
+            return out.astype(bool)
+        oo, dd, tm, sd = _c(o, np.float64), _c(d, np.float64), _c(tmax, np.float64), _c(seeds, np.uint64)
+        with self.lock.read():
+            st = self.lib.inl_occluded(self.handle, n, _ptr(oo, ctypes.c_double), _ptr(dd, ctypes.c_double),
+                                       _ptr(tm, ctypes.c_double), _ptr(sd, ctypes.c_uint64), int(threads),
+                                       _ptr(out, ctypes.c_uint8))
+        _check(self.lib, st, "occluded")
+        return out.astype(bool)
+
+    def figures(self) -> tuple[int, int, int]:
+        """(estimated bytes, triangles in built levels, levels built)."""
+        tris, built = ctypes.c_long(0), ctypes.c_long(0)
+        b = self.lib.inl_scene_bytes(self.handle, ctypes.byref(tris), ctypes.byref(built))
+        return int(b), int(tris.value), int(built.value)
+
+
+# ----------------------------------------------------------------------------------------------
+# The arrangement
+# ----------------------------------------------------------------------------------------------
+
+class NativeSnapshot:
+    """What :mod:`instlod.runtime.trace` needs of the compiled arrangement (a live view: levels change
+    in place, guarded by the scene's lock)."""
+
+    kind = "native"
+
+    def __init__(self, arr: "NativeArrangement"):
+        self._arr = arr
+        s = arr.scene
+        self.origin = s._origin
+        self.groups = s.groups
+        self.up = s.up
+        self.extent = s._extent
+        self.terrain_color = None if s.terrain is None else s.terrain.color
+
+    def trace_raw(self, o_world: np.ndarray, d: np.ndarray, tmax: np.ndarray, seeds: np.ndarray,
+                  threads: int) -> RawHits:
+        return self._arr.native.trace(o_world, d, tmax, seeds, threads)
+
+    def occluded(self, o_world, d, tmax, seeds, threads: int) -> np.ndarray:
+        return self._arr.native.occluded(o_world, d, tmax, seeds, threads)
+
+
+class NativeArrangement:
+    """The compiled arrangement of a :class:`~instlod.runtime.scene.Scene` (see the module docstring)."""
+
+    mode = "native"
+
+    def __init__(self, scene):
+        self.scene = scene
+        self.native: NativeScene | None = None
+        self._pids: dict[int, int] = {}        # id(pack) -> native pack id
+        self._imposters: set[int] = set()      # native pack ids with the imposter attached
+        self._built: dict[tuple[int, int], int] = {}  # (pid, level) -> built
+        self._gids: list[int] = []
+        self._snapshot: NativeSnapshot | None = None
+        self._terrain = None
+        self._terrain_tris = 0
+        self._user_counts: list[np.ndarray] = []
+
+    def prepare(self) -> None:
+        """Once, when the scene is finalised: packs, proxies and the instance arrays (no level yet)."""
+        s = self.scene
+        pad = 64.0 * 8.0 * 8.0 * _F32_EPS * s._extent + 1e-9
+        self.native = NativeScene(s._origin, s._box_lo - pad, s._box_hi + pad)
+        for g in s.groups:
+            key = id(g.pack)
+            if key not in self._pids:
+                p = g.pack
+                grow = float(g.levels.errors.max()) + 1e-6 * max(p.radius, 1e-12)
+                lo = np.asarray(p.bbox_min, dtype=np.float64) - grow
+                hi = np.asarray(p.bbox_max, dtype=np.float64) + grow
+                # Cards too are tested only for rays that enter this box: a ray that misses the box
+                # cannot hit the object the imposter stands for (docs/runtime.md).  Two texels more:
+                # a baked view's partly covered edge texels.
+                if g.levels.has_imposter:
+                    texel = 2.0 * p.imposter.half_extent / p.imposter.tile
+                    lo, hi = lo - 2.0 * texel, hi + 2.0 * texel
+                size = np.abs(hi - lo).max() + np.abs(lo).max() + np.abs(hi).max()
+                lo = lo - 8 * _F32_EPS * size
+                hi = hi + 8 * _F32_EPS * size
+                self._pids[key] = self.native.add_pack(p, lo, hi)
+            idx = np.arange(g.n)
+            lin = g.rotations(idx, s.up) * g.scales(idx)[:, None, None]        # (n, 3, 3) object -> world
+            xfm = np.empty((g.n, 12), np.float64)
+            xfm[:, 0:3] = lin[:, :, 0]
+            xfm[:, 3:6] = lin[:, :, 1]
+            xfm[:, 6:9] = lin[:, :, 2]
+            xfm[:, 9:12] = g.positions - s._origin
+            if not np.isfinite(xfm).all():
+                raise ValueError(f"group {g.name!r}: instance transforms must be finite")
+            self._gids.append(self.native.add_group(self._pids[key], xfm, g.first))
+            self._user_counts.append(np.zeros(g.n_levels + 1, np.int64))
+        self._snapshot = None
+
+    def prepare_terrain(self, terrain, frame: np.ndarray) -> None:
+        verts, idx = terrain.mesh(frame)
+        off = (frame - self.scene._origin).astype(np.float64)
+        v = np.asarray(verts, dtype=np.float64) + off
+        self.native.set_terrain(v, idx)
+        self._terrain = terrain
+        self._terrain_tris = len(idx)
+
+    def apply(self, new_levels: list, camera, settings) -> tuple[int, int, bool, float]:
+        """Take the new levels: build the levels used for the first time, write every group's levels,
+        release the levels no instance uses any more.  Returns (changed instances, levels built,
+        top level rebuilt, seconds)."""
+        t0 = time.perf_counter()
+        s = self.scene
+        ns = self.native
+        changed_total, built = 0, 0
+        first = self._snapshot is None
+        with ns.lock.write():
+            for gi, (g, lv) in enumerate(zip(s.groups, new_levels)):
+                lv = np.asarray(lv, dtype=np.int16)
+                diff = lv != g.level
+                n_changed = int(np.count_nonzero(diff))
+                if n_changed == 0 and not first:
+                    continue
+                pid = self._pids[id(g.pack)]
+                counts = np.bincount(lv.astype(np.int64) + 1, minlength=g.n_levels + 2)[1:]
+                for level in np.flatnonzero(counts[:g.n_levels]):
+                    if (pid, int(level)) not in self._built:
+                        ns.build_level(pid, g.pack, int(level))
+                        self._built[(pid, int(level))] = 1
+                        built += 1
+                if counts[g.n_levels] and pid not in self._imposters:
+                    ns.attach_imposter(pid, g.pack.imposter)
+                    self._imposters.add(pid)
+                ns.set_levels(self._gids[gi], lv)
+                g.level = lv.copy()
+                self._user_counts[gi] = counts[:g.n_levels + 1].astype(np.int64)
+                changed_total += n_changed
+            # Release the levels no group uses any more.
+            in_use: dict[tuple[int, int], int] = {}
+            for gi, g in enumerate(s.groups):
+                pid = self._pids[id(g.pack)]
+                for level in np.flatnonzero(self._user_counts[gi][:g.n_levels]):
+                    in_use[(pid, int(level))] = 1
+            for key in [k for k in self._built if k not in in_use]:
+                ns.release_level(*key)
+                del self._built[key]
+            if first:
+                ns.commit()
+        if first:
+            self._snapshot = NativeSnapshot(self)
+        return changed_total, built, first, time.perf_counter() - t0
+
+    def snapshot(self) -> NativeSnapshot | None:
+        return self._snapshot
+
+    def stats(self) -> dict:
+        nbytes, tris, built = self.native.figures() if self.native is not None else (0, 0, 0)
+        tb = 0
+        if self._terrain is not None:
+            tb = 76 * self._terrain_tris
+        return {"chunks": 0, "chunk_blocks": 0, "mesh_blocks": built,
+                "references": sum(g.n for g in self.scene.groups),
+                "triangles": tris + self._terrain_tris, "triangles_top": 0, "triangles_blocks": tris,
+                "triangles_terrain": self._terrain_tris, "embree_bytes": nbytes + tb, "reference_bytes": 0}
+
+
+def warn_once(reason: str) -> None:
+    """One line on stderr, once per process, when the compiled tracer cannot be used."""
+    if _state.get("warned"):
+        return
+    _state["warned"] = True
+    import sys  # noqa: PLC0415
+
+    print(f"instlod: note: using the embreex tracer (slower): {reason}", file=sys.stderr)
+
+
+def finite_or_raise(name: str, a: np.ndarray) -> None:
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} must all be finite")
+
+
+__all__ = ["available", "NativeError", "NativeArrangement", "NativeSnapshot", "embree_library_path", "math"]

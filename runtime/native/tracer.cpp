@@ -1,0 +1,986 @@
+// tracer.cpp -- instlod's compiled two-level tracer over Embree 4 (the libembree4 the embreex wheel ships).
+//
+// Loaded from Python with ctypes (runtime/native.py); a plain C ABI (inl_* functions), no Python API.
+// Embree is not linked at build time: emb_loader.cpp dlopen()s the library whose path Python hands in.
+//
+// The arrangement (docs/runtime.md, "The compiled tracer"):
+//
+//   top scene (scene-relative float32 frame, world axes)
+//     ├─ one INSTANCE_ARRAY per instance group: every instance's transform (object -> scene frame),
+//     │    all pointing at the group's pack PROXY scene
+//     └─ the terrain: a triangle mesh (optional)
+//   proxy scene of a pack: one USER geometry, one primitive whose bounds hold every level of the pack
+//     and every imposter card it can show (fixed: the top level never changes when levels change)
+//   level scene of (pack, level): one triangle mesh in object space (built when a level is first used)
+//
+// The proxy's intersect callback reads the instance's current level (an array written by
+// inl_group_set_levels) and traces the ray, already in object space, in that level's scene (a nested
+// query), or intersects the imposter card that faces the ray.  A level change is one int16 written:
+// nothing is rebuilt.  Alpha (MASK / BLEND materials and imposter texels) is decided inside the traversal
+// by the one alpha rule of runtime/materials.py, bit for bit (hash_uniform below is hashes.py's).
+//
+// Thread safety: inl_trace / inl_occluded may run concurrently on one scene (from several Python threads
+// or the threads they start); anything that changes a scene (levels, builds, releases) must not overlap a
+// trace of that scene (runtime/native.py holds a readers-writer lock).
+#include "emb_api.h"
+
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstdio>
+#include <cstring>
+#include <cstdlib>
+#include <limits>
+#include <mutex>
+#include <string>
+#include <thread>
+#include <vector>
+#include <xmmintrin.h>
+
+#define INL_EXPORT extern "C" __attribute__((visibility("default")))
+
+namespace {
+
+thread_local std::string t_error;  // the last error of this thread (inl_last_error)
+
+int fail(const std::string& msg) {
+  t_error = msg;
+  return -1;
+}
+
+// ------------------------------------------------------------------------------------------------
+// The one alpha rule's hash (runtime/hashes.py: hash_uniform), bit for bit
+// ------------------------------------------------------------------------------------------------
+
+inline uint64_t mix_key(uint64_t h, uint64_t k) {
+  h = (h ^ k) * 0xBF58476D1CE4E5B9ull;
+  return h ^ (h >> 31);
+}
+
+inline double hash_uniform3(uint64_t a, uint64_t b, uint64_t c) {
+  uint64_t h = 0x9E3779B97F4A7C15ull;
+  h = mix_key(h, a);
+  h = mix_key(h, b);
+  h = mix_key(h, c);
+  h ^= h >> 30;
+  h *= 0xBF58476D1CE4E5B9ull;
+  h ^= h >> 27;
+  h *= 0x94D049BB133111EBull;
+  h ^= h >> 31;
+  return static_cast<double>(h >> 11) * (1.0 / 9007199254740992.0);
+}
+
+constexpr uint64_t CARD_KEY = 0x5EED;  // runtime/materials.py: CARD_KEY
+constexpr int MODE_OPAQUE = 0, MODE_MASK = 1, MODE_BLEND = 2;
+
+// ------------------------------------------------------------------------------------------------
+// Data
+// ------------------------------------------------------------------------------------------------
+
+struct Device {
+  EmbreeApi api;
+  EmbDevice dev;
+};
+
+struct Texture {
+  int w = 0, h = 0;
+  std::vector<uint8_t> alpha;  // h * w, row 0 = the image's top (v = 1)
+};
+
+struct Material {
+  int mode = MODE_OPAQUE;
+  float cutoff = 0.5f;
+  float factor_a = 1.0f;
+  int tex = -1;
+  bool test = false;  // needs the alpha test (not OPAQUE, and a texture or factor alpha < 1)
+};
+
+struct Pack;
+
+struct Level {
+  Pack* pack = nullptr;
+  int index = 0;
+  RTCScene scene = nullptr;
+  size_t triangles = 0, vertices = 0;
+  bool alpha = false;             // some triangle's material needs the alpha test
+  std::vector<uint32_t> indices;  // (m, 3), kept only when ``alpha``
+  std::vector<float> uvs;         // (n, 2), kept only when ``alpha``
+  std::vector<uint16_t> face_mat; // (m,), kept only when ``alpha``
+};
+
+struct Imposter {
+  int tile = 0, n_views = 0;
+  std::vector<float> views, right, up;  // (V, 3) each
+  float center[3] = {0, 0, 0};
+  float half = 1.0f, inv_half = 1.0f;
+  std::vector<uint8_t> alpha;           // (V, T, T)
+};
+
+struct Scene;
+
+struct Pack {
+  Scene* scene = nullptr;
+  int n_levels = 0;
+  std::vector<Material> mats;
+  std::vector<Texture> tex;
+  std::vector<Level*> levels;
+  bool has_imp = false;
+  Imposter imp;
+  float lo[3], hi[3];
+  RTCScene proxy = nullptr;
+};
+
+struct Group {
+  Pack* pack = nullptr;
+  uint32_t n = 0;
+  int64_t first = 0;
+  std::vector<float> xfm;      // (n, 12) column-major 3x4 + 16 bytes of padding (Embree reads 16 at a time)
+  std::vector<int16_t> level;  // (n,) current level: -1 none, 0..L-1 mesh, L imposter
+  RTCGeometry ia = nullptr;
+};
+
+struct Scene {
+  Device* dev = nullptr;
+  RTCScene top = nullptr;
+  std::vector<Pack*> packs;
+  std::vector<Group*> groups;
+  unsigned terrain_id = RTC_INVALID_GEOMETRY_ID;
+  double origin[3] = {0, 0, 0};
+  double lo[3] = {0, 0, 0}, hi[3] = {0, 0, 0};  // scene-relative box of everything traceable (padded)
+  bool dirty = true;                              // the top scene needs a commit
+};
+
+// The context of a query: Embree's, then ours.  Per-ray arrays are indexed by the ray's ``id``.
+struct QueryCtx {
+  RTCRayQueryContext base;
+  const Scene* scene;
+  const uint64_t* seeds;
+  int16_t* out_level;  // intersect only (nullptr for occlusion)
+  int16_t* out_view;
+  int64_t instance;    // nested queries: the global instance id (for the alpha hash)
+};
+
+std::string take(Device* d) { return d->dev.take_errors(); }
+
+int check(Device* d, const char* what) {
+  std::string e = take(d);
+  if (!e.empty()) return fail(std::string("Embree: ") + what + ": " + e);
+  return 0;
+}
+
+// ------------------------------------------------------------------------------------------------
+// Alpha inside the traversal
+// ------------------------------------------------------------------------------------------------
+
+// The texel alpha of material m at uv (nearest texel, REPEAT), as runtime/materials.py PackLook.texel
+// computes it in float32.
+inline float material_alpha(const Pack* p, const Material& m, float u, float v) {
+  float a = m.factor_a;
+  if (m.tex >= 0) {
+    const Texture& t = p->tex[m.tex];
+    float uu = u - std::floor(u);
+    float vv = v - std::floor(v);
+    long col = static_cast<long>(uu * static_cast<float>(t.w));
+    long row = static_cast<long>((1.0f - vv) * static_cast<float>(t.h));
+    if (col > t.w - 1) col = t.w - 1;
+    if (row > t.h - 1) row = t.h - 1;
+    if (col < 0) col = 0;
+    if (row < 0) row = 0;
+    a = a * (static_cast<float>(t.alpha[static_cast<size_t>(row) * t.w + col]) / 255.0f);
+  }
+  return a;
+}
+
+// The intersect/occluded filter of a level's triangles: reject hits the alpha rule does not keep.
+void level_filter(const RTCFilterFunctionNArguments* args) {
+  const Level* L = static_cast<const Level*>(args->geometryUserPtr);
+  const QueryCtx* ctx = reinterpret_cast<const QueryCtx*>(args->context);
+  const Pack* p = L->pack;
+  const unsigned N = args->N;
+  for (unsigned i = 0; i < N; ++i) {
+    if (args->valid[i] == 0) continue;
+    unsigned tri = RTCHitN_primID(args->hit, N, i);
+    const Material& m = p->mats[L->face_mat[tri]];
+    if (!m.test) continue;
+    float bu = RTCHitN_u(args->hit, N, i), bv = RTCHitN_v(args->hit, N, i);
+    float w0 = 1.0f - bu - bv;
+    const uint32_t* c = &L->indices[3 * static_cast<size_t>(tri)];
+    float u = 0.0f, v = 0.0f;
+    if (!L->uvs.empty()) {
+      u = w0 * L->uvs[2 * c[0]] + bu * L->uvs[2 * c[1]] + bv * L->uvs[2 * c[2]];
+      v = w0 * L->uvs[2 * c[0] + 1] + bu * L->uvs[2 * c[1] + 1] + bv * L->uvs[2 * c[2] + 1];
+    }
+    float a = L->uvs.empty() ? m.factor_a : material_alpha(p, m, u, v);
+    bool keep;
+    if (m.mode == MODE_MASK) {
+      keep = a >= m.cutoff;
+    } else {
+      unsigned rid = RTCRayN_id(args->ray, N, i);
+      keep = hash_uniform3(ctx->seeds[rid], static_cast<uint64_t>(ctx->instance), tri) < static_cast<double>(a);
+    }
+    if (!keep) args->valid[i] = 0;
+  }
+}
+
+// ------------------------------------------------------------------------------------------------
+// The imposter card that faces the ray
+// ------------------------------------------------------------------------------------------------
+
+struct CardHit {
+  float t, nx, ny, nz, x, y;
+  int view;
+};
+
+// Object-space ray (o, d) against pack p's imposter card: the upright card through the imposter centre
+// facing the ray (normal: the horizontal part of -d, or -d itself within 0.05 of vertical), textured by
+// the baked view nearest to -d; alpha by the rule (seed, instance, CARD_KEY).  Same geometry as the
+// embreex cards (runtime/arrangement.py: card_corners), faced per ray instead of per camera.
+inline bool card_intersect(const Pack* p, float ox, float oy, float oz, float dx, float dy, float dz, float tnear,
+                           float tfar, uint64_t seed, int64_t instance, CardHit* out) {
+  const Imposter& im = p->imp;
+  float dd = dx * dx + dy * dy + dz * dz;
+  if (!(dd > 0.0f)) return false;
+  float il = 1.0f / std::sqrt(dd);
+  float wx = -dx * il, wy = -dy * il, wz = -dz * il;  // toward where the ray comes from
+  float hh = wx * wx + wz * wz;
+  float nx, ny, nz;
+  if (hh < 0.0025f) {  // within 0.05 of vertical
+    nx = wx; ny = wy; nz = wz;
+  } else {
+    float ih = 1.0f / std::sqrt(hh);
+    nx = wx * ih; ny = 0.0f; nz = wz * ih;
+  }
+  float denom = dx * nx + dy * ny + dz * nz;
+  if (!(denom < 0.0f)) return false;
+  float t = ((im.center[0] - ox) * nx + (im.center[1] - oy) * ny + (im.center[2] - oz) * nz) / denom;
+  if (!(t > tnear && t < tfar)) return false;
+  int best = 0;
+  float bd = -std::numeric_limits<float>::infinity();
+  for (int k = 0; k < im.n_views; ++k) {
+    const float* v = &im.views[3 * k];
+    float dot = v[0] * wx + v[1] * wy + v[2] * wz;
+    if (dot > bd) { bd = dot; best = k; }
+  }
+  float qx = ox + t * dx - im.center[0], qy = oy + t * dy - im.center[1], qz = oz + t * dz - im.center[2];
+  const float* r = &im.right[3 * best];
+  const float* u = &im.up[3 * best];
+  float x = (qx * r[0] + qy * r[1] + qz * r[2]) * im.inv_half;
+  float y = (qx * u[0] + qy * u[1] + qz * u[2]) * im.inv_half;
+  float T = static_cast<float>(im.tile);
+  float fc = std::floor((x + 1.0f) * T / 2.0f), fr = std::floor((1.0f - y) * T / 2.0f);
+  if (!(fc >= 0.0f && fc < T && fr >= 0.0f && fr < T)) return false;
+  size_t col = static_cast<size_t>(fc), row = static_cast<size_t>(fr);
+  float a = static_cast<float>(im.alpha[(static_cast<size_t>(best) * im.tile + row) * im.tile + col]) / 255.0f;
+  if (!(hash_uniform3(seed, static_cast<uint64_t>(instance), CARD_KEY) < static_cast<double>(a))) return false;
+  *out = CardHit{t, nx, ny, nz, x, y, best};
+  return true;
+}
+
+// ------------------------------------------------------------------------------------------------
+// The proxy: bounds, intersect, occluded
+// ------------------------------------------------------------------------------------------------
+
+void proxy_bounds(const RTCBoundsFunctionArguments* a) {
+  const Pack* p = static_cast<const Pack*>(a->geometryUserPtr);
+  RTCBounds* b = a->bounds_o;
+  b->lower_x = p->lo[0]; b->lower_y = p->lo[1]; b->lower_z = p->lo[2];
+  b->upper_x = p->hi[0]; b->upper_y = p->hi[1]; b->upper_z = p->hi[2];
+  b->align0 = b->align1 = 0.0f;
+}
+
+inline void init_nested(QueryCtx* nested, const QueryCtx* outer, int64_t instance) {
+  rtcInitRayQueryContext(&nested->base);
+  nested->scene = outer->scene;
+  nested->seeds = outer->seeds;
+  nested->out_level = nullptr;
+  nested->out_view = nullptr;
+  nested->instance = instance;
+}
+
+void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
+  const Pack* p = static_cast<const Pack*>(a->geometryUserPtr);
+  const QueryCtx* ctx = reinterpret_cast<const QueryCtx*>(a->context);
+  const unsigned gid = a->context->instID[0], ip = a->context->instPrimID[0];
+  const Group* g = ctx->scene->groups[gid];
+  const int lv = g->level[ip];
+  if (lv < 0) return;
+  const int64_t inst = g->first + ip;
+  const unsigned N = a->N;
+  RTCRayN* ray = RTCRayHitN_RayN(a->rayhit, N);
+  RTCHitN* hit = RTCRayHitN_HitN(a->rayhit, N);
+  if (lv >= p->n_levels) {  // the imposter card
+    if (!p->has_imp) return;
+    for (unsigned i = 0; i < N; ++i) {
+      if (a->valid[i] == 0) continue;
+      unsigned rid = RTCRayN_id(ray, N, i);
+      CardHit c;
+      if (!card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                          RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
+                          RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c))
+        continue;
+      RTCRayN_tfar(ray, N, i) = c.t;
+      RTCHitN_Ng_x(hit, N, i) = c.nx; RTCHitN_Ng_y(hit, N, i) = c.ny; RTCHitN_Ng_z(hit, N, i) = c.nz;
+      RTCHitN_u(hit, N, i) = c.x; RTCHitN_v(hit, N, i) = c.y;
+      RTCHitN_primID(hit, N, i) = 0;
+      RTCHitN_geomID(hit, N, i) = a->geomID;
+      RTCHitN_instID(hit, N, i, 0) = gid;
+      RTCHitN_instPrimID(hit, N, i, 0) = ip;
+      if (ctx->out_level) { ctx->out_level[rid] = static_cast<int16_t>(lv); ctx->out_view[rid] = static_cast<int16_t>(c.view); }
+    }
+    return;
+  }
+  const Level* L = p->levels[lv];
+  if (L == nullptr || L->scene == nullptr) return;
+  QueryCtx nested;
+  init_nested(&nested, ctx, inst);
+  RTCIntersectArguments args;
+  rtcInitIntersectArguments(&args);
+  args.context = &nested.base;
+  const EmbreeApi& A = ctx->scene->dev->api;
+  if (N == 1) {
+    if (a->valid[0] == 0) return;
+    alignas(16) RTCRayHit rh;
+    rh.ray = RTCRay{RTCRayN_org_x(ray, 1, 0), RTCRayN_org_y(ray, 1, 0), RTCRayN_org_z(ray, 1, 0),
+                    RTCRayN_tnear(ray, 1, 0), RTCRayN_dir_x(ray, 1, 0), RTCRayN_dir_y(ray, 1, 0),
+                    RTCRayN_dir_z(ray, 1, 0), 0.0f, RTCRayN_tfar(ray, 1, 0), 0xFFFFFFFFu, RTCRayN_id(ray, 1, 0), 0u};
+    rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
+    A.rtcIntersect1(L->scene, &rh, &args);
+    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return;
+    RTCRayN_tfar(ray, 1, 0) = rh.ray.tfar;
+    RTCHitN_Ng_x(hit, 1, 0) = rh.hit.Ng_x; RTCHitN_Ng_y(hit, 1, 0) = rh.hit.Ng_y; RTCHitN_Ng_z(hit, 1, 0) = rh.hit.Ng_z;
+    RTCHitN_u(hit, 1, 0) = rh.hit.u; RTCHitN_v(hit, 1, 0) = rh.hit.v;
+    RTCHitN_primID(hit, 1, 0) = rh.hit.primID;
+    RTCHitN_geomID(hit, 1, 0) = a->geomID;
+    RTCHitN_instID(hit, 1, 0, 0) = gid;
+    RTCHitN_instPrimID(hit, 1, 0, 0) = ip;
+    unsigned rid = RTCRayN_id(ray, 1, 0);
+    if (ctx->out_level) { ctx->out_level[rid] = static_cast<int16_t>(lv); ctx->out_view[rid] = -1; }
+    return;
+  }
+  // A packet: all its lanes are inside this one instance, so they share the level; trace them together.
+  alignas(64) RTCRayHit16 rh;
+  alignas(64) int valid[16];
+  for (unsigned i = 0; i < 16; ++i) {
+    valid[i] = (i < N && a->valid[i] != 0) ? -1 : 0;
+    if (valid[i] == 0) {
+      rh.ray.org_x[i] = rh.ray.org_y[i] = rh.ray.org_z[i] = 0.0f;
+      rh.ray.dir_x[i] = 0.0f; rh.ray.dir_y[i] = 0.0f; rh.ray.dir_z[i] = 1.0f;
+      rh.ray.tnear[i] = 0.0f; rh.ray.tfar[i] = -1.0f; rh.ray.time[i] = 0.0f;
+      rh.ray.mask[i] = 0; rh.ray.id[i] = 0; rh.ray.flags[i] = 0;
+      rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+      continue;
+    }
+    rh.ray.org_x[i] = RTCRayN_org_x(ray, N, i); rh.ray.org_y[i] = RTCRayN_org_y(ray, N, i);
+    rh.ray.org_z[i] = RTCRayN_org_z(ray, N, i); rh.ray.tnear[i] = RTCRayN_tnear(ray, N, i);
+    rh.ray.dir_x[i] = RTCRayN_dir_x(ray, N, i); rh.ray.dir_y[i] = RTCRayN_dir_y(ray, N, i);
+    rh.ray.dir_z[i] = RTCRayN_dir_z(ray, N, i); rh.ray.time[i] = 0.0f;
+    rh.ray.tfar[i] = RTCRayN_tfar(ray, N, i); rh.ray.mask[i] = 0xFFFFFFFFu;
+    rh.ray.id[i] = RTCRayN_id(ray, N, i); rh.ray.flags[i] = 0;
+    rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
+  }
+  A.rtcIntersect16(valid, L->scene, &rh, &args);
+  for (unsigned i = 0; i < N; ++i) {
+    if (valid[i] == 0 || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
+    RTCRayN_tfar(ray, N, i) = rh.ray.tfar[i];
+    RTCHitN_Ng_x(hit, N, i) = rh.hit.Ng_x[i]; RTCHitN_Ng_y(hit, N, i) = rh.hit.Ng_y[i];
+    RTCHitN_Ng_z(hit, N, i) = rh.hit.Ng_z[i];
+    RTCHitN_u(hit, N, i) = rh.hit.u[i]; RTCHitN_v(hit, N, i) = rh.hit.v[i];
+    RTCHitN_primID(hit, N, i) = rh.hit.primID[i];
+    RTCHitN_geomID(hit, N, i) = a->geomID;
+    RTCHitN_instID(hit, N, i, 0) = gid;
+    RTCHitN_instPrimID(hit, N, i, 0) = ip;
+    unsigned rid = rh.ray.id[i];
+    if (ctx->out_level) { ctx->out_level[rid] = static_cast<int16_t>(lv); ctx->out_view[rid] = -1; }
+  }
+}
+
+void proxy_occluded(const RTCOccludedFunctionNArguments* a) {
+  const Pack* p = static_cast<const Pack*>(a->geometryUserPtr);
+  const QueryCtx* ctx = reinterpret_cast<const QueryCtx*>(a->context);
+  const unsigned gid = a->context->instID[0], ip = a->context->instPrimID[0];
+  const Group* g = ctx->scene->groups[gid];
+  const int lv = g->level[ip];
+  if (lv < 0) return;
+  const int64_t inst = g->first + ip;
+  const unsigned N = a->N;
+  RTCRayN* ray = a->ray;
+  if (lv >= p->n_levels) {
+    if (!p->has_imp) return;
+    for (unsigned i = 0; i < N; ++i) {
+      if (a->valid[i] == 0) continue;
+      CardHit c;
+      unsigned rid = RTCRayN_id(ray, N, i);
+      if (card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                         RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
+                         RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c))
+        RTCRayN_tfar(ray, N, i) = -std::numeric_limits<float>::infinity();
+    }
+    return;
+  }
+  const Level* L = p->levels[lv];
+  if (L == nullptr || L->scene == nullptr) return;
+  QueryCtx nested;
+  init_nested(&nested, ctx, inst);
+  RTCOccludedArguments args;
+  rtcInitOccludedArguments(&args);
+  args.context = &nested.base;
+  const EmbreeApi& A = ctx->scene->dev->api;
+  for (unsigned i = 0; i < N; ++i) {
+    if (a->valid[i] == 0) continue;
+    alignas(16) RTCRay r{RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                         RTCRayN_tnear(ray, N, i), RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i),
+                         RTCRayN_dir_z(ray, N, i), 0.0f, RTCRayN_tfar(ray, N, i), 0xFFFFFFFFu,
+                         RTCRayN_id(ray, N, i), 0u};
+    A.rtcOccluded1(L->scene, &r, &args);
+    if (r.tfar == -std::numeric_limits<float>::infinity())
+      RTCRayN_tfar(ray, N, i) = -std::numeric_limits<float>::infinity();
+  }
+}
+
+// ------------------------------------------------------------------------------------------------
+// Ray batches
+// ------------------------------------------------------------------------------------------------
+
+// Outputs of a trace, one entry per ray (numpy arrays owned by Python).
+struct Out {
+  double* t;        // (n,) inf on a miss
+  int32_t* group;   // (n,) -1 miss or terrain
+  int64_t* inst;    // (n,) -1 likewise
+  int16_t* level;   // (n,)
+  int64_t* tri;     // (n,) triangle (terrain: its triangle), 0 on a card, -1 on a miss
+  float* u;         // (n,)
+  float* v;         // (n,)
+  float* ng;        // (n, 3) object space (instances) or world (terrain)
+  int16_t* view;    // (n,) the card's view, -1 otherwise
+  uint8_t* terrain; // (n,)
+};
+
+// A ray's float32 start: advanced (in float64) to where it enters the scene box, so that a ray starting
+// far from the scene keeps its precision; ``shift`` is added back to the hit distance.  A ray that misses
+// the box (or has tmax <= 0, or is NaN) is not live.
+struct Prepared {
+  bool live;
+  float o[3], d[3], tfar;
+  double shift;
+};
+
+inline Prepared prepare(const Scene* s, const double* o_world, const double* d, double tmax) {
+  Prepared p;
+  p.live = false;
+  p.shift = 0.0;
+  double o[3] = {o_world[0] - s->origin[0], o_world[1] - s->origin[1], o_world[2] - s->origin[2]};
+  if (!(tmax > 0.0)) return p;
+  bool inside = o[0] >= s->lo[0] && o[0] <= s->hi[0] && o[1] >= s->lo[1] && o[1] <= s->hi[1] &&
+                o[2] >= s->lo[2] && o[2] <= s->hi[2];
+  double a = 0.0, b = tmax;
+  if (!inside) {  // clip to the box: the part [a, b] of the ray inside it
+    for (int k = 0; k < 3; ++k) {
+      if (d[k] == 0.0) {
+        if (o[k] < s->lo[k] || o[k] > s->hi[k]) return p;
+        continue;
+      }
+      double inv = 1.0 / d[k];
+      double ta = (s->lo[k] - o[k]) * inv, tb = (s->hi[k] - o[k]) * inv;
+      if (ta > tb) std::swap(ta, tb);
+      if (ta > a) a = ta;
+      if (tb < b) b = tb;
+      if (a > b) return p;
+    }
+  }
+  for (int k = 0; k < 3; ++k) {
+    p.o[k] = static_cast<float>(o[k] + a * d[k]);
+    p.d[k] = static_cast<float>(d[k]);
+  }
+  double far = inside ? tmax : (b - a) * (1.0 + 1e-6) + 1e-30;  // the box exit, with a margin
+  p.tfar = far > 3.0e38 ? std::numeric_limits<float>::infinity() : static_cast<float>(far);
+  p.shift = a;
+  p.live = true;
+  return p;
+}
+
+struct Batch {
+  const Scene* scene;
+  size_t n;
+  const double* o;
+  const double* d;
+  const double* tmax;
+  const uint64_t* seeds;
+  Out out;
+  uint8_t* occluded;  // occlusion queries: (n,) 1 if something lies within tmax
+};
+
+inline void miss(const Out& o, size_t j) {
+  o.t[j] = std::numeric_limits<double>::infinity();
+  o.group[j] = -1;
+  o.inst[j] = -1;
+  o.level[j] = -1;
+  o.tri[j] = -1;
+  o.u[j] = 0.0f;
+  o.v[j] = 0.0f;
+  o.ng[3 * j] = o.ng[3 * j + 1] = o.ng[3 * j + 2] = 0.0f;
+  o.view[j] = -1;
+  o.terrain[j] = 0;
+}
+
+void intersect_range(const Batch& b, size_t begin, size_t end) {
+  const Scene* s = b.scene;
+  const EmbreeApi& A = s->dev->api;
+  QueryCtx ctx;
+  rtcInitRayQueryContext(&ctx.base);
+  ctx.scene = s;
+  ctx.seeds = b.seeds;
+  ctx.out_level = b.out.level;
+  ctx.out_view = b.out.view;
+  ctx.instance = -1;
+  RTCIntersectArguments args;
+  rtcInitIntersectArguments(&args);
+  args.context = &ctx.base;
+  alignas(64) RTCRayHit16 rh;
+  alignas(64) int valid[16];
+  double shift[16];
+  for (size_t base = begin; base < end; base += 16) {
+    int any = 0;
+    const unsigned m = static_cast<unsigned>(end - base < 16 ? end - base : 16);
+    for (unsigned i = 0; i < 16; ++i) {
+      size_t j = base + i;
+      Prepared p;
+      p.live = false;
+      if (i < m) p = prepare(s, b.o + 3 * j, b.d + 3 * j, b.tmax[j]);
+      valid[i] = p.live ? -1 : 0;
+      any |= valid[i];
+      if (!p.live) continue;
+      shift[i] = p.shift;
+      rh.ray.org_x[i] = p.o[0]; rh.ray.org_y[i] = p.o[1]; rh.ray.org_z[i] = p.o[2];
+      rh.ray.dir_x[i] = p.d[0]; rh.ray.dir_y[i] = p.d[1]; rh.ray.dir_z[i] = p.d[2];
+      rh.ray.tnear[i] = 0.0f; rh.ray.time[i] = 0.0f;
+      rh.ray.tfar[i] = p.tfar;
+      rh.ray.mask[i] = 0xFFFFFFFFu;
+      rh.ray.id[i] = static_cast<unsigned>(j);
+      rh.ray.flags[i] = 0;
+      rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+      rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
+    }
+    if (any) A.rtcIntersect16(valid, s->top, &rh, &args);
+    for (unsigned i = 0; i < m; ++i) {
+      size_t j = base + i;
+      if (valid[i] == 0 || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
+        miss(b.out, j);
+        continue;
+      }
+      b.out.t[j] = shift[i] + static_cast<double>(rh.ray.tfar[i]);
+      b.out.u[j] = rh.hit.u[i];
+      b.out.v[j] = rh.hit.v[i];
+      b.out.ng[3 * j] = rh.hit.Ng_x[i];
+      b.out.ng[3 * j + 1] = rh.hit.Ng_y[i];
+      b.out.ng[3 * j + 2] = rh.hit.Ng_z[i];
+      if (rh.hit.instID[0][i] == RTC_INVALID_GEOMETRY_ID) {  // the terrain (the only non-instance)
+        b.out.terrain[j] = 1;
+        b.out.group[j] = -1;
+        b.out.inst[j] = -1;
+        b.out.tri[j] = rh.hit.primID[i];
+        b.out.level[j] = -1;
+        b.out.view[j] = -1;
+      } else {  // level and view were written by the proxy callback of this (closest) hit
+        b.out.terrain[j] = 0;
+        b.out.group[j] = static_cast<int32_t>(rh.hit.instID[0][i]);
+        b.out.inst[j] = rh.hit.instPrimID[0][i];
+        b.out.tri[j] = rh.hit.primID[i];
+      }
+    }
+  }
+}
+
+void occluded_range(const Batch& b, size_t begin, size_t end) {
+  const Scene* s = b.scene;
+  const EmbreeApi& A = s->dev->api;
+  QueryCtx ctx;
+  rtcInitRayQueryContext(&ctx.base);
+  ctx.scene = s;
+  ctx.seeds = b.seeds;
+  ctx.out_level = nullptr;
+  ctx.out_view = nullptr;
+  ctx.instance = -1;
+  RTCOccludedArguments args;
+  rtcInitOccludedArguments(&args);
+  args.context = &ctx.base;
+  alignas(64) RTCRay16 r;
+  alignas(64) int valid[16];
+  for (size_t base = begin; base < end; base += 16) {
+    int any = 0;
+    const unsigned m = static_cast<unsigned>(end - base < 16 ? end - base : 16);
+    for (unsigned i = 0; i < 16; ++i) {
+      size_t j = base + i;
+      Prepared p;
+      p.live = false;
+      if (i < m) p = prepare(s, b.o + 3 * j, b.d + 3 * j, b.tmax[j]);
+      valid[i] = p.live ? -1 : 0;
+      any |= valid[i];
+      if (!p.live) continue;
+      r.org_x[i] = p.o[0]; r.org_y[i] = p.o[1]; r.org_z[i] = p.o[2];
+      r.dir_x[i] = p.d[0]; r.dir_y[i] = p.d[1]; r.dir_z[i] = p.d[2];
+      r.tnear[i] = 0.0f; r.time[i] = 0.0f; r.tfar[i] = p.tfar;
+      r.mask[i] = 0xFFFFFFFFu; r.id[i] = static_cast<unsigned>(j); r.flags[i] = 0;
+    }
+    if (any) A.rtcOccluded16(valid, s->top, &r, &args);
+    for (unsigned i = 0; i < m; ++i)
+      b.occluded[base + i] = (valid[i] != 0 && r.tfar[i] == -std::numeric_limits<float>::infinity()) ? 1 : 0;
+  }
+}
+
+// Run ``fn(batch, begin, end)`` over [0, n) in chunks shared by ``threads`` threads (the caller is one).
+// Denormals are flushed to zero while tracing (Embree's advice); the caller's MXCSR is restored.
+template <class Fn>
+void parallel(const Batch& b, int threads, Fn fn) {
+  const size_t chunk = 256;
+  size_t chunks = (b.n + chunk - 1) / chunk;
+  if (threads < 1) threads = 1;
+  if (static_cast<size_t>(threads) > chunks) threads = static_cast<int>(chunks ? chunks : 1);
+  std::atomic<size_t> next{0};
+  auto work = [&]() {
+    unsigned csr = _mm_getcsr();
+    _mm_setcsr(csr | 0x8040);  // FTZ | DAZ
+    for (;;) {
+      size_t c = next.fetch_add(1);
+      if (c >= chunks) break;
+      size_t begin = c * chunk, end = begin + chunk < b.n ? begin + chunk : b.n;
+      fn(b, begin, end);
+    }
+    _mm_setcsr(csr);
+  };
+  std::vector<std::thread> pool;
+  pool.reserve(threads - 1);
+  for (int k = 1; k < threads; ++k) pool.emplace_back(work);
+  work();
+  for (auto& t : pool) t.join();
+}
+
+RTCScene new_scene(Device* d) {
+  RTCScene s = d->api.rtcNewScene(d->dev.dev);
+  if (s) d->api.rtcSetSceneBuildQuality(s, RTC_BUILD_QUALITY_MEDIUM);
+  return s;
+}
+
+}  // namespace
+
+// ==================================================================================================
+// The C API (see runtime/native.py for the argument contracts)
+// ==================================================================================================
+
+INL_EXPORT const char* inl_last_error() { return t_error.c_str(); }
+
+INL_EXPORT int inl_abi_version() { return 1; }
+
+// Open ``lib_path`` (a libembree4), create a device with ``config``, verify the ABI; nullptr on failure.
+INL_EXPORT void* inl_device_new(const char* lib_path, const char* config) {
+  Device* d = new Device();
+  std::string err;
+  if (!emb_load(&d->api, lib_path, &err)) { fail(err); delete d; return nullptr; }
+  if (!emb_device_create(&d->dev, &d->api, config ? config : "", &err)) { fail(err); delete d; return nullptr; }
+  std::string report;
+  if (!emb_verify_abi(&d->dev, &report)) {
+    fail("the Embree library does not have the layout this build expects:\n" + report);
+    emb_device_release(&d->dev);
+    delete d;
+    return nullptr;
+  }
+  return d;
+}
+
+INL_EXPORT long inl_device_version(void* dev) {
+  Device* d = static_cast<Device*>(dev);
+  return static_cast<long>(d->api.rtcGetDeviceProperty(d->dev.dev, RTC_DEVICE_PROPERTY_VERSION));
+}
+
+// A scene whose float32 frame starts at ``origin`` (3,) world; ``lo``/``hi`` the scene-relative box of
+// everything it will hold (rays are clipped to it).
+INL_EXPORT void* inl_scene_new(void* dev, const double* origin, const double* lo, const double* hi) {
+  Device* d = static_cast<Device*>(dev);
+  Scene* s = new Scene();
+  s->dev = d;
+  s->top = new_scene(d);
+  // Built once (levels change without a rebuild): the best build quality pays for itself in every ray.
+  if (s->top) d->api.rtcSetSceneBuildQuality(s->top, RTC_BUILD_QUALITY_HIGH);
+  for (int k = 0; k < 3; ++k) { s->origin[k] = origin[k]; s->lo[k] = lo[k]; s->hi[k] = hi[k]; }
+  if (!s->top || check(d, "rtcNewScene") != 0) { delete s; return nullptr; }
+  return s;
+}
+
+INL_EXPORT void inl_scene_free(void* scene) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (!s) return;
+  const EmbreeApi& A = s->dev->api;
+  for (Group* g : s->groups) delete g;  // geometries are owned by the top scene
+  for (Pack* p : s->packs) {
+    for (Level* L : p->levels) {
+      if (L) { if (L->scene) A.rtcReleaseScene(L->scene); delete L; }
+    }
+    if (p->proxy) A.rtcReleaseScene(p->proxy);
+    delete p;
+  }
+  if (s->top) A.rtcReleaseScene(s->top);
+  s->dev->dev.take_errors();
+  delete s;
+}
+
+// A pack: materials (mode, cutoff, base-colour alpha, texture index or -1), textures' alpha planes, and
+// the object-space bounds of everything any level or card of it can show.  Its imposter comes later
+// (inl_pack_imposter), when an instance first shows it.
+INL_EXPORT int inl_pack_new(void* scene, int n_levels, int n_mats, const int* modes, const float* cutoffs,
+                            const float* factor_a, const int* tex_index, int n_tex, const int* tex_w,
+                            const int* tex_h, const uint8_t* const* tex_alpha, const float* lo, const float* hi) {
+  Scene* s = static_cast<Scene*>(scene);
+  const EmbreeApi& A = s->dev->api;
+  Pack* p = new Pack();
+  p->scene = s;
+  p->n_levels = n_levels;
+  p->levels.assign(n_levels, nullptr);
+  for (int k = 0; k < n_tex; ++k) {
+    Texture t;
+    t.w = tex_w[k];
+    t.h = tex_h[k];
+    if (t.w <= 0 || t.h <= 0) { delete p; return fail("a texture of size 0"); }
+    t.alpha.assign(tex_alpha[k], tex_alpha[k] + static_cast<size_t>(t.w) * t.h);
+    p->tex.push_back(std::move(t));
+  }
+  for (int m = 0; m < n_mats; ++m) {
+    Material mt;
+    mt.mode = modes[m];
+    mt.cutoff = cutoffs[m];
+    mt.factor_a = factor_a[m];
+    mt.tex = tex_index[m];
+    if (mt.tex >= n_tex) { delete p; return fail("a material names a texture that does not exist"); }
+    mt.test = mt.mode != MODE_OPAQUE && (mt.tex >= 0 || mt.factor_a < 1.0f);
+    p->mats.push_back(mt);
+  }
+  for (int k = 0; k < 3; ++k) { p->lo[k] = lo[k]; p->hi[k] = hi[k]; }
+  p->proxy = new_scene(s->dev);
+  RTCGeometry g = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_USER);
+  A.rtcSetGeometryUserPrimitiveCount(g, 1);
+  A.rtcSetGeometryUserData(g, p);
+  A.rtcSetGeometryBoundsFunction(g, proxy_bounds, p);
+  A.rtcSetGeometryIntersectFunction(g, proxy_intersect);
+  A.rtcSetGeometryOccludedFunction(g, proxy_occluded);
+  A.rtcCommitGeometry(g);
+  A.rtcAttachGeometry(p->proxy, g);
+  A.rtcReleaseGeometry(g);
+  A.rtcCommitScene(p->proxy);
+  s->packs.push_back(p);
+  if (check(s->dev, "creating a pack's proxy") != 0) return -1;
+  return static_cast<int>(s->packs.size() - 1);
+}
+
+// The imposter of pack ``pack``: tile T, V views (unit vectors toward each view's camera, and each view's
+// right and up vectors, (V, 3) float32 each), centre (3,), half extent, texel alpha (V, T, T) uint8.
+INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, const float* views,
+                                 const float* right, const float* up, const float* center, float half_extent,
+                                 const uint8_t* alpha) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
+  if (tile <= 0 || n_views <= 0 || !(half_extent > 0.0f)) return fail("a degenerate imposter");
+  Pack* p = s->packs[pack];
+  Imposter& im = p->imp;
+  im.tile = tile;
+  im.n_views = n_views;
+  im.views.assign(views, views + 3 * n_views);
+  im.right.assign(right, right + 3 * n_views);
+  im.up.assign(up, up + 3 * n_views);
+  for (int k = 0; k < 3; ++k) im.center[k] = center[k];
+  im.half = half_extent;
+  im.inv_half = 1.0f / half_extent;
+  im.alpha.assign(alpha, alpha + static_cast<size_t>(n_views) * tile * tile);
+  p->has_imp = true;
+  return 0;
+}
+
+// Build level ``level`` of pack ``pack``: positions (nv, 3) float32 object space, indices (nt, 3) uint32;
+// for the alpha test, uvs (nv, 2) float32 or nullptr and face materials (nt,) uint16.
+INL_EXPORT int inl_level_build(void* scene, int pack, int level, const float* positions, size_t nv,
+                               const uint32_t* indices, size_t nt, const float* uvs, const uint16_t* face_mat) {
+  Scene* s = static_cast<Scene*>(scene);
+  const EmbreeApi& A = s->dev->api;
+  if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
+  Pack* p = s->packs[pack];
+  if (level < 0 || level >= p->n_levels) return fail("no such level");
+  if (p->levels[level]) return 0;
+  Level* L = new Level();
+  L->pack = p;
+  L->index = level;
+  L->triangles = nt;
+  L->vertices = nv;
+  for (size_t t = 0; t < nt && face_mat; ++t) {
+    if (face_mat[t] >= p->mats.size()) { delete L; return fail("a face names a material that does not exist"); }
+    if (p->mats[face_mat[t]].test) L->alpha = true;
+  }
+  L->scene = new_scene(s->dev);
+  if (nt > 0 && nv > 0) {
+    RTCGeometry g = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_TRIANGLE);
+    void* vb = A.rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, nv);
+    void* ib = A.rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 12, nt);
+    if (!vb || !ib) {
+      A.rtcReleaseGeometry(g);
+      A.rtcReleaseScene(L->scene);
+      delete L;
+      return check(s->dev, "allocating a level") != 0 ? -1 : fail("cannot allocate a level's buffers");
+    }
+    std::memcpy(vb, positions, 12 * nv);
+    std::memcpy(ib, indices, 12 * nt);
+    if (L->alpha) {
+      L->indices.assign(indices, indices + 3 * nt);
+      if (uvs) L->uvs.assign(uvs, uvs + 2 * nv);
+      L->face_mat.assign(face_mat, face_mat + nt);
+      A.rtcSetGeometryUserData(g, L);
+      A.rtcSetGeometryIntersectFilterFunction(g, level_filter);
+      A.rtcSetGeometryOccludedFilterFunction(g, level_filter);
+    }
+    A.rtcCommitGeometry(g);
+    A.rtcAttachGeometry(L->scene, g);
+    A.rtcReleaseGeometry(g);
+  }
+  A.rtcCommitScene(L->scene);
+  if (check(s->dev, "building a level") != 0) {
+    A.rtcReleaseScene(L->scene);
+    delete L;
+    return -1;
+  }
+  p->levels[level] = L;
+  return 0;
+}
+
+INL_EXPORT int inl_level_release(void* scene, int pack, int level) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
+  Pack* p = s->packs[pack];
+  if (level < 0 || level >= p->n_levels) return fail("no such level");
+  Level* L = p->levels[level];
+  if (!L) return 0;
+  for (Group* g : s->groups) {
+    if (g->pack != p) continue;
+    for (int16_t x : g->level)
+      if (x == level) return fail("the level is still in use");
+  }
+  p->levels[level] = nullptr;
+  if (L->scene) s->dev->api.rtcReleaseScene(L->scene);
+  delete L;
+  return 0;
+}
+
+// An instance group of pack ``pack``: ``n`` object -> scene-frame transforms (n, 12) float32,
+// column-major 3x4 ([linear columns x, y, z, translation]); its instances are numbered ``first`` ...
+// (global ids for the alpha hash).  Levels start at -1 (nothing).
+INL_EXPORT int inl_group_new(void* scene, int pack, size_t n, const float* xfm, int64_t first) {
+  Scene* s = static_cast<Scene*>(scene);
+  const EmbreeApi& A = s->dev->api;
+  if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
+  if (s->terrain_id != RTC_INVALID_GEOMETRY_ID) return fail("groups must be added before the terrain");
+  if (n > 0xFFFFFFF0u) return fail("too many instances in one group");
+  Group* g = new Group();
+  g->pack = s->packs[pack];
+  g->n = static_cast<uint32_t>(n);
+  g->first = first;
+  g->level.assign(n, -1);
+  unsigned id = static_cast<unsigned>(s->groups.size());
+  s->groups.push_back(g);  // ids stay the group's index, empty groups included (they get no geometry)
+  if (n == 0) return static_cast<int>(id);
+  g->xfm.assign(12 * n + 4, 0.0f);
+  std::memcpy(g->xfm.data(), xfm, 48 * n);
+  g->ia = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_INSTANCE_ARRAY);
+  A.rtcSetGeometryInstancedScene(g->ia, g->pack->proxy);
+  A.rtcSetSharedGeometryBuffer(g->ia, RTC_BUFFER_TYPE_TRANSFORM, 0, RTC_FORMAT_FLOAT3X4_COLUMN_MAJOR, g->xfm.data(),
+                               0, 48, n);
+  A.rtcCommitGeometry(g->ia);
+  A.rtcAttachGeometryByID(s->top, g->ia, id);
+  A.rtcReleaseGeometry(g->ia);
+  s->dirty = true;
+  if (check(s->dev, "creating an instance group") != 0) return -1;
+  return static_cast<int>(id);
+}
+
+// Set every level of group ``group`` at once: ``levels`` (n,) int16 in -1 .. L (L = the imposter).
+INL_EXPORT int inl_group_set_levels(void* scene, int group, const int16_t* levels) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (group < 0 || group >= static_cast<int>(s->groups.size())) return fail("no such group");
+  Group* g = s->groups[group];
+  const Pack* p = g->pack;
+  for (uint32_t i = 0; i < g->n; ++i) {
+    int l = levels[i];
+    if (l < -1 || l > p->n_levels || (l == p->n_levels && !p->has_imp))
+      return fail("a level out of range for the pack");
+    if (l >= 0 && l < p->n_levels && p->levels[l] == nullptr) return fail("a level that is not built");
+  }
+  std::memcpy(g->level.data(), levels, 2 * static_cast<size_t>(g->n));
+  return 0;
+}
+
+// The terrain: vertices (nv, 3) float32 in the scene frame, indices (nt, 3) uint32.
+INL_EXPORT int inl_terrain(void* scene, const float* verts, size_t nv, const uint32_t* idx, size_t nt) {
+  Scene* s = static_cast<Scene*>(scene);
+  const EmbreeApi& A = s->dev->api;
+  if (s->terrain_id != RTC_INVALID_GEOMETRY_ID) return fail("the scene has a terrain already");
+  RTCGeometry g = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_TRIANGLE);
+  void* vb = A.rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, nv);
+  void* ib = A.rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_INDEX, 0, RTC_FORMAT_UINT3, 12, nt);
+  if (!vb || !ib) { A.rtcReleaseGeometry(g); return fail("cannot allocate the terrain"); }
+  std::memcpy(vb, verts, 12 * nv);
+  std::memcpy(ib, idx, 12 * nt);
+  A.rtcCommitGeometry(g);
+  // The next id after the groups' (Embree keeps a table as long as the largest id: keep ids dense).
+  unsigned id = static_cast<unsigned>(s->groups.size());
+  A.rtcAttachGeometryByID(s->top, g, id);
+  A.rtcReleaseGeometry(g);
+  s->terrain_id = id;
+  s->dirty = true;
+  return check(s->dev, "creating the terrain");
+}
+
+INL_EXPORT int inl_commit(void* scene) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (!s->dirty) return 0;
+  s->dev->api.rtcCommitScene(s->top);
+  s->dirty = false;
+  return check(s->dev, "building the top level");
+}
+
+// Nearest hits of ``n`` rays: origins (n, 3) float64 world, unit directions (n, 3) float64, tmax (n,)
+// float64 (<= 0 or NaN: the ray is not traced), seeds (n,) uint64 for the alpha rule.
+INL_EXPORT int inl_trace(void* scene, size_t n, const double* o, const double* d, const double* tmax,
+                         const uint64_t* seeds, int threads, double* t, int32_t* group, int64_t* inst,
+                         int16_t* level, int64_t* tri, float* u, float* v, float* ng, int16_t* view,
+                         uint8_t* terrain) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (s->dirty) return fail("the scene was changed and not committed");
+  if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
+  Batch b{s, n, o, d, tmax, seeds, Out{t, group, inst, level, tri, u, v, ng, view, terrain}, nullptr};
+  parallel(b, threads, intersect_range);
+  return check(s->dev, "tracing");
+}
+
+INL_EXPORT int inl_occluded(void* scene, size_t n, const double* o, const double* d, const double* tmax,
+                            const uint64_t* seeds, int threads, uint8_t* occluded) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (s->dirty) return fail("the scene was changed and not committed");
+  if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
+  Batch b{s, n, o, d, tmax, seeds, Out{}, occluded};
+  parallel(b, threads, occluded_range);
+  return check(s->dev, "tracing occlusion");
+}
+
+// Bytes Embree-side structures hold, estimated: levels (vertex 12 + index 12 + BVH ~64 per triangle),
+// instances (transform 48 + ~80 top-level BVH), the terrain counted by the caller.
+INL_EXPORT long inl_scene_bytes(void* scene, long* triangles, long* levels_built) {
+  Scene* s = static_cast<Scene*>(scene);
+  long bytes = 0, tris = 0, built = 0;
+  for (Pack* p : s->packs)
+    for (Level* L : p->levels)
+      if (L) {
+        tris += static_cast<long>(L->triangles);
+        built += 1;
+        bytes += static_cast<long>(12 * L->vertices + 76 * L->triangles);
+        bytes += static_cast<long>(4 * L->indices.size() + 4 * L->uvs.size() + 2 * L->face_mat.size());
+      }
+  for (Group* g : s->groups) bytes += static_cast<long>(128) * g->n + 2 * g->n;
+  *triangles = tris;
+  *levels_built = built;
+  return bytes;
+}
