@@ -15,7 +15,7 @@ setup: $(STAMP)
 
 # System library: software OpenGL (OSMesa) for headless imposter rendering; libGL for pymeshlab.
 # Python: a virtual environment with the runtime, the bake extra, the tests and the benchmarks.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py runtime/native/*.cpp runtime/native/*.h
 	@if ! ldconfig -p 2>/dev/null | grep -q libOSMesa; then \
 	  echo "installing libosmesa6 (software OpenGL)"; \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
@@ -37,8 +37,9 @@ demo: setup
 	$(INSTLOD) render assets/demo_scene.json -o build/demo.png --lod-colors-out build/demo-lod.png --json
 	@echo "contact sheet: build/tower-sheet.png; frame: build/demo.png; LOD colours: build/demo-lod.png"
 
+# INSTLOD_REQUIRE_NATIVE=1: the tests stop at once if the compiled tracer was not built.
 test: setup
-	$(PY) -m pytest -q
+	INSTLOD_REQUIRE_NATIVE=1 $(PY) -m pytest -q
 
 bench: setup
 	$(PY) benchmarks/bench_bake.py

@@ -33,9 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from instlod.runtime.camera import Camera
-from instlod.runtime.hashes import hash_uniform
 from instlod.runtime.lod import LodSettings, horizontal_axes, up_vector, yaw_matrices
-from instlod.runtime.render import SKY_COLOR, sample_offsets, shade, sun_direction, to_srgb8
+from instlod.runtime.render import SKY_COLOR, Stratified, sample_offsets, shade, sun_direction, to_srgb8
 from instlod.runtime.trace import trace_camera
 
 #: Side of the pixel blocks :func:`coverage_error` compares, pixels.
@@ -121,17 +120,9 @@ def depth_error(depth: np.ndarray, reference: np.ndarray) -> tuple[float, float]
 
 def stratified_offsets(pixels: np.ndarray, samples: int, seed: int = 0) -> np.ndarray:
     """(P, S, 2) float64 stratified, jittered sample offsets in [0, 1)^2 for flat pixel indices
-    ``pixels`` (P,).  Seed 0 is exactly :func:`instlod.runtime.render.sample_offsets` (what
-    ``render`` uses); other seeds jitter independently (same strata)."""
-    if seed == 0 or samples == 1:
-        return sample_offsets(pixels, samples)
-    gx = math.ceil(math.sqrt(samples))
-    gy = math.ceil(samples / gx)
-    k = np.arange(samples)
-    p = np.asarray(pixels, dtype=np.int64)[:, None]
-    jx = hash_uniform(p, k[None, :], 0xA11, seed)
-    jy = hash_uniform(p, k[None, :], 0xB22, seed)
-    return np.stack([((k % gx)[None, :] + jx) / gx, ((k // gx)[None, :] + jy) / gy], axis=-1)
+    ``pixels`` (P,): :func:`instlod.runtime.render.sample_offsets` (seed 0 is what ``render`` uses;
+    other seeds jitter independently, same strata)."""
+    return sample_offsets(pixels, samples, seed)
 
 
 def sample_seeds(samples: int, seed: int = 0) -> np.ndarray | None:
@@ -195,7 +186,7 @@ def accuracy_frame(scene, camera: Camera, *, samples: int = MIN_SAMPLES, seed: i
             r, k = np.nonzero(inst)
             recorded.append(np.column_stack([px[r], k]).astype(np.int64))
 
-    trace_camera(arr, camera, offsets=(lambda px: stratified_offsets(px, samples, seed)),
+    trace_camera(arr, camera, offsets=Stratified(samples, seed),
                  seeds=sample_seeds(samples, seed), threads=threads, consume=consume)
     hit_samples = None
     if record_hits:

@@ -264,6 +264,9 @@ class PeeledArrangement:
     hands out immutable :class:`Arrangement` snapshots for tracing.
     """
 
+    #: Imposter cards here are flattened triangles facing the camera: chunks must hold their reach.
+    needs_card_reach = True
+
     def __init__(self, scene, mode: str, deep_min_triangles: int, chunk_instances: int):
         self.scene = scene
         self.mode = mode

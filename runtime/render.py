@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from instlod.runtime.hashes import hash_uniform
+from instlod.runtime.sampling import Stratified, sample_offsets  # noqa: F401 (sample_offsets: re-exported)
 from instlod.runtime.lod import horizontal_axes, up_vector
 from instlod.runtime.trace import trace_camera
 
@@ -46,20 +46,6 @@ class RenderResult:
     level: np.ndarray
     stats: dict = field(default_factory=dict)
     lod_image: np.ndarray | None = None
-
-
-def sample_offsets(pixels: np.ndarray, samples: int) -> np.ndarray:
-    """(P, S, 2) float64 stratified, jittered offsets in [0, 1)^2 for flat pixel indices ``pixels``."""
-    if samples == 1:
-        return np.full((len(pixels), 1, 2), 0.5)
-    gx = math.ceil(math.sqrt(samples))
-    gy = math.ceil(samples / gx)
-    k = np.arange(samples)
-    cx, cy = k % gx, k // gx
-    p = np.asarray(pixels, dtype=np.int64)[:, None]
-    jx = hash_uniform(p, k[None, :], 0xA11)
-    jy = hash_uniform(p, k[None, :], 0xB22)
-    return np.stack([(cx[None, :] + jx) / gx, (cy[None, :] + jy) / gy], axis=-1)
 
 
 def sun_direction(up: str, elevation_deg: float = 50.0, azimuth_deg: float = 225.0) -> np.ndarray:
@@ -167,7 +153,7 @@ def render(scene, camera, *, lod=None, lod_colors: bool = False, samples: int = 
         if samples > 1:
             rays[0] += px.size
 
-    trace_camera(arr, camera, offsets=(lambda px: sample_offsets(px, samples)), threads=threads,
+    trace_camera(arr, camera, offsets=Stratified(samples), threads=threads,
                  consume=consume)
     if samples > 1:
         trace_camera(arr, camera, threads=threads, consume=centre)

@@ -17,7 +17,7 @@ import numpy as np
 from instlod.runtime import native
 from instlod.runtime.arrangement import CARD_REACH, Arrangement, PeeledArrangement
 from instlod.runtime.embree import default_threads
-from instlod.runtime.lod import (LodSettings, PackLevels, check_rotations, frustum_visible, select_levels,
+from instlod.runtime.lod import (LodSettings, PackLevels, apply_rotations, check_rotations, frustum_visible, select_levels,
                                  up_rotation, up_vector, yaw_matrices)
 from instlod.runtime.pack import Pack
 from instlod.runtime.render import render
@@ -26,6 +26,8 @@ from instlod.runtime.trace import occluded, trace
 #: Arrangements: the compiled tracer, then the embreex ones (:mod:`instlod.runtime.arrangement`).
 ARRANGEMENTS = ("native", "combined", "flat", "instanced")
 
+#: Largest world coordinate or instance size accepted (float32 holds 3.4e38; products must not overflow).
+MAX_COORDINATE = 1e30
 #: float32 unit roundoff.
 _F32_EPS = 2.0 ** -23
 
@@ -86,6 +88,10 @@ class InstanceGroup:
             if s.shape != (n,) or not (np.isfinite(s).all() and (s > 0).all()):
                 raise ValueError(f"scale must be a number or (N,) finite numbers > 0 (N = {n})")
             self.scale = s.copy()
+        size = float(pack.radius + np.abs(pack.center).max()) * float(np.max(self.scale))
+        if not size < MAX_COORDINATE or not np.abs(p).max(initial=0.0) < MAX_COORDINATE:
+            raise ValueError(f"group {pack.path.name}: positions and scale x pack size must stay below "
+                             f"{MAX_COORDINATE:g} world units (float32 tracing), not {max(size, np.abs(p).max(initial=0.0)):.3g}")
         self.on_terrain = bool(on_terrain)
         self.terrain_offset = float(terrain_offset)
         lv = pack.levels
@@ -114,9 +120,9 @@ class InstanceGroup:
         """(k, 3, 3) float64 ``R @ U`` (object -> world rotation, no scale) of instances ``idx``."""
         u = up_rotation(up)
         if self.rotation is not None:
-            return self.rotation[idx] @ u
+            return np.einsum("nij,jk->nik", self.rotation[idx], u)
         if self.yaw is not None:
-            return yaw_matrices(self.yaw[idx], up_vector(up)) @ u
+            return np.einsum("nij,jk->nik", yaw_matrices(self.yaw[idx], up_vector(up)), u)
         return np.broadcast_to(u, (len(idx), 3, 3)).copy()
 
     def __repr__(self) -> str:
@@ -223,13 +229,15 @@ class Scene:
         self._origin = np.asarray(origin, dtype=np.float64)
         # World bounding-sphere centres (SoA float32, scene-relative) and level-independent boxes.
         lo_all, hi_all = [], []
+        cards_reach = getattr(self._backend, "needs_card_reach", False)
         for g in self.groups:
             idx = np.arange(g.n)
             rot = g.rotations(idx, self.up)
+            g.rot_all = rot  # (N, 3, 3) for the arrangement's preparation, dropped after it
             s = g.scales(idx)
             c_obj = g.pack.center
             rel = g.positions - self._origin
-            centres = rel + s[:, None] * (rot @ c_obj)
+            centres = rel + s[:, None] * apply_rotations(rot, c_obj)
             g.centres = np.ascontiguousarray(centres.T.astype(np.float32))
             g.radius_world = g.pack.radius * (g.scale if np.ndim(g.scale) == 0 else g.scale)
             # LOD0 box grown by the largest measured level error: every level's vertices lie inside.
@@ -237,15 +245,15 @@ class Scene:
             b_lo = g.pack.bbox_min - grow
             b_hi = g.pack.bbox_max + grow
             bc, bh = (b_lo + b_hi) / 2.0, (b_hi - b_lo) / 2.0
-            cw = rel + s[:, None] * (rot @ bc)
-            hw = s[:, None] * (np.abs(rot) @ bh)
+            cw = rel + s[:, None] * apply_rotations(rot, bc)
+            hw = s[:, None] * apply_rotations(np.abs(rot), bh)
             g.box_lo = cw - hw
             g.box_hi = cw + hw
             g.reach_lo, g.reach_hi = g.box_lo, g.box_hi
-            if g.levels.has_imposter:
+            if g.levels.has_imposter and cards_reach:
                 # Any card of this instance lies within CARD_REACH half-extents of the imposter centre.
                 imp = g.pack.imposter
-                ic = rel + s[:, None] * (rot @ imp.center)
+                ic = rel + s[:, None] * apply_rotations(rot, imp.center)
                 reach = (CARD_REACH * imp.half_extent * s)[:, None]
                 g.reach_lo = np.minimum(g.box_lo, ic - reach)
                 g.reach_hi = np.maximum(g.box_hi, ic + reach)
@@ -270,7 +278,7 @@ class Scene:
         self._margin = 8.0 * self._eps
         self._backend.prepare()
         for g in self.groups:
-            del g.reach_lo, g.reach_hi
+            del g.reach_lo, g.reach_hi, g.rot_all
         if self.terrain is not None:
             self._backend.prepare_terrain(self.terrain, self._terrain_frame)
         self._final = True

@@ -8,10 +8,13 @@ and traced in batches (one batch per job, jobs shared by threads) by the scene's
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from instlod.runtime.embree import thread_pool
 from instlod.runtime.hits import CameraHits, Hits, RawHits, concat_hits, resolve
+from instlod.runtime.sampling import Stratified
 from instlod.runtime.traverse import _State, _traverse, _traverse_camera, identify
 
 __all__ = ["trace", "trace_camera", "occluded", "ray_seeds", "Hits", "CameraHits", "concat_hits", "camera_masks",
@@ -31,22 +34,39 @@ def _native(arr) -> bool:
 NATIVE_BATCH_RAYS = 1 << 18
 
 
-def _native_camera(arr, camera, *, get_off, seeds, threads, t_max, consume, batch_rays, attributes):
-    """trace_camera with the compiled tracer: every pixel, in 4 x 4 tiles (coherent packets)."""
-    w, h = camera.width, camera.height
-    ty, tx = np.divmod(np.arange(h * w, dtype=np.int64), w)
-    order = np.lexsort((tx % 4, ty % 4, tx // 4, ty // 4))
-    pixels = order.astype(np.int64)  # pixel indices, tile by tile
-    s = int(np.asarray(get_off(pixels[:1])).shape[-2])
+@functools.lru_cache(maxsize=8)
+def tile_order(width: int, height: int) -> np.ndarray:
+    """(H W,) int64 flat pixel indices, 4 x 4 tile by 4 x 4 tile (row-major within and between tiles):
+    16 consecutive camera rays are then a coherent packet.  Read-only (cached)."""
+    ty, tx = np.divmod(np.arange(height * width, dtype=np.int64), width)
+    order = np.lexsort((tx % 4, ty % 4, tx // 4, ty // 4)).astype(np.int64)
+    order.flags.writeable = False
+    return order
+
+
+def _native_camera(arr, camera, *, offsets, get_off, seeds, threads, t_max, consume, batch_rays, attributes):
+    """trace_camera with the compiled tracer: every pixel, in 4 x 4 tiles (coherent packets); the rays
+    are generated in compiled code when the offsets are the pixel centre or a :class:`Stratified`."""
+    pixels = tile_order(camera.width, camera.height)
+    if offsets is None:
+        pattern = (1, None)
+    elif isinstance(offsets, Stratified):
+        pattern = (offsets.samples, offsets.seed)
+    else:
+        pattern = None
+    s = pattern[0] if pattern else int(np.asarray(get_off(pixels[:1])).shape[-2])
     per = max(16, (max(batch_rays, 16 * s) // s) // 16 * 16)
+    tm = np.inf if t_max is None else float(t_max)
     results = []
     for i in range(0, pixels.size, per):
         px = pixels[i:i + per]
-        o, d = camera.rays(np.asarray(get_off(px), dtype=np.float64), px)
-        n = o.shape[0]
-        tmax = np.full(n, np.inf) if t_max is None else np.full(n, float(t_max))
-        raw = arr.trace_raw(o, d, tmax, ray_seeds(px, s, seeds), threads)
-        hits = resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, o - arr.origin, d, attributes)
+        if pattern is not None:
+            samples, seed = pattern
+            raw, o, d = arr.trace_camera_raw(camera, px, samples, None if samples == 1 else seed, seeds, tm, threads)
+        else:
+            o, d = camera.rays(np.asarray(get_off(px), dtype=np.float64), px)
+            raw = arr.trace_raw(o, d, np.full(o.shape[0], tm), ray_seeds(px, s, seeds), threads)
+        hits = resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, (o - arr.origin) if attributes else o, d, attributes)
         if consume is not None:
             consume(px, s, hits)
         else:
@@ -141,7 +161,7 @@ def trace_camera(arr, camera, *, offsets=None, seeds=None, threads: int = 1, t_m
         off0 = np.array([[0.5, 0.5]]) if offsets is None else np.asarray(offsets, dtype=np.float64)
         get_off = lambda px: np.broadcast_to(off0, (px.size,) + off0.shape)  # noqa: E731
     if _native(arr):
-        return _native_camera(arr, camera, get_off=get_off, seeds=seeds, threads=threads, t_max=t_max,
+        return _native_camera(arr, camera, offsets=offsets, get_off=get_off, seeds=seeds, threads=threads, t_max=t_max,
                               consume=consume, batch_rays=max(batch_rays, NATIVE_BATCH_RAYS), attributes=attributes)
     flat, deep, terrain, rect_c, order = camera_masks(arr, camera)
     pixels = np.flatnonzero(flat | deep | terrain)

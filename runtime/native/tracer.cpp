@@ -70,6 +70,20 @@ inline double hash_uniform3(uint64_t a, uint64_t b, uint64_t c) {
   return static_cast<double>(h >> 11) * (1.0 / 9007199254740992.0);
 }
 
+inline double hash_uniform4(uint64_t a, uint64_t b, uint64_t c, uint64_t d) {
+  uint64_t h = 0x9E3779B97F4A7C15ull;
+  h = mix_key(h, a);
+  h = mix_key(h, b);
+  h = mix_key(h, c);
+  h = mix_key(h, d);
+  h ^= h >> 30;
+  h *= 0xBF58476D1CE4E5B9ull;
+  h ^= h >> 27;
+  h *= 0x94D049BB133111EBull;
+  h ^= h >> 31;
+  return static_cast<double>(h >> 11) * (1.0 / 9007199254740992.0);
+}
+
 constexpr uint64_t CARD_KEY = 0x5EED;  // runtime/materials.py: CARD_KEY
 constexpr int MODE_OPAQUE = 0, MODE_MASK = 1, MODE_BLEND = 2;
 
@@ -164,7 +178,7 @@ std::string take(Device* d) { return d->dev.take_errors(); }
 
 int check(Device* d, const char* what) {
   std::string e = take(d);
-  if (!e.empty()) return fail(std::string("Embree: ") + what + ": " + e);
+  if (!e.empty()) return fail(std::string("Embree (") + what + "): " + e);
   return 0;
 }
 
@@ -455,6 +469,8 @@ struct Out {
   float* ng;        // (n, 3) object space (instances) or world (terrain)
   int16_t* view;    // (n,) the card's view, -1 otherwise
   uint8_t* terrain; // (n,)
+  double* ray_o;    // camera rays: (n, 3) the generated world origins ...
+  double* ray_d;    // ... and unit directions
 };
 
 // A ray's float32 start: advanced (in float64) to where it enters the scene box, so that a ray starting
@@ -467,6 +483,7 @@ struct Prepared {
 };
 
 inline Prepared prepare(const Scene* s, const double* o_world, const double* d, double tmax) {
+  // (o_world: (3,) world origin, d: (3,) unit direction.)
   Prepared p;
   p.live = false;
   p.shift = 0.0;
@@ -500,16 +517,76 @@ inline Prepared prepare(const Scene* s, const double* o_world, const double* d, 
   return p;
 }
 
+// A camera's primary rays, generated here exactly as runtime/camera.py Camera.rays and
+// runtime/render.py Stratified compute them (same float64 operations in the same order).
+struct CameraRays {
+  double pos[3], fwd[3], right[3], up[3];
+  int width, height;
+  int ortho;
+  double t;       // tan(fov_y / 2), or the half height (orthographic)
+  double aspect;  // width / height
+  const int64_t* pixels;  // (P,) flat pixel indices
+  int samples;            // S rays per pixel (pixel-major)
+  int jitter;             // 0: the pixel centre (S == 1); 1: stratified, jittered
+  uint64_t jitter_seed;   // 0: the default jitter (render's); else an extra hash key
+  const uint64_t* sample_seeds;  // (S,) or nullptr: alpha seeds pixel * S + sample
+  double tmax;
+};
+
 struct Batch {
   const Scene* scene;
   size_t n;
   const double* o;
   const double* d;
   const double* tmax;
-  const uint64_t* seeds;
+  uint64_t* seeds;          // (n,) per-ray alpha seeds (written here for camera rays)
   Out out;
-  uint8_t* occluded;  // occlusion queries: (n,) 1 if something lies within tmax
+  uint8_t* occluded;        // occlusion queries: (n,) 1 if something lies within tmax
+  const CameraRays* cam;    // camera rays instead of o, d, tmax
 };
+
+// Ray j of a batch: origin (world), unit direction, tmax; camera rays also get their seed written.
+inline void get_ray(const Batch& b, size_t j, double o[3], double d[3], double* tmax) {
+  if (!b.cam) {
+    for (int k = 0; k < 3; ++k) { o[k] = b.o[3 * j + k]; d[k] = b.d[3 * j + k]; }
+    *tmax = b.tmax[j];
+    return;
+  }
+  const CameraRays& c = *b.cam;
+  const size_t S = static_cast<size_t>(c.samples);
+  const int64_t px = c.pixels[j / S];
+  const uint64_t k = static_cast<uint64_t>(j % S);
+  const double col = static_cast<double>(px % c.width), row = static_cast<double>(px / c.width);
+  double ox = 0.5, oy = 0.5;
+  if (c.jitter && S > 1) {
+    const double gx = std::ceil(std::sqrt(static_cast<double>(S)));
+    const double gy = std::ceil(static_cast<double>(S) / gx);
+    const uint64_t igx = static_cast<uint64_t>(gx);
+    const uint64_t p = static_cast<uint64_t>(px);
+    double jx, jy;
+    if (c.jitter_seed == 0) {
+      jx = hash_uniform3(p, k, 0xA11);
+      jy = hash_uniform3(p, k, 0xB22);
+    } else {
+      jx = hash_uniform4(p, k, 0xA11, c.jitter_seed);
+      jy = hash_uniform4(p, k, 0xB22, c.jitter_seed);
+    }
+    ox = (static_cast<double>(k % igx) + jx) / gx;
+    oy = (static_cast<double>(k / igx) + jy) / gy;
+  }
+  const double x = (2.0 * (col + ox) / c.width - 1.0) * c.aspect * c.t;
+  const double y = (1.0 - 2.0 * (row + oy) / c.height) * c.t;
+  if (c.ortho) {
+    for (int a = 0; a < 3; ++a) { o[a] = c.pos[a] + x * c.right[a] + y * c.up[a]; d[a] = c.fwd[a]; }
+  } else {
+    for (int a = 0; a < 3; ++a) { d[a] = c.fwd[a] + x * c.right[a] + y * c.up[a]; o[a] = c.pos[a]; }
+    const double n = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+    for (int a = 0; a < 3; ++a) d[a] /= n;
+  }
+  *tmax = c.tmax;
+  b.seeds[j] = c.sample_seeds ? static_cast<uint64_t>(px) * 1000003ull + c.sample_seeds[k]
+                              : static_cast<uint64_t>(px) * S + k;
+}
 
 inline void miss(const Out& o, size_t j) {
   o.t[j] = std::numeric_limits<double>::infinity();
@@ -547,7 +624,14 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
       size_t j = base + i;
       Prepared p;
       p.live = false;
-      if (i < m) p = prepare(s, b.o + 3 * j, b.d + 3 * j, b.tmax[j]);
+      if (i < m) {
+        double o[3], d[3], tm;
+        get_ray(b, j, o, d, &tm);
+        p = prepare(s, o, d, tm);
+        if (b.cam) {  // camera rays: the caller gets them back
+          for (int k = 0; k < 3; ++k) { b.out.ray_o[3 * j + k] = o[k]; b.out.ray_d[3 * j + k] = d[k]; }
+        }
+      }
       valid[i] = p.live ? -1 : 0;
       any |= valid[i];
       if (!p.live) continue;
@@ -614,7 +698,11 @@ void occluded_range(const Batch& b, size_t begin, size_t end) {
       size_t j = base + i;
       Prepared p;
       p.live = false;
-      if (i < m) p = prepare(s, b.o + 3 * j, b.d + 3 * j, b.tmax[j]);
+      if (i < m) {
+        double o[3], d[3], tm;
+        get_ray(b, j, o, d, &tm);
+        p = prepare(s, o, d, tm);
+      }
       valid[i] = p.live ? -1 : 0;
       any |= valid[i];
       if (!p.live) continue;
@@ -951,9 +1039,39 @@ INL_EXPORT int inl_trace(void* scene, size_t n, const double* o, const double* d
   Scene* s = static_cast<Scene*>(scene);
   if (s->dirty) return fail("the scene was changed and not committed");
   if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
-  Batch b{s, n, o, d, tmax, seeds, Out{t, group, inst, level, tri, u, v, ng, view, terrain}, nullptr};
+  Batch b{s, n, o, d, tmax, const_cast<uint64_t*>(seeds),
+          Out{t, group, inst, level, tri, u, v, ng, view, terrain, nullptr, nullptr}, nullptr, nullptr};
   parallel(b, threads, intersect_range);
   return check(s->dev, "tracing");
+}
+
+// A camera's primary rays for pixels ``pixels`` (P,) int64, ``samples`` each (pixel-major), generated
+// here (see CameraRays); ``cam_f64`` = position, forward, right, up (12 float64), then t and aspect;
+// ``seeds_out`` (P S,) receives each ray's alpha seed, ``ray_o``/``ray_d`` (P S, 3) the rays.
+INL_EXPORT int inl_trace_camera(void* scene, const double* cam_f64, int width, int height, int ortho,
+                                size_t n_pixels, const int64_t* pixels, int samples, int jitter,
+                                uint64_t jitter_seed, const uint64_t* sample_seeds, double tmax, int threads,
+                                uint64_t* seeds_out, double* ray_o, double* ray_d, double* t, int32_t* group,
+                                int64_t* inst, int16_t* level, int64_t* tri, float* u, float* v, float* ng,
+                                int16_t* view, uint8_t* terrain) {
+  Scene* s = static_cast<Scene*>(scene);
+  if (s->dirty) return fail("the scene was changed and not committed");
+  if (samples < 1 || width < 1 || height < 1) return fail("bad camera or samples");
+  size_t n = n_pixels * static_cast<size_t>(samples);
+  if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
+  CameraRays c;
+  for (int k = 0; k < 3; ++k) {
+    c.pos[k] = cam_f64[k]; c.fwd[k] = cam_f64[3 + k]; c.right[k] = cam_f64[6 + k]; c.up[k] = cam_f64[9 + k];
+  }
+  c.t = cam_f64[12];
+  c.aspect = cam_f64[13];
+  c.width = width; c.height = height; c.ortho = ortho;
+  c.pixels = pixels; c.samples = samples; c.jitter = jitter; c.jitter_seed = jitter_seed;
+  c.sample_seeds = sample_seeds; c.tmax = tmax;
+  Batch b{s, n, nullptr, nullptr, nullptr, seeds_out,
+          Out{t, group, inst, level, tri, u, v, ng, view, terrain, ray_o, ray_d}, nullptr, &c};
+  parallel(b, threads, intersect_range);
+  return check(s->dev, "tracing a camera");
 }
 
 INL_EXPORT int inl_occluded(void* scene, size_t n, const double* o, const double* d, const double* tmax,
@@ -961,7 +1079,7 @@ INL_EXPORT int inl_occluded(void* scene, size_t n, const double* o, const double
   Scene* s = static_cast<Scene*>(scene);
   if (s->dirty) return fail("the scene was changed and not committed");
   if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
-  Batch b{s, n, o, d, tmax, seeds, Out{}, occluded};
+  Batch b{s, n, o, d, tmax, const_cast<uint64_t*>(seeds), Out{}, occluded, nullptr};
   parallel(b, threads, occluded_range);
   return check(s->dev, "tracing occlusion");
 }
@@ -983,4 +1101,13 @@ INL_EXPORT long inl_scene_bytes(void* scene, long* triangles, long* levels_built
   *triangles = tris;
   *levels_built = built;
   return bytes;
+}
+
+// Provoke an Embree error (a geometry of an unknown type) and report it as every call reports errors:
+// the test that Embree's own message reaches Python (tests/test_native.py).
+INL_EXPORT int inl_selftest_embree_error(void* dev) {
+  Device* d = static_cast<Device*>(dev);
+  RTCGeometry g = d->api.rtcNewGeometry(d->dev.dev, static_cast<RTCGeometryType>(999));
+  if (g) d->api.rtcReleaseGeometry(g);
+  return check(d, "self-test");
 }

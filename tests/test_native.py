@@ -1,0 +1,320 @@
+"""The compiled tracer (runtime/native/): the same answers as the embreex tracer, rays generated exactly
+as Camera.rays, level changes that rebuild nothing, occlusion, and its faults: bad rays and transforms,
+0 and 1e6 instances, threads, memory over many updates, a pack file replaced under a scene, several
+Python threads tracing at once, Embree's errors, and the fallback where it is not built."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import NATIVE_OK
+from packs import box_mesh, box_pack, imposter_entry, make_pack
+
+from instlod.runtime import native
+from instlod.runtime.camera import Camera
+from instlod.runtime.lod import LodSettings
+from instlod.runtime.sampling import Stratified
+from instlod.runtime.scene import Scene
+from instlod.runtime.trace import ray_seeds, tile_order
+
+pytestmark = pytest.mark.skipif(not NATIVE_OK, reason="the compiled tracer is not built here")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def grid_scene(tmp_path, tracer, n_side=6, spacing=3.0, imposter=True, levels=2, yaw_step_deg=90.0):
+    """Boxes (box_pack: a unit box on y = 0, level i shrunk by i %) on a grid, +Z up, turned by
+    multiples of ``yaw_step_deg`` (90: every box still axis-aligned, so distances are exact)."""
+    pack = box_pack(tmp_path / f"box-{tracer}.lodpack", n_levels=levels, errors=[0.0, 0.05, 0.2][:levels],
+                    imposter=imposter)
+    x, y = np.meshgrid(np.arange(n_side) * spacing, np.arange(n_side) * spacing)
+    pos = np.column_stack([x.ravel(), y.ravel(), np.zeros(n_side * n_side)])
+    sc = Scene(arrangement=tracer)
+    sc.add_group(pack, pos, yaw_deg=np.arange(n_side * n_side) * yaw_step_deg)
+    return sc, pack, pos
+
+
+CAM = Camera.look_at([-4.0, -5.0, 3.0], [8.0, 8.0, 0.0], width=80, height=60, fov_y_deg=60.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# The same answers
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"])
+@pytest.mark.parametrize("samples,seed", [(1, 0), (16, 0), (9, 7)])
+def test_camera_rays_made_in_compiled_code_are_camera_rays(tmp_path, projection, samples, seed):
+    sc, _, _ = grid_scene(tmp_path, "native")
+    cam = dataclasses.replace(CAM, projection=projection, half_height=6.0)
+    sc.update(cam, LodSettings(mode="full"))
+    arr = sc.arrangement_snapshot()
+    px = tile_order(cam.width, cam.height)[::7]
+    sample_seeds = None if seed == 0 else np.arange(samples, dtype=np.uint64) * 3 + 11
+    raw, o, d = arr.trace_camera_raw(cam, px, samples, None if samples == 1 else seed, sample_seeds, np.inf, 2)
+    o_ref, d_ref = cam.rays(Stratified(samples, seed)(px), px)
+    np.testing.assert_array_equal(o, o_ref)
+    np.testing.assert_array_equal(d, d_ref)
+    # ... and traced as those rays with those seeds would be.
+    again = arr.trace_raw(o_ref, d_ref, np.full(len(o_ref), np.inf), ray_seeds(px, samples, sample_seeds), 1)
+    np.testing.assert_array_equal(raw.group, again.group)
+    np.testing.assert_array_equal(raw.inst, again.inst)
+    np.testing.assert_array_equal(raw.t, again.t)
+
+
+def test_the_tile_order_visits_every_pixel_once_4_by_4():
+    order = tile_order(10, 6)
+    assert sorted(order.tolist()) == list(range(60))
+    assert order[:16].tolist() == [0, 1, 2, 3, 10, 11, 12, 13, 20, 21, 22, 23, 30, 31, 32, 33]
+
+
+@pytest.mark.parametrize("mode", ["full", "lod0-and-1"])
+def test_compiled_and_embreex_tracers_agree_on_opaque_meshes(tmp_path, mode):
+    """Same instances, levels, triangles and distances on every ray (opaque levels; cards face the ray
+    in the compiled tracer and the camera in the embreex one, so they are compared elsewhere)."""
+    hits = []
+    for tracer in ("native", "combined"):
+        sc, pack, pos = grid_scene(tmp_path, tracer, imposter=False, yaw_step_deg=17.0)
+        levels = np.zeros(len(pos), np.int16) if mode == "full" else (np.arange(len(pos)) % 2).astype(np.int16)
+        sc.set_levels([levels])
+        o, d = CAM.rays(Stratified(4)(np.arange(CAM.width * CAM.height)), None)
+        hits.append(sc.trace(o, d))
+    a, b = hits
+    same = (a.instance == b.instance) & (a.level == b.level) & (a.triangle == b.triangle)
+    assert same.mean() >= 0.999, f"{(~same).sum()} of {same.size} rays differ"
+    assert (a.instance >= 0).sum() > 1000
+    both = same & a.hit
+    np.testing.assert_allclose(a.distance[both], b.distance[both], rtol=1e-5)
+    np.testing.assert_allclose(a.normal_geometric[both], b.normal_geometric[both], atol=1e-4)
+
+
+def test_a_level_change_writes_levels_and_rebuilds_nothing(tmp_path):
+    sc, pack, pos = grid_scene(tmp_path, "native", levels=3)
+    n = len(pos)
+    first = sc.set_levels([np.zeros(n, np.int16)])
+    assert first["top_rebuilt"] and first["rebuilt_chunks"] == 1  # the top level, and LOD0 built once
+    both = sc.set_levels([(np.arange(n) % 2).astype(np.int16)])
+    assert both["changed_instances"] == n // 2 and not both["top_rebuilt"] and both["rebuilt_chunks"] == 1
+    again = sc.set_levels([(1 - np.arange(n) % 2).astype(np.int16)])
+    assert again["changed_instances"] == n and again["rebuilt_chunks"] == 0 and not again["top_rebuilt"]
+    assert sc.stats()["mesh_blocks"] == 2
+    sc.set_levels([np.full(n, 2, np.int16)])  # LOD0 and LOD1 are no longer used: released
+    assert sc.stats()["mesh_blocks"] == 1
+    h = sc.trace(np.array([[0.0, -5.0, 0.5]]), np.array([[0.0, 1.0, 0.0]]))
+    assert (h.instance[0], h.level[0]) == (0, 2)
+    assert h.distance[0] == pytest.approx(5.0 - 0.5 * 0.98, abs=1e-5)  # level 2: the box shrunk by 2 %
+
+
+def test_culled_instances_are_not_hit(tmp_path):
+    sc, _, pos = grid_scene(tmp_path, "native")
+    lv = np.zeros(len(pos), np.int16)
+    lv[0] = -1
+    sc.set_levels([lv])
+    h = sc.trace(np.array([[0.0, -5.0, 0.5]]), np.array([[0.0, 1.0, 0.0]]))
+    assert h.instance[0] == 6  # through the culled box 0 to the next one on the line, y = 3
+    assert h.distance[0] == pytest.approx(5.0 + 3.0 - 0.5, abs=1e-5)
+
+
+@pytest.mark.parametrize("tracer", ["native", "combined"])
+def test_occluded_is_true_exactly_where_a_hit_lies_within_t_max(tmp_path, tracer):
+    """Line of sight agrees with the nearest hit, alpha included (same seeds, same decisions)."""
+    alpha = np.full((16, 16), 128, np.uint8)
+    pack = make_pack(tmp_path / f"card-{tracer}.lodpack", [box_mesh((-0.9, -0.4, -0.9), (0.9, 1.4, 0.9))],
+                     errors=[0.0], imposter=imposter_entry((0.0, 0.5, 0.0), 0.9, alpha))
+    sc = Scene(arrangement=tracer)
+    sc.add_group(pack, np.array([[0.0, 0.0, 0.0], [0.0, 5.0, 0.0]]))
+    sc.update(Camera.look_at([0.0, -20.0, 0.5], [0.0, 0.0, 0.5], width=16, height=16))
+    sc.set_levels([np.array([1, 0], np.int16)])
+    rng = np.random.default_rng(3)
+    n = 3000
+    o = np.column_stack([rng.uniform(-1, 1, n), np.full(n, -20.0), rng.uniform(0, 1, n)])
+    d = np.tile([0.0, 1.0, 0.0], (n, 1))
+    tmax = rng.uniform(15.0, 30.0, n)
+    hits = sc.trace(o, d, seeds=np.arange(n))
+    occ = sc.occluded(o, d, tmax, seeds=np.arange(n))
+    np.testing.assert_array_equal(occ, hits.distance < tmax)
+    assert 0.2 < occ.mean() < 0.9
+
+
+# ----------------------------------------------------------------------------------------------
+# Faults and bad input
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("tracer", ["native", "combined"])
+def test_nan_or_infinite_rays_are_a_value_error_and_trace_nothing(tmp_path, tracer):
+    sc, _, _ = grid_scene(tmp_path, tracer)
+    o = np.array([[0.0, -5.0, 0.5], [np.nan, 0.0, 0.0]])
+    d = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
+    with pytest.raises(ValueError, match=r"ray origins and directions must be finite \(ray 1 is not\)"):
+        sc.trace(o, d)
+    with pytest.raises(ValueError, match="finite"):
+        sc.occluded(o[:1], np.array([[0.0, np.inf, 0.0]]), 10.0)
+    with pytest.raises(ValueError, match="t_max must not be NaN"):
+        sc.trace(o[:1], d[:1], t_max=np.nan)
+
+
+@pytest.mark.parametrize("tracer", ["native", "combined"])
+def test_instances_that_overflow_float32_are_a_value_error(tmp_path, tracer):
+    pack = box_pack(tmp_path / "b.lodpack", n_levels=1)
+    sc = Scene(arrangement=tracer)
+    with pytest.raises(ValueError, match=r"b\.lodpack: positions and scale x pack size must stay below 1e\+30"):
+        sc.add_group(pack, [[0.0, 0.0, 0.0]], scale=1e300)
+    with pytest.raises(ValueError, match="must stay below"):
+        sc.add_group(pack, [[1e31, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="positions must all be finite"):
+        sc.add_group(pack, [[np.nan, 0.0, 0.0]])
+
+
+@pytest.mark.parametrize("tracer", ["native", "combined"])
+def test_a_scene_of_no_instances_traces_misses(tracer):
+    sc = Scene(arrangement=tracer)
+    h = sc.trace(np.zeros((3, 3)), np.tile([0.0, 1.0, 0.0], (3, 1)))
+    assert not h.hit.any() and (h.instance == -1).all()
+    r = sc.render(CAM)
+    assert r.coverage.sum() == 0 and (r.instance == -1).all()
+
+
+def test_more_threads_than_cores_give_the_same_hits(tmp_path):
+    sc, _, _ = grid_scene(tmp_path, "native")
+    o, d = CAM.rays()
+    one = sc.trace(o, d, threads=1)
+    many = sc.trace(o, d, threads=64)
+    np.testing.assert_array_equal(one.instance, many.instance)
+    np.testing.assert_array_equal(one.distance, many.distance)
+
+
+def _rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def test_a_thousand_updates_do_not_grow_resident_memory(tmp_path):
+    sc, _, pos = grid_scene(tmp_path, "native", n_side=20, levels=3)
+    n = len(pos)
+    rng = np.random.default_rng(0)
+    patterns = [rng.integers(0, 4, n).astype(np.int16) for _ in range(8)]  # 3 = the imposter
+    o, d = CAM.rays()
+    for k in range(100):  # warm up: every level built and released at least once
+        sc.set_levels([patterns[k % 8]])
+        sc.trace(o[:500], d[:500])
+    before = _rss()
+    for k in range(1000):
+        sc.set_levels([patterns[k % 8]])
+        if k % 10 == 0:
+            sc.trace(o[:500], d[:500])
+    grown = _rss() - before
+    assert grown < 8 << 20, f"resident memory grew by {grown / 2**20:.1f} MiB over 1,000 updates"
+
+
+def test_a_pack_file_replaced_under_a_scene_keeps_the_frame_or_fails_cleanly(tmp_path):
+    sc, pack, pos = grid_scene(tmp_path, "native", levels=3)
+    sc.set_levels([np.zeros(len(pos), np.int16)])
+    before = sc.render(CAM, update=False)
+    pack.path.write_bytes(b"not a pack any more")
+    after = sc.render(CAM, update=False)  # every array this frame needs was read when it was built
+    np.testing.assert_array_equal(before.instance, after.instance)
+    np.testing.assert_array_equal(before.image, after.image)
+    from instlod.runtime.errors import PackFormatError  # noqa: PLC0415
+
+    with pytest.raises(PackFormatError, match=str(pack.path.name)):
+        sc.set_levels([np.full(len(pos), 2, np.int16)])  # a level not yet read: a clean pack error
+    again = sc.render(CAM, update=False)  # ... and the scene is unchanged by the failed update
+    np.testing.assert_array_equal(before.instance, again.instance)
+
+
+def test_several_python_threads_may_trace_one_scene_at_once(tmp_path):
+    sc, _, _ = grid_scene(tmp_path, "native")
+    o, d = CAM.rays(Stratified(4)(np.arange(CAM.width * CAM.height)), None)
+    want = sc.trace(o, d, threads=1)
+    results, errors = [None] * 6, []
+
+    def work(k):
+        try:
+            for _ in range(3):
+                results[k] = sc.trace(o, d, threads=2)
+        except Exception as err:  # noqa: BLE001
+            errors.append(err)
+
+    ts = [threading.Thread(target=work, args=(k,)) for k in range(6)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert not errors
+    for r in results:
+        np.testing.assert_array_equal(r.instance, want.instance)
+        np.testing.assert_array_equal(r.distance, want.distance)
+
+
+def test_updates_wait_for_traces_in_other_threads(tmp_path):
+    """Levels never change under a running trace: each trace sees one selection or the other."""
+    sc, _, pos = grid_scene(tmp_path, "native")
+    n = len(pos)
+    a, b = np.zeros(n, np.int16), np.ones(n, np.int16)
+    sc.set_levels([a])
+    o, d = CAM.rays()
+    levels_seen, stop = [], threading.Event()
+
+    def tracer():
+        while not stop.is_set():
+            h = sc.trace(o, d, threads=1, attributes=False)
+            levels_seen.append(set(np.unique(h.level[h.instance >= 0]).tolist()))
+
+    t = threading.Thread(target=tracer)
+    t.start()
+    for k in range(30):
+        sc.set_levels([a if k % 2 else b])
+    stop.set()
+    t.join()
+    assert levels_seen and all(s in ({0}, {1}) for s in levels_seen)
+
+
+def test_embree_errors_become_native_errors_carrying_embrees_message():
+    with pytest.raises(native.NativeError, match=r"Embree \(self-test\): .*invalid geometry type"):
+        native.selftest_embree_error()
+
+
+def test_a_million_instances_trace(tmp_path):
+    pack = box_pack(tmp_path / "b.lodpack", n_levels=2, errors=[0.0, 0.05], imposter=True)
+    n = 1_000_000
+    side = 1000
+    x, y = np.divmod(np.arange(n), side)
+    sc = Scene(arrangement="native")
+    sc.add_group(pack, np.column_stack([x * 3.0, y * 3.0, np.zeros(n)]))
+    sc.update(Camera.look_at([1500.0, -20.0, 10.0], [1500.0, 100.0, 0.0], width=64, height=36), LodSettings())
+    per = sc.stats()["instances_per_level"]
+    assert sum(per) == n and per[2] > 0.99 * n  # nearly all imposters
+    h = sc.trace(np.array([[1500.0 + 0.1, -5.0, 0.5], [2999.0 * 3.0, -5.0, 0.5]]), np.tile([0.0, 1.0, 0.0], (2, 1)))
+    assert h.instance[0] == 500 * side  # column 500, row 0
+    assert h.instance[1] == -1
+    assert h.level[0] == 2 and h.distance[0] == pytest.approx(5.0, abs=1e-3)  # the card, through the centre
+
+
+def test_without_the_compiled_tracer_the_runtime_says_so_once_and_uses_embreex(tmp_path):
+    box_pack(tmp_path / "b.lodpack", n_levels=2, errors=[0.0, 0.05], imposter=True)
+    code = f"""
+import numpy as np
+from instlod.runtime import Scene, load_pack, Camera
+pack = load_pack({str(tmp_path / 'b.lodpack')!r})
+for _ in range(2):
+    sc = Scene()
+    sc.add_group(pack, [[0.0, 0.0, 0.0]])
+    h = sc.trace(np.array([[0.0, -5.0, 0.5]]), np.array([[0.0, 1.0, 0.0]]))
+    assert sc.arrangement == "combined" and h.instance[0] == 0, (sc.arrangement, h.instance)
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env={**os.environ, "INSTLOD_NATIVE": "0"})
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+    notes = [line for line in out.stderr.splitlines() if line.strip()]
+    assert notes == ["instlod: note: using the embreex tracer (slower): INSTLOD_NATIVE=0"]
+    forced = subprocess.run([sys.executable, "-c", "from instlod.runtime import Scene; Scene(arrangement='native')"],
+                            capture_output=True, text=True, env={**os.environ, "INSTLOD_NATIVE": "0"})
+    assert forced.returncode == 1
+    assert "NativeError: arrangement 'native' is not available here: INSTLOD_NATIVE=0" in forced.stderr
