@@ -1,14 +1,42 @@
-"""One error hierarchy for instlod.  The CLI alone turns these into one line and an exit code."""
+"""One error hierarchy for instlod.  The CLI alone turns these into one line and an exit code.
+
+Exit codes of the ``instlod`` command (``docs/cli.md``):
+
+====  ==========================================================================================
+0     success (a batch: every asset ok or cached)
+1     any other instlod error (:class:`InstlodError`), or an internal error (a bug: a traceback)
+2     usage: a bad flag value or a bad combination of arguments (click's own message)
+3     an output cannot be written (:class:`OutputError`)
+4     a bad input: a source mesh or a scene file (:class:`InputError`)
+5     a bad pack: missing, truncated, corrupt, hostile or of a newer major version (:class:`PackFormatError`)
+6     a batch in which some assets failed (the others are baked)
+====  ==========================================================================================
+"""
 
 
 class InstlodError(Exception):
-    """Root of every error instlod raises on purpose.  ``exit_code`` is what the CLI exits with.
-
-    Exit codes: 1 other instlod error, 2 usage (click's), 4 bad input mesh or scene, 5 bad pack,
-    6 a batch in which some assets failed.
-    """
+    """Root of every error instlod raises on purpose.  ``exit_code`` is what the CLI exits with
+    (see the module docstring)."""
 
     exit_code = 1
+
+
+class UsageError(InstlodError, ValueError):
+    """Arguments that cannot be used together (the CLI shows it as click's usage error)."""
+
+    exit_code = 2
+
+
+class OutputError(InstlodError, OSError):
+    """An output (a pack, an image, a report, a folder) cannot be written."""
+
+    exit_code = 3
+
+
+class InputError(InstlodError, ValueError):
+    """A source mesh (or scene file) cannot be used: unreadable, unsupported, empty, NaN, bad indices..."""
+
+    exit_code = 4
 
 
 class PackFormatError(InstlodError, ValueError):
@@ -17,7 +45,5 @@ class PackFormatError(InstlodError, ValueError):
     exit_code = 5
 
 
-class InputError(InstlodError, ValueError):
-    """A source mesh (or scene file) cannot be used: unreadable, unsupported, empty, NaN, bad indices..."""
-
-    exit_code = 4
+class PackNotFoundError(PackFormatError, FileNotFoundError):
+    """A .lodpack file does not exist (also a :class:`FileNotFoundError`)."""

@@ -36,7 +36,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from instlod.runtime.errors import PackFormatError
+from instlod.runtime.errors import PackFormatError, PackNotFoundError
 
 FORMAT_NAME = "instlod-pack"
 #: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.
@@ -266,6 +266,11 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -
 def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
     try:
         st = path.stat()
+    except FileNotFoundError as err:
+        raise PackNotFoundError(f"{path}: cannot read ({err.strerror or err})") from err
+    except OSError as err:
+        raise PackFormatError(f"{path}: cannot read ({err.strerror or err})") from err
+    try:
         if not stat.S_ISREG(st.st_mode):
             raise _fail(path, "not a regular file")
         size = st.st_size
@@ -478,6 +483,27 @@ class Pack:
         """Bytes of arrays read from this pack and held in memory so far."""
         return self._reader.loaded_bytes()
 
+    def level_summaries(self) -> list[dict]:
+        """One dict per level, from the manifest alone: the per-level shape of every JSON document
+        the command prints (``instlod info``, ``bake`` and batch ``--json``; ``docs/cli.md``).
+
+        Keys: ``index``, ``triangles``, ``vertices``, ``error_max``, ``error_rms`` (object units),
+        ``error_max_rel`` (error_max / bounding-sphere radius), ``area_ratio`` (surface area / LOD0's),
+        ``uv_source``, ``ratio`` (the requested fraction of LOD0's triangles; None where nothing was
+        requested, e.g. the convex-hull level) and ``ratio_achieved`` (triangles / LOD0's triangles).
+        """
+        n0 = self.levels[0].triangles if self.levels else 0
+        out = []
+        for i, lv in enumerate(self.levels):
+            ratio = self.manifest["levels"][i].get("ratio")
+            out.append({"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
+                        "error_max": lv.error_max, "error_rms": lv.error_rms,
+                        "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
+                        "area_ratio": lv.area_ratio, "uv_source": lv.uv_source,
+                        "ratio": float(ratio) if _finite(ratio) else None,
+                        "ratio_achieved": lv.triangles / n0 if n0 > 0 else 0.0})
+        return out
+
     def info(self) -> dict:
         """The summary that ``instlod info --json`` prints."""
         imp = self.manifest.get("imposter")
@@ -492,12 +518,7 @@ class Pack:
                        "min": self.bbox_min.tolist(), "max": self.bbox_max.tolist()},
             "materials": [{"name": m.name, "alpha_mode": m.alpha_mode, "textured": m.texture_blob is not None}
                           for m in self.materials],
-            "levels": [{"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
-                        "error_max": lv.error_max, "error_rms": lv.error_rms,
-                        "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
-                        "area_ratio": lv.area_ratio, "uv_source": lv.uv_source,
-                        "ratio": self.manifest["levels"][i].get("ratio")}
-                       for i, lv in enumerate(self.levels)],
+            "levels": self.level_summaries(),
             "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
             "file_bytes": self._reader.file_size,
         }
@@ -572,7 +593,8 @@ def load_pack(path: str | os.PathLike) -> Pack:
     """Open a .lodpack: read and check its header and manifest; arrays are read when first used.
 
     Raises :class:`PackFormatError` (one line naming the file) for anything that is not a valid pack
-    of a known major version.
+    of a known major version; :class:`PackNotFoundError` (a ``PackFormatError`` that is also a
+    ``FileNotFoundError``) when ``path`` does not exist.
     """
     path = Path(path)
     manifest, data_start, size, version = _read_manifest(path)

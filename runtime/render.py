@@ -47,6 +47,24 @@ class RenderResult:
     stats: dict = field(default_factory=dict)
     lod_image: np.ndarray | None = None
 
+    def __repr__(self) -> str:
+        """A short summary (``print(frame)``), never the arrays."""
+        h, w = self.image.shape[:2]
+        s = self.stats
+        parts = [f"{w}x{h}"]
+        if "instances" in s:
+            parts.append(f"{s['instances']} instances")
+        per = s.get("instances_per_level")
+        if per:
+            parts.append("levels " + "/".join(str(c) for c in per[:-1]) + f" + {per[-1]} imposters")
+        parts.append(f"coverage {float(self.coverage.mean()):.1%}")
+        if "triangles" in s:
+            parts.append(f"{s['triangles']:,} triangles")
+        times = [f"{k[:-2]} {s[k] * 1e3:.1f} ms" for k in ("update_s", "build_s", "trace_s") if k in s]
+        if times:
+            parts.append(", ".join(times))
+        return "RenderResult(" + "; ".join(parts) + ")"
+
 
 def sample_offsets(pixels: np.ndarray, samples: int) -> np.ndarray:
     """(P, S, 2) float64 stratified, jittered offsets in [0, 1)^2 for flat pixel indices ``pixels``."""
