@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -59,11 +59,13 @@ def frame(positions: np.ndarray, center: np.ndarray, radius: float, tile: int) -
 
 
 def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.ndarray, *,
-                 center: np.ndarray, sphere: float, half_extent: float, tile: int
+                 center: np.ndarray, sphere: float, half_extent: float, tile: int,
+                 step: Callable[[int, int], None] | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render every view.  Returns premultiplied albedo (V, T, T, 4) uint8 and premultiplied encoded
     normals (V, T, T, 4) uint8 (4x MSAA), and the depth from the centre plane along f at each texel
-    centre (V, T, T) float64 (+inf where the centre sees nothing)."""
+    centre (V, T, T) float64 (+inf where the centre sees nothing).  ``step(done, total)`` is called
+    before each view (for a progress bar)."""
     from instlod.bake import offscreen  # noqa: PLC0415 (pyrender/OpenGL: imported only when baking)
 
     distance = 3.0 * sphere
@@ -75,6 +77,8 @@ def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.n
     with offscreen.Renderer(tile, tile) as r:
         scene = offscreen.build_scene(lod0, materials, origin=center)
         for k, v in enumerate(views):
+            if step is not None:
+                step(k, n)
             pose = offscreen.camera_pose(v, distance)
             kw = dict(half_width=half_extent, half_height=half_extent, znear=znear, zfar=zfar)
             albedo[k], _ = r.render_ortho(scene, pose, mode=offscreen.MODE_ALBEDO, **kw)
@@ -169,7 +173,8 @@ def alpha_bounds(alpha: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.ndarray, radius: float,
-                  tile: int = 128) -> tuple[dict, dict[str, np.ndarray], dict[str, bool]]:
+                  tile: int = 128, step: Callable[[int, int], None] | None = None
+                  ) -> tuple[dict, dict[str, np.ndarray], dict[str, bool]]:
     """Bake the imposter of ``lod0``: 2 elevations x 8 azimuths, orthographic, three channels.
 
     Parameters
@@ -179,6 +184,7 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     center : (3,) float64 object-space centre of the bounding sphere (the pack's ``bounds.center``).
     radius : bounding-sphere radius, object units; enlarged to the farthest vertex if that is farther.
     tile : texels on a side of each view, 8 to 4096 (default 128).
+    step : called as ``step(views done, 16)`` while the views render (for a progress bar).
 
     Returns
     -------
@@ -199,7 +205,7 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     views = view_directions(ELEVATIONS_DEG, AZIMUTHS_DEG)
     sphere, half_extent = frame(lod0.positions, center, radius, tile)
     albedo_pm, normal_pm, eye_depth = render_views(lod0, materials, views, center=center, sphere=sphere,
-                                                   half_extent=half_extent, tile=tile)
+                                                   half_extent=half_extent, tile=tile, step=step)
     albedo = np.empty((len(views), tile, tile, 4), np.uint8)
     normal = np.empty((len(views), tile, tile, 3), np.uint8)
     depth = np.empty((len(views), tile, tile), np.float32)

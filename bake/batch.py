@@ -25,7 +25,7 @@ from __future__ import annotations
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -33,10 +33,9 @@ from instlod import __version__ as INSTLOD_VERSION
 from instlod.bake import cache
 from instlod.bake.install import STALE_TEMP_SECONDS, WorkDir, clean_stale, install_pack
 from instlod.bake.runners import DEFAULT_BAKE_FN, Task, one_line, run_dask, run_local
-from instlod.runtime.errors import InputError, InstlodError
+from instlod.bake.load import SUPPORTED, source_problem
+from instlod.runtime.errors import InputError, InstlodError, OutputError, UsageError
 
-#: Extensions a folder is searched for (compared case-insensitively).
-SUPPORTED = (".glb", ".gltf", ".obj", ".ply", ".stl")
 #: Exit code of a batch in which some assets failed (see instlod.runtime.errors).
 EXIT_BATCH_FAILED = 6
 
@@ -50,11 +49,14 @@ Echo = Callable[[str], None]
 @dataclass(frozen=True)
 class Asset:
     """One source of the batch.  ``display``: the path as the user would write it; ``rel_out``: the
-    pack's path relative to the output folder (POSIX separators)."""
+    pack's path relative to the output folder (POSIX separators).  ``problem``: set (one line naming
+    the file) for a file named directly that cannot be a source at all (missing, unsupported): it fails
+    alone, with ``rel_out`` None."""
 
     src: Path
     display: str
-    rel_out: str
+    rel_out: str | None
+    problem: str | None = None
 
 
 def _walk(folder: Path, skip: Path | None) -> list[Path]:
@@ -74,31 +76,33 @@ def discover(inputs: list[Path], out_dir: Path) -> list[Asset]:
     A folder is searched recursively for .glb .gltf .obj .ply .stl (hidden files and folders and the
     output folder skipped); its files' outputs mirror their paths relative to the folder.  A file
     named directly maps to ``<stem>.lodpack`` at the top of the output folder.  When sources in one
-    folder share a stem (``a.glb``, ``a.obj``) each keeps its extension (``a.glb.lodpack``).
+    folder share a stem (``a.glb``, ``a.obj``) each keeps its extension (``a.glb.lodpack``).  A file
+    named directly that is missing or of another type is an asset with a ``problem`` (it fails alone,
+    with the words a single bake of it would print).
 
-    Raises :class:`InputError` for a missing input, a file of another type, no sources at all, or
-    two inputs that would write the same pack.
+    Raises :class:`InputError` when the inputs hold no source at all, :class:`UsageError` for two
+    inputs that would write the same pack.
     """
     out_res = Path(out_dir).resolve()
     pairs: list[tuple[Path, str, str]] = []  # (src, display, rel path of the source)
+    rejected: list[Asset] = []
     seen: set[Path] = set()
     for inp in inputs:
         inp = Path(inp)
         if inp.is_dir():
             files = [(p, p.relative_to(inp).as_posix()) for p in _walk(inp, out_res)]
-        elif inp.is_file():
-            if inp.suffix.lower() not in SUPPORTED:
-                raise InputError(f"{inp}: unsupported file type {inp.suffix!r} "
-                                 f"(expected one of {' '.join(SUPPORTED)})")
-            files = [(inp, inp.name)]
         else:
-            raise InputError(f"{inp}: no such file or folder")
+            problem = source_problem(inp)
+            if problem:
+                rejected.append(Asset(inp, str(inp), None, f"{inp}: {problem}"))
+                continue
+            files = [(inp, inp.name)]
         for p, rel in files:
             key = p.resolve()
             if key not in seen:
                 seen.add(key)
                 pairs.append((p, str(p), rel))
-    if not pairs:
+    if not pairs and not rejected:
         raise InputError(f"no {'/'.join(SUPPORTED)} files found in {', '.join(map(str, inputs))}")
 
     stems: dict[tuple[str, str], int] = {}
@@ -113,11 +117,11 @@ def discover(inputs: list[Path], out_dir: Path) -> list[Asset]:
         rel_out = (r.parent / ((r.name if shared else r.stem) + ".lodpack")).as_posix()
         other = owners.get(rel_out.casefold())
         if other is not None:
-            raise InputError(f"{display} and {other} would both be baked to {Path(out_dir) / rel_out}; "
+            raise UsageError(f"{display} and {other} would both be baked to {Path(out_dir) / rel_out}; "
                              f"bake them into different folders")
         owners[rel_out.casefold()] = display
         assets.append(Asset(src, display, rel_out))
-    return assets
+    return assets + rejected
 
 
 # ----------------------------------------------------------------------------------------------
@@ -128,10 +132,13 @@ def discover(inputs: list[Path], out_dir: Path) -> list[Asset]:
 class AssetRecord:
     """The outcome for one asset.  ``status``: "ok" (baked now), "cached" (pack already current) or
     "failed" (``error`` says why, one line naming the file).  ``seconds``: wall time of the bake
-    (of the cache check for a cached asset).  ``levels``: read back from the pack."""
+    (of the cache check for a cached asset); ``stage_seconds``: the bake's own stage times.
+    ``levels``: read back from the pack.  ``warnings``: the bake's, one line each naming the file (a
+    cached asset keeps those of the bake that made its pack).  ``cache_hit``: the outcome comes from
+    the cache (a current pack, or a failure with the same content)."""
 
     source: str
-    output: str
+    output: str | None
     status: str
     seconds: float = 0.0
     levels: list[dict] | None = None
@@ -140,10 +147,14 @@ class AssetRecord:
     reason: str = ""  # why it was baked: "not baked before", "a.bin changed", "forced", ...
     cache_key: str | None = None
     traceback: str | None = None  # internal errors only
+    warnings: list[str] = field(default_factory=list)
+    stage_seconds: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["seconds"] = round(self.seconds, 4)
+        del d["stage_seconds"]
+        d["seconds"] = {**{k: round(v, 4) for k, v in self.stage_seconds.items() if k != "total"},
+                        "total": round(self.seconds, 4)}
         if d["traceback"] is None:
             del d["traceback"]
         return d
@@ -156,6 +167,7 @@ class BatchResult:
     jobs: int
     scheduler: str | None = None
     removed_stale: int = 0
+    removed_output: bool = False  # every asset failed: the output folder this batch created is gone
 
     def count(self, status: str) -> int:
         return sum(r.status == status for r in self.records)
@@ -174,9 +186,10 @@ class BatchResult:
             "instlod": INSTLOD_VERSION,
             "assets": [r.to_json() for r in self.records],
             "summary": {"total": len(self.records), "ok": self.count("ok"), "cached": self.count("cached"),
-                        "failed": self.count("failed"), "seconds": round(self.seconds, 3),
+                        "failed": self.count("failed"), "seconds": {"total": round(self.seconds, 3)},
                         "jobs": self.jobs, "scheduler": self.scheduler,
-                        "removed_stale_files": self.removed_stale},
+                        "removed_stale_files": self.removed_stale,
+                        "warnings": sum(len(r.warnings) for r in self.records)},
             "exit_code": self.exit_code,
         }
 
@@ -193,6 +206,8 @@ class BatchResult:
                          f"{row[3]:<{widths[3]}}  {row[4]}".rstrip())
         for r in self.failed:
             lines.append(f"failed: {r.error}")
+        for r in self.records:
+            lines.extend(f"warning: {w}" for w in r.warnings)
         where = f"on {self.scheduler}" if self.scheduler else f"with -j {self.jobs}"
         lines.append(f"{len(self.records)} assets in {self.seconds:.2f} s {where}: {self.count('ok')} baked, "
                      f"{self.count('cached')} cached, {self.count('failed')} failed")
@@ -206,8 +221,8 @@ class BatchResult:
 class _Progress:
     """A click progress bar on a terminal, else one line per asset through ``echo``."""
 
-    def __init__(self, total: int, enabled: bool, echo: Echo):
-        self.total, self.done, self.echo = total, 0, echo
+    def __init__(self, total: int, enabled: bool, echo: Echo, verbose: bool = False):
+        self.total, self.done, self.echo, self.verbose = total, 0, echo, verbose
         self.bar = None
         if enabled and sys.stderr.isatty():
             import click  # noqa: PLC0415
@@ -223,6 +238,8 @@ class _Progress:
             self.bar.update(1, current_item=rec.source)
         elif self.lines:
             line = f"[{self.done}/{self.total}] {rec.status:<6} {rec.seconds:7.2f} s  {rec.source}"
+            if self.verbose and rec.reason:
+                line += f"  ({rec.reason})"
             if rec.status == "failed":
                 line += f"\n    {rec.error}"
             self.echo(line)
@@ -253,26 +270,31 @@ def _default_echo(line: str) -> None:
 def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | None = None,
               force: bool = False, scheduler: str | None = None, progress: bool = True,
               echo: Echo | None = None, timeout_s: float | None = None,
-              stale_temp_seconds: float = STALE_TEMP_SECONDS, bake_fn: str = DEFAULT_BAKE_FN) -> BatchResult:
-    """Bake every source of ``inputs`` into ``out_dir``, skipping those whose pack is current.
+              stale_temp_seconds: float = STALE_TEMP_SECONDS, bake_fn: str = DEFAULT_BAKE_FN,
+              verbose: bool = False) -> BatchResult:
+    """Bake every source of ``inputs`` into ``out_dir``, skipping those whose pack is current and
+    those that failed before with the same content.
 
     Parameters
     ----------
     inputs : files and folders (see :func:`discover`).
-    out_dir : output folder, created if needed; packs mirror the inputs' relative paths.
+    out_dir : output folder, created if needed; packs mirror the inputs' relative paths.  When every
+        asset fails, a folder this call created is removed again.
     settings : a :class:`~instlod.bake.pipeline.BakeSettings` (its ``to_json()`` enters the cache key).
     jobs : bakes at once on this machine [default: the usable cores]; ignored with ``scheduler``.
-    force : bake even when the cache says the pack is current.
+    force : bake even when the cache says the pack is current (or that the asset failed as it is).
     scheduler : a Dask scheduler address (``tcp://HOST:PORT``) to bake on a cluster instead.
     progress : show a progress bar (terminal) or a line per finished asset (``echo``).
     echo : where progress lines go [default: stderr].
     timeout_s : stop a bake that takes longer than this many seconds (it fails); None = no limit.
     stale_temp_seconds : age after which a leftover ``*.lodpack.tmp-*`` in ``out_dir`` is removed.
     bake_fn : "module:function" run per asset (for tests); default the single-asset bake.
+    verbose : progress lines also say why each asset was baked.
 
-    Returns a :class:`BatchResult` (``exit_code`` 6 if any asset failed).  Raises :class:`InputError`
-    for unusable arguments (a missing input, no sources, two inputs mapping to one pack, ``jobs`` < 1).
-    A failing asset never raises: it is a record with status "failed".
+    Returns a :class:`BatchResult` (``exit_code`` 6 if any asset failed).  Raises :class:`UsageError`
+    for unusable arguments (two inputs mapping to one pack, ``jobs`` < 1, an output that is a file),
+    :class:`InputError` when the inputs hold no source, :class:`OutputError` when ``out_dir`` cannot
+    be created.  A failing asset never raises: it is a record with status "failed".
 
     Bakes run in processes started by ``multiprocessing`` (forkserver or spawn), which import the
     calling script's main module: a script that calls this must guard its top level with
@@ -282,22 +304,31 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     out_dir = Path(out_dir)
     echo = echo or _default_echo
     if jobs is not None and jobs < 1:
-        raise InputError(f"-j/--jobs must be at least 1, not {jobs}")
+        raise UsageError(f"-j/--jobs must be at least 1, not {jobs}")
     if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"{out_dir}: the output of a batch must be a folder")
+        raise UsageError(f"{out_dir}: the output of a batch must be a folder")
     assets = discover(list(inputs), out_dir)
     n_jobs = min(jobs or _default_jobs(), len(assets))
-    out_dir.mkdir(parents=True, exist_ok=True)
+    created = not out_dir.exists()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(f"{out_dir}: cannot create the output folder ({err.strerror or err})") from err
     removed = clean_stale(out_dir, older_than_s=stale_temp_seconds)
 
     records: list[AssetRecord | None] = [None] * len(assets)
-    prog = _Progress(len(assets), progress, echo)
+    prog = _Progress(len(assets), progress, echo, verbose)
     work = WorkDir(out_dir)
     try:
         tasks = []
         for i, a in enumerate(assets):
             t0 = time.perf_counter()
-            rec = AssetRecord(source=a.display, output=str(out_dir / a.rel_out), status="failed")
+            rec = AssetRecord(source=a.display, output=None if a.rel_out is None else str(out_dir / a.rel_out),
+                              status="failed", error=a.problem)
+            if a.problem is not None:
+                records[i] = rec
+                prog.update(rec)
+                continue
             try:
                 key = cache.compute_key(a.src, settings)
             except Exception as err:  # a bad reference (InputError) or a loader bug: this asset only
@@ -312,6 +343,17 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
             hit, reason, cached = cache.check_hit(out_dir, a.rel_out, key)
             if hit and not force:
                 rec.status, rec.cache_hit, rec.levels = "cached", True, cached.get("levels")
+                rec.warnings = list(cached.get("warnings") or [])
+                rec.error = None
+                rec.seconds = time.perf_counter() - t0
+                records[i] = rec
+                prog.update(rec)
+                continue
+            failure = None if (hit or force) else cache.check_failure(out_dir, a.rel_out, key)
+            if failure is not None:
+                rec.cache_hit, rec.error = True, failure.get("error")
+                rec.warnings = list(failure.get("warnings") or [])
+                rec.reason = "failed before with the same content (--force retries it)"
                 rec.seconds = time.perf_counter() - t0
                 records[i] = rec
                 prog.update(rec)
@@ -330,23 +372,48 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     finally:
         prog.close()
         work.close()
-    return BatchResult([r for r in records if r is not None], time.perf_counter() - t_start,
-                       jobs=n_jobs, scheduler=scheduler, removed_stale=removed)
+    done = [r for r in records if r is not None]
+    removed_output = False
+    if created and not any(r.status in ("ok", "cached") for r in done):
+        removed_output = _remove_created_output(out_dir)
+    return BatchResult(done, time.perf_counter() - t_start, jobs=n_jobs, scheduler=scheduler,
+                       removed_stale=removed, removed_output=removed_output)
+
+
+def _remove_created_output(out_dir: Path) -> bool:
+    """Remove the output folder this batch created when no pack went into it (every asset failed): it
+    holds nothing but the cache folder then.  Returns True if it is gone."""
+    import shutil  # noqa: PLC0415
+
+    try:
+        if any(p.name != cache.CACHE_DIR for p in out_dir.iterdir()):
+            return False  # someone else wrote into it meanwhile: leave it
+        shutil.rmtree(out_dir)
+    except OSError:
+        return False
+    return True
+
+
+def _local(text: str | None, a: Asset) -> str | None:
+    """The child was given the absolute path; name the file as the user did."""
+    return None if text is None else text.replace(str(a.src.resolve()), a.display)
 
 
 def _finish(t: Task, res: dict, out_dir: Path) -> AssetRecord:
     a = t.asset
-    error = res.get("error")
-    if error:  # the child was given the absolute path; name the file as the user did
-        error = error.replace(str(a.src.resolve()), a.display)
+    warnings = [_local(w, a) for w in res.get("warnings") or []]
     rec = AssetRecord(source=a.display, output=str(out_dir / a.rel_out), status="failed",
                       seconds=float(res.get("seconds") or 0.0), cache_key=t.key.key, reason=t.reason,
-                      error=error, traceback=res.get("traceback"))
+                      error=_local(res.get("error"), a), traceback=res.get("traceback"), warnings=warnings,
+                      stage_seconds=dict(res.get("stage_seconds") or {}))
     if res["status"] != "ok":
+        if res.get("remember"):  # the bake itself refused the content: no need to try it again unchanged
+            cache.write_failure(out_dir, a.rel_out, t.key, source=a.display, error=rec.error, warnings=warnings)
         return rec
     try:
         identity, levels = install_pack(t.partial, out_dir / a.rel_out)
-        cache.write_record(out_dir, a.rel_out, t.key, identity, source=a.display, levels=levels)
+        cache.write_record(out_dir, a.rel_out, t.key, identity, source=a.display, levels=levels,
+                           warnings=warnings)
     except InstlodError as err:
         rec.error = one_line(f"{a.display}: the bake wrote a pack the reader refuses ({err})")
         return rec

@@ -20,6 +20,9 @@ between pack and record leaves the old record, whose pack identity no longer mat
 stale hit.
 
 The key is computed before the bake starts, so a source edited during its bake is baked again next run.
+
+A bake that refuses its source leaves a failure record ``OUT/.instlod-cache/<pack path>.failed.json``
+with the key and the error: an unchanged re-run reports the same failure without baking it again.
 """
 from __future__ import annotations
 
@@ -148,10 +151,44 @@ def pack_identity(st: os.stat_result, sha256: str) -> dict:
 
 
 def write_record(out_dir: Path, rel_out: str, key: CacheKey, identity: dict, *, source: str,
-                 levels: list[dict]) -> None:
+                 levels: list[dict], warnings: list[str] = ()) -> None:
+    """The record of a freshly installed pack (and no failure record any more)."""
     rec = {"cache_format": CACHE_FORMAT, **key.record_fields(), "pack": identity, "source": source,
-           "levels": levels}
+           "levels": levels, "warnings": list(warnings)}
     write_atomic(record_path(out_dir, rel_out), canonical_json(rec) + b"\n")
+    try:
+        failure_path(out_dir, rel_out).unlink()
+    except FileNotFoundError:
+        pass
+
+
+def failure_path(out_dir: Path, rel_out: str) -> Path:
+    return out_dir / CACHE_DIR / (rel_out + ".failed.json")
+
+
+def write_failure(out_dir: Path, rel_out: str, key: CacheKey, *, source: str, error: str,
+                  warnings: list[str] = ()) -> None:
+    """Remember that the bake refused this content (bad input, or a bug in a stage), so that an
+    unchanged re-run reports the same failure without baking again (``--force`` retries).  Failures
+    of the process (a crash, a time-out, out of memory) are not remembered: they may not recur."""
+    rec = {"cache_format": CACHE_FORMAT, **key.record_fields(), "source": source, "error": error,
+           "warnings": list(warnings)}
+    write_atomic(failure_path(out_dir, rel_out), canonical_json(rec) + b"\n")
+
+
+def check_failure(out_dir: Path, rel_out: str, key: CacheKey) -> dict | None:
+    """The failure record of this asset if it was made for exactly ``key`` (else None)."""
+    p = failure_path(out_dir, rel_out)
+    try:
+        if p.stat().st_size > 1 << 20:
+            return None
+        rec = json.loads(p.read_bytes())
+    except (OSError, ValueError, RecursionError):
+        return None
+    if (not isinstance(rec, dict) or rec.get("cache_format") != CACHE_FORMAT or rec.get("key") != key.key
+            or not isinstance(rec.get("error"), str)):
+        return None
+    return rec
 
 
 def read_record(out_dir: Path, rel_out: str) -> dict | None:
@@ -219,7 +256,8 @@ def check_hit(out_dir: Path, rel_out: str, key: CacheKey) -> tuple[bool, str, di
         except OSError:
             return False, "pack is unreadable", rec
     try:
-        load_pack(pack)
+        opened = load_pack(pack)
     except InstlodError as err:
         return False, f"pack does not open ({err})", rec
+    rec["levels"] = opened.level_summaries()  # read back from the pack, as for a fresh bake
     return True, "", rec

@@ -27,9 +27,9 @@ STALE_TEMP_SECONDS = 600.0
 
 
 def levels_of(pack) -> list[dict]:
-    """The per-level figures a record keeps (read back from the pack)."""
-    return [{"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
-             "error_max": lv.error_max, "error_rms": lv.error_rms} for lv in pack.levels]
+    """The per-level figures a record keeps (read back from the pack; the shape of every JSON
+    document, :meth:`~instlod.runtime.pack.Pack.level_summaries`)."""
+    return pack.level_summaries()
 
 
 def _fsync_dir(folder: Path) -> None:

@@ -7,7 +7,9 @@ transforms applied (:func:`_flatten`), convert materials (:func:`_material`), ch
 and duplicate faces and unreferenced vertices) and split vertices where attributes differ
 (:func:`to_level`).  trimesh is imported here only: this is the bake side.
 
-Every failure is an :class:`InputError` whose message is one line naming the file and the problem.
+Every failure is an :class:`InputError` whose message is one line naming the file and the problem.  A
+missing material library or texture image is not a failure: the geometry loads without it and the
+loader adds one warning line (:func:`missing_dependencies`).
 """
 from __future__ import annotations
 
@@ -99,6 +101,39 @@ def _mtl_maps(mtl: Path) -> list[str]:
     return refs
 
 
+def dependencies(src: str | Path) -> list[tuple[Path, str]]:
+    """(path, kind) of every file a source uses besides itself, in file order.  ``kind``: "buffer"
+    (glTF geometry: required), "image" (glTF image), "mtl" (OBJ material library), "map" (a texture
+    an MTL names).  Missing files are listed too; an MTL that is missing names no maps.
+
+    Raises :class:`InputError` for a reference that leaves the source's folder (``../``, an absolute
+    path, a URI with a scheme other than ``data:``).
+    """
+    src = Path(src)
+    ext = src.suffix.lower()
+    deps: list[tuple[Path, str]] = []
+    if ext in (".gltf", ".glb"):
+        doc = _gltf_json(src)
+        for key, kind in (("buffers", "buffer"), ("images", "image")):
+            for item in doc.get(key, []) or []:
+                if isinstance(item, dict) and isinstance(item.get("uri"), str):
+                    p = _check_reference(src, item["uri"])
+                    if p is not None:
+                        deps.append((p, kind))
+    elif ext == ".obj":
+        for lib in _obj_mtllibs(src):
+            mtl = _check_reference(src, lib)
+            if mtl is None:
+                continue
+            deps.append((mtl, "mtl"))
+            if mtl.is_file():
+                for ref in _mtl_maps(mtl):
+                    p = _check_reference(src, ref, base=mtl.parent)
+                    if p is not None:
+                        deps.append((p, "map"))
+    return deps
+
+
 def source_dependencies(src: str | Path) -> list[Path]:
     """The files a source uses besides itself (glTF buffers and images, OBJ's MTL and its maps).
 
@@ -106,29 +141,30 @@ def source_dependencies(src: str | Path) -> list[Path]:
     path, a URI with a scheme other than ``data:``).  Missing dependencies are returned too (the loader
     reports them); the result is sorted and free of duplicates.
     """
-    src = Path(src)
-    ext = src.suffix.lower()
-    deps: list[Path] = []
-    if ext in (".gltf", ".glb"):
-        doc = _gltf_json(src)
-        for key in ("buffers", "images"):
-            for item in doc.get(key, []) or []:
-                if isinstance(item, dict) and isinstance(item.get("uri"), str):
-                    p = _check_reference(src, item["uri"])
-                    if p is not None:
-                        deps.append(p)
-    elif ext == ".obj":
-        for lib in _obj_mtllibs(src):
-            mtl = _check_reference(src, lib)
-            if mtl is None:
-                continue
-            deps.append(mtl)
-            if mtl.is_file():
-                for ref in _mtl_maps(mtl):
-                    p = _check_reference(src, ref, base=mtl.parent)
-                    if p is not None:
-                        deps.append(p)
-    return sorted(set(deps))
+    return sorted({p for p, _ in dependencies(src)})
+
+
+def missing_dependencies(src: Path, warnings: list[str] | None) -> bool:
+    """Check what ``src`` references: a missing glTF buffer is an :class:`InputError`; a missing
+    material library or texture is one warning line each (appended to ``warnings``), and the geometry
+    loads without it, as Blender, MeshLab and trimesh do.  Returns True when the source is an OBJ whose
+    every material library is missing (its materials are then the default one)."""
+    deps = dependencies(src)
+    seen = set()
+    for path, kind in deps:
+        if path.is_file() or path in seen:
+            continue
+        seen.add(path)
+        name = path.relative_to(src.parent.resolve()).as_posix()
+        if kind == "buffer":
+            raise _err(src, f"references missing file {name!r}")
+        if warnings is not None:
+            if kind == "mtl":
+                warnings.append(f"{src}: material library {name!r} is missing: default material used")
+            else:
+                warnings.append(f"{src}: texture {name!r} is missing: loaded without it")
+    mtls = [p for p, kind in deps if kind == "mtl"]
+    return bool(mtls) and not any(p.is_file() for p in mtls)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -180,8 +216,9 @@ def _texture_array(image) -> np.ndarray | None:
     return np.ascontiguousarray(arr)
 
 
-def _material(visual, src: Path) -> MaterialData:
-    """Convert a trimesh visual's material to MaterialData (glTF PBR subset)."""
+def _material(visual, src: Path, no_mtl: bool = False) -> MaterialData:
+    """Convert a trimesh visual's material to MaterialData (glTF PBR subset).  ``no_mtl``: an OBJ
+    without a readable material library (trimesh then invents one)."""
     mat = getattr(visual, "material", None)
     if mat is None:
         if getattr(visual, "kind", None) in ("face", "vertex"):
@@ -193,7 +230,7 @@ def _material(visual, src: Path) -> MaterialData:
 
     name = getattr(mat, "name", None) or "material"
     if isinstance(mat, trimesh.visual.material.SimpleMaterial):
-        if src.suffix.lower() == ".obj" and not _obj_mtllibs(src):
+        if src.suffix.lower() == ".obj" and (no_mtl or not _obj_mtllibs(src)):
             return MaterialData(name="default")  # trimesh invents a 2x2 image for OBJ UVs without MTL
         image = getattr(mat, "image", None)
         diffuse = np.asarray(getattr(mat, "diffuse", [255, 255, 255, 255]), dtype=np.float64).reshape(-1)
@@ -240,7 +277,7 @@ class _Piece:
     material: int
 
 
-def _flatten(scene, src: Path) -> tuple[list[_Piece], list[MaterialData]]:
+def _flatten(scene, src: Path, no_mtl: bool = False) -> tuple[list[_Piece], list[MaterialData]]:
     """Every (node, geometry) placement of the scene, transformed to the scene's root frame."""
     import trimesh  # noqa: PLC0415
 
@@ -255,7 +292,7 @@ def _flatten(scene, src: Path) -> tuple[list[_Piece], list[MaterialData]]:
             continue
         vid = id(geom.visual)
         if vid not in mat_cache:
-            mat = _material(geom.visual, src)
+            mat = _material(geom.visual, src, no_mtl)
             k = _material_key(mat)
             if k not in keys:
                 keys[k] = len(materials)
@@ -449,24 +486,34 @@ def groups_to_level(groups: list[Group], uv_source: str) -> LevelData:
 # The driver
 # ----------------------------------------------------------------------------------------------
 
-def load_groups(src: str | Path) -> tuple[list[Group], list[MaterialData], dict]:
-    """Read ``src`` and return its cleaned material groups, materials and hygiene counts."""
-    src = Path(src)
+def source_problem(src: Path) -> str | None:
+    """Why ``src`` cannot be a source at all (missing, not a file, an unsupported type), or None.
+    The same words alone and in a batch."""
     if not src.exists():
-        raise _err(src, "no such file")
+        return "no such file"
     if not src.is_file():
-        raise _err(src, "is not a file")
+        return "is not a file"
     if src.suffix.lower() not in SUPPORTED:
-        raise _err(src, f"unsupported file type {src.suffix or '(none)'!r} "
-                        f"(expected one of {', '.join(SUPPORTED)})")
+        return f"unsupported file type {src.suffix or '(none)'!r} (expected one of {', '.join(SUPPORTED)})"
+    return None
+
+
+def load_groups(src: str | Path, warnings: list[str] | None = None
+                ) -> tuple[list[Group], list[MaterialData], dict]:
+    """Read ``src`` and return its cleaned material groups, materials and hygiene counts.
+
+    ``warnings`` receives one line (naming the file) per problem the load works around: a missing
+    material library (default material) or texture image (untextured).
+    """
+    src = Path(src)
+    problem = source_problem(src)
+    if problem:
+        raise _err(src, problem)
     if src.stat().st_size == 0:
         raise _err(src, "is empty (0 bytes)")
-    deps = source_dependencies(src)
-    for d in deps:
-        if not d.is_file():
-            raise _err(src, f"references missing file {d.name!r}")
+    no_mtl = missing_dependencies(src, warnings)
     scene = _parse(src)
-    pieces, materials = _flatten(scene, src)
+    pieces, materials = _flatten(scene, src, no_mtl)
     _check_geometry(src, pieces)
     stats: dict = {"input_triangles": int(sum(len(p.faces) for p in pieces))}
     groups = []
@@ -488,8 +535,9 @@ def load_groups(src: str | Path) -> tuple[list[Group], list[MaterialData], dict]
     return groups, materials, stats
 
 
-def load_mesh(src: str | Path) -> SourceMesh:
-    """Read, flatten and clean a source file into LOD0 (see the module docstring)."""
-    groups, materials, stats = load_groups(src)
+def load_mesh(src: str | Path, warnings: list[str] | None = None) -> SourceMesh:
+    """Read, flatten and clean a source file into LOD0 (see the module docstring and
+    :func:`load_groups` for ``warnings``)."""
+    groups, materials, stats = load_groups(src, warnings)
     lod0 = groups_to_level(groups, "source")
     return SourceMesh(lod0=lod0, materials=materials, source_name=Path(src).name, hygiene=stats)

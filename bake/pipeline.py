@@ -20,8 +20,8 @@ from instlod.bake.decimate import LevelError, Reference, decimate_group
 from instlod.bake.load import Group, groups_to_level, load_groups
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.runtime import __version__
-from instlod.runtime.errors import InputError
-from instlod.runtime.pack import write_pack
+from instlod.runtime.errors import InputError, OutputError, UsageError
+from instlod.runtime.pack import load_pack, write_pack
 
 #: A level must have at most this fraction of the previous level's triangles, or the chain stops:
 #: a mesh too small to reduce gets fewer levels, never copies.
@@ -30,13 +30,21 @@ MIN_REDUCTION = 0.9
 MIN_TRIANGLES = 12
 
 
+#: The levels planned when neither ``ratios`` nor ``error_max_rel`` is given: ~50 % and ~10 % of LOD0.
+DEFAULT_RATIOS = (0.5, 0.1)
+
+
 @dataclass(frozen=True)
 class BakeSettings:
     """Everything that changes a pack's bytes (and so the cache key).
 
-    ratios : triangle fractions of LOD0 for LOD1, LOD2, ... (strictly decreasing, in (0, 1)).
-    error_max_rel : if set, ignore ``ratios``: halve the triangle count level after level while the measured
-        error_max stays <= error_max_rel * bounding-sphere radius (a relative, unitless number).
+    ratios : triangle fractions of LOD0 for LOD1, LOD2, ... (strictly decreasing, in (0, 1)).  None (the
+        default) means :data:`DEFAULT_RATIOS`, or, with ``error_max_rel``, a ladder that halves the
+        triangle count level after level.
+    error_max_rel : if set, the measured error_max of every level stays <= error_max_rel *
+        bounding-sphere radius (a relative, unitless number): the chain stops before the first level
+        that would exceed it.  Alone, levels halve the triangle count until then; with ``ratios``, the
+        levels are those ratios, cut short at the limit (gltfpack's ``-si`` with ``-se``).
     imposter, imposter_tile_px : bake the 8x2-view atlas, tiles of ``imposter_tile_px`` texels a side.
     hausdorff_samples : face samples each way for the measured error (vertices and edges are added).
     reunwrap : for textured sources, "auto": each reduced level is decimated twice, keeping UVs and on
@@ -47,9 +55,11 @@ class BakeSettings:
     hull : add a convex-hull far level (re-unwrapped, colour baked from LOD0) when it has fewer
         triangles than the last level.
     baked_texture_px : side of the texture baked for a re-unwrapped level, texels.
+
+    Raises :class:`~instlod.runtime.errors.UsageError` for a value out of range.
     """
 
-    ratios: tuple[float, ...] = (0.5, 0.1)
+    ratios: tuple[float, ...] | None = None
     error_max_rel: float | None = None
     imposter: bool = True
     imposter_tile_px: int = 128
@@ -59,23 +69,28 @@ class BakeSettings:
     baked_texture_px: int = 512
 
     def __post_init__(self):
-        r = tuple(float(x) for x in self.ratios)
+        if self.ratios is None:
+            r = None if self.error_max_rel is not None else DEFAULT_RATIOS
+        else:
+            r = tuple(float(x) for x in self.ratios)
         object.__setattr__(self, "ratios", r)
-        if any(not (0.0 < x < 1.0) for x in r) or any(b >= a for a, b in zip(r, r[1:])):
-            raise InputError(f"--ratios must be strictly decreasing numbers in (0, 1), not {list(r)}")
+        if r is not None and (any(not (0.0 < x < 1.0) for x in r) or any(b >= a for a, b in zip(r, r[1:]))):
+            raise UsageError(f"--ratios must be strictly decreasing numbers in (0, 1), not {list(r)}")
         if self.error_max_rel is not None and not (0.0 < self.error_max_rel < 10.0 and math.isfinite(self.error_max_rel)):
-            raise InputError(f"--error-max-rel must be a number in (0, 10) (relative to the bounding-sphere "
+            raise UsageError(f"--error-max-rel must be a number in (0, 10) (relative to the bounding-sphere "
                              f"radius), not {self.error_max_rel}")
         if self.reunwrap not in ("auto", "always", "never"):
-            raise InputError(f"--reunwrap must be auto, always or never, not {self.reunwrap!r}")
+            raise UsageError(f"--reunwrap must be auto, always or never, not {self.reunwrap!r}")
         if not (16 <= self.baked_texture_px <= 8192):
-            raise InputError(f"--baked-texture-px must be between 16 and 8192, not {self.baked_texture_px}")
+            raise UsageError(f"--baked-texture-px must be between 16 and 8192, not {self.baked_texture_px}")
         if not (8 <= self.imposter_tile_px <= 2048):
-            raise InputError(f"--imposter-tile-px must be between 8 and 2048 texels, not {self.imposter_tile_px}")
+            raise UsageError(f"--imposter-tile-px must be between 8 and 2048 texels, not {self.imposter_tile_px}")
+        if not (type(self.hausdorff_samples) is int and self.hausdorff_samples >= 1):
+            raise UsageError(f"--error-samples must be an integer >= 1, not {self.hausdorff_samples!r}")
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["ratios"] = list(self.ratios)
+        d["ratios"] = None if self.ratios is None else list(self.ratios)
         return d
 
 
@@ -84,13 +99,19 @@ class BuiltLevel:
     groups: list[Group]
     data: LevelData
     error: LevelError
-    ratio: float
+    ratio: float | None  # the requested fraction of LOD0's triangles (None: the convex hull)
     seconds_decimate: float = 0.0
     seconds_measure: float = 0.0
     area_ratio: float = 1.0  # surface area / LOD0's
+    seconds_reunwrap: float = 0.0
 
 
+#: ``progress(stage, seconds, detail)``: called once at the end of each stage (load, LOD1, ...,
+#: imposter, write) with its wall time and a one-line description.
 Progress = Callable[[str, float, str], None]
+#: ``step(label, done, total)``: called within long stages (the levels' decimate / measure /
+#: re-unwrap steps, the imposter's views) for a progress bar; ``label`` names what runs next.
+Step = Callable[[str, int, int], None]
 
 
 def _decimate(groups: list[Group], ratio: float) -> list[Group]:
@@ -142,55 +163,80 @@ def _with_appearance(data: LevelData, err: LevelError, lod0: LevelData, material
 
 
 def _hull_level(groups: list[Group], ref: Reference, lod0: LevelData, materials: list[MaterialData],
-                settings: BakeSettings, radius: float, n_last: int) -> BuiltLevel | None:
+                settings: BakeSettings, radius: float, n_last: int) -> tuple[BuiltLevel | None, int]:
+    """(the convex-hull level, or None when it would not have fewer than MIN_REDUCTION of ``n_last``
+    triangles; the hull's triangle count)."""
     from instlod.bake import appearance  # noqa: PLC0415
 
     t = time.perf_counter()
     pos, faces = appearance.convex_hull(np.concatenate([g.positions for g in groups]))
     if len(faces) > MIN_REDUCTION * n_last:
-        return None
+        return None, len(faces)
     hull = [Group(0, pos, faces, None, None)]
     t_dec = time.perf_counter() - t
     t = time.perf_counter()
     err = ref.measure(hull)
     t_meas = time.perf_counter() - t
+    t = time.perf_counter()
     data = groups_to_level(hull, "none")
     data = _with_appearance(data, err, lod0, materials, settings, radius, force=True)
-    return BuiltLevel(hull, data, err, len(faces) / _triangles(groups), t_dec, t_meas)
+    t_re = time.perf_counter() - t
+    return BuiltLevel(hull, data, err, None, t_dec, t_meas, seconds_reunwrap=t_re), len(faces)
+
+
+def _ratios_text(ratios: list[float]) -> str:
+    return ("ratio " if len(ratios) == 1 else "ratios ") + ", ".join(f"{r:g}" for r in ratios)
+
+
+def _stage_detail(lv: BuiltLevel, radius: float, what: str = "") -> str:
+    """The stage line of a level: what it is, its error, and where its time went."""
+    times = f"decimate {lv.seconds_decimate:.2f} s, measure {lv.seconds_measure:.2f} s"
+    if lv.data.uv_source == "xatlas":
+        times += f", re-unwrap {lv.seconds_reunwrap:.2f} s"
+    return (f"{what}{lv.data.triangles} triangles, error_max {lv.error.max:.4g} "
+            f"({lv.error.max / radius:.2%} of radius); {times}")
 
 
 def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
                  progress: Progress | None = None,
-                 materials: list[MaterialData] | None = None) -> list[BuiltLevel]:
+                 materials: list[MaterialData] | None = None, *,
+                 notes: list[str] | None = None, step: Step | None = None) -> list[BuiltLevel]:
     """LOD0 plus the reduced levels, each measured against LOD0.
 
-    ``materials`` (the source's) gains one baked material per re-unwrapped level.
+    ``materials`` (the source's) gains one baked material per re-unwrapped level.  ``notes`` receives
+    one line per requested level that was not baked, and for ``--hull`` adding no level.
 
-    Exit conditions, in order: the target is below MIN_TRIANGLES; a level would keep more than MIN_REDUCTION of the previous level's
-    triangles (nothing left to reduce); in max-error mode, a level's measured error exceeds the target
-    (it is discarded) or the count falls below MIN_TRIANGLES; otherwise the ratios run out.
+    Exit conditions, in order: the target is below MIN_TRIANGLES; a level would keep more than
+    MIN_REDUCTION of the previous level's triangles (nothing left to reduce); a level's measured error
+    exceeds ``error_max_rel`` (it is discarded); otherwise the ratios (or the halving ladder) run out.
     """
     lod0_data = groups_to_level(groups, "source")
     levels = [BuiltLevel(groups, lod0_data, LevelError(0.0, 0.0, 0), 1.0)]
     n0 = _triangles(groups)
-    if settings.error_max_rel is not None:
+    halving = settings.ratios is None  # error_max_rel alone: halve until the error limit
+    if halving:
         ladder = []
         r = 0.5
         while r * n0 >= MIN_TRIANGLES and len(ladder) < 30:
             ladder.append(r)
             r /= 2
-        limit = settings.error_max_rel * radius
     else:
         ladder = list(settings.ratios)
-        limit = math.inf
+    limit = math.inf if settings.error_max_rel is None else settings.error_max_rel * radius
+    say_note = notes.append if notes is not None else (lambda line: None)
+    tick = step or (lambda label, done, total: None)
     ref = Reference(groups, samples=settings.hausdorff_samples)
     # A textured source can also be decimated on positions alone (one merged mesh, no UV seams to keep)
     # and get LOD0's colour baked onto fresh UVs: often far more accurate (seams pin vertices).
     rebake_ok = (materials is not None and settings.reunwrap != "never"
                  and any(m.texture is not None for m in materials))
     plain_groups = _merge_plain(groups) if rebake_ok else None
-    for ratio in ladder:
+    for k, ratio in enumerate(ladder):
+        name = f"LOD{len(levels)}"
         if ratio * n0 < MIN_TRIANGLES:
+            if not halving:
+                say_note(f"{_ratios_text(ladder[k:])} not baked: {round(ratio * n0)} triangles would be "
+                         f"below the minimum of {MIN_TRIANGLES}")
             break
         n_prev = levels[-1].data.triangles
         t_dec = t_meas = 0.0
@@ -198,15 +244,20 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
         variants = [(plain_groups, True)] if settings.reunwrap == "always" and rebake_ok else \
             [(groups, False)] + ([(plain_groups, True)] if rebake_ok else [])
         for source, rebake in variants:
+            tick(f"{name}: decimate" + (" (positions only)" if rebake and len(variants) > 1 else ""),
+                 k, len(ladder))
             t = time.perf_counter()
             reduced = _decimate(source, ratio)
             t_dec += time.perf_counter() - t
             if not reduced or _triangles(reduced) > MIN_REDUCTION * n_prev:
                 continue
+            tick(f"{name}: measure error", k, len(ladder))
             t = time.perf_counter()
             candidates.append((reduced, ref.measure(reduced), rebake))
             t_meas += time.perf_counter() - t
         if not candidates:
+            say_note(f"{_ratios_text(ladder[k:])} not baked: the decimator could not go "
+                     f"{1 - MIN_REDUCTION:.0%} below LOD{len(levels) - 1}'s {n_prev} triangles")
             break
         # keep the UV-preserving level unless the plain one is clearly (2x) more accurate
         reduced, err, rebake = candidates[0]
@@ -214,23 +265,33 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
             if cand[1].max < PLAIN_ADVANTAGE * err.max:
                 reduced, err, rebake = cand
         if err.max > limit:
+            if not halving:
+                say_note(f"{_ratios_text(ladder[k:])} not baked: at ratio {ratio:g} the measured error_max is "
+                         f"{err.max / radius:.2%} of the radius, over --error-max-rel {settings.error_max_rel:g}")
             break
         uv_source = "decimated" if any(g.wedge_uvs is not None for g in reduced) else "none"
         data = groups_to_level(reduced, uv_source)
+        t = time.perf_counter()
         if materials is not None:
+            tick(f"{name}: re-unwrap and bake colour" if rebake else f"{name}: check UVs", k, len(ladder))
             data = _with_appearance(data, err, lod0_data, materials, settings, radius, force=rebake)
-        levels.append(BuiltLevel(reduced, data, err, ratio, t_dec, t_meas))
+        t_re = time.perf_counter() - t  # the UV check, and the re-unwrap and colour bake if it ran
+        lv = BuiltLevel(reduced, data, err, ratio, t_dec, t_meas, seconds_reunwrap=t_re)
+        levels.append(lv)
         if progress:
-            progress(f"LOD{len(levels) - 1}", t_dec + t_meas,
-                     f"{data.triangles} triangles, error_max {err.max:.4g} ({err.max / radius:.2%} of radius)")
+            progress(name, t_dec + t_meas + t_re, _stage_detail(lv, radius))
     if settings.hull and materials is not None:
-        hull = _hull_level(groups, ref, lod0_data, materials, settings, radius, levels[-1].data.triangles)
-        if hull is not None:
+        tick(f"LOD{len(levels)}: convex hull", len(ladder), len(ladder) + 1)
+        hull, n_hull = _hull_level(groups, ref, lod0_data, materials, settings, radius, levels[-1].data.triangles)
+        if hull is None:
+            say_note(f"--hull added no level: the convex hull has {n_hull} triangles, not fewer than "
+                     f"{MIN_REDUCTION:.0%} of LOD{len(levels) - 1}'s {levels[-1].data.triangles}")
+        else:
             levels.append(hull)
             if progress:
-                progress(f"LOD{len(levels) - 1}", hull.seconds_decimate + hull.seconds_measure,
-                         f"convex hull, {hull.data.triangles} triangles, error_max {hull.error.max:.4g} "
-                         f"({hull.error.max / radius:.2%} of radius)")
+                progress(f"LOD{len(levels) - 1}",
+                         hull.seconds_decimate + hull.seconds_measure + hull.seconds_reunwrap,
+                         _stage_detail(hull, radius, "convex hull, "))
     return levels
 
 
@@ -303,6 +364,15 @@ def surface_area(level: LevelData) -> float:
 
 @dataclass
 class BakeResult:
+    """What :func:`bake_file` returns (as ``to_json()``), and ``instlod bake --json`` prints.
+
+    ``levels``: read back from the written pack (:meth:`instlod.runtime.pack.Pack.level_summaries`, the
+    per-level shape every JSON document of the command shares).  ``seconds``: wall time per stage
+    (load, levels -- of which decimate, measure, reunwrap: the UV check and any re-unwrap with its colour
+    bake --, imposter, write) and their ``total``, seconds rounded to 0.1 ms.
+    ``warnings``: one line each, naming the source.
+    """
+
     source: str
     output: str
     levels: list[dict]
@@ -320,20 +390,42 @@ class BakeResult:
 #: (struts, legs, cards) collapsed.  A strut collapsed onto its axis is within half its thickness of
 #: LOD0, so the Hausdorff error alone does not show it; the lost area does.
 WARN_AREA_RATIO = 0.9
+#: A level with more than this many times the triangles its ratio asked for gets a warning: the
+#: requested level was not delivered (the decimator stopped early, e.g. on alpha cards).
+WARN_RATIO_EXCESS = 1.25
+
+
+def level_warnings(src: Path, levels: list[BuiltLevel]) -> list[str]:
+    """The warnings about the levels as built: too many triangles for the ratio asked, surface lost."""
+    out = []
+    n0 = levels[0].data.triangles
+    for i, lv in enumerate(levels[1:], start=1):
+        if lv.ratio is not None and lv.data.triangles > WARN_RATIO_EXCESS * lv.ratio * n0:
+            out.append(f"{src}: LOD{i} keeps {lv.data.triangles / n0:.1%} of LOD0's triangles "
+                       f"(ratio {lv.ratio:g} requested): the decimator could not reduce it further")
+    for i, lv in enumerate(levels):
+        if lv.area_ratio < WARN_AREA_RATIO:
+            out.append(f"{src}: LOD{i} keeps {lv.area_ratio:.0%} of LOD0's surface area: thin parts collapsed")
+    return out
 
 
 def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSettings(), *,
-              progress: Progress | None = None) -> dict:
+              progress: Progress | None = None, step: Step | None = None) -> dict:
     """Bake ``src`` into the pack ``out``.  Returns the JSON-able summary (see :class:`BakeResult`).
 
-    Raises :class:`InputError` (one line naming the file) for bad input; nothing is written then.
+    ``progress`` is called at the end of each stage, ``step`` within the long ones (see
+    :data:`Progress`, :data:`Step`).
+
+    Raises :class:`InputError` (one line naming the file) for bad input, :class:`OutputError` when
+    ``out`` cannot be written; nothing is written then.
     """
     src, out = Path(src), Path(out)
     seconds: dict[str, float] = {}
     say = progress or (lambda stage, s, detail: None)
+    warnings: list[str] = []
 
     t = time.perf_counter()
-    groups, materials, hygiene = load_groups(src)
+    groups, materials, hygiene = load_groups(src, warnings)
     lod0_tris = _triangles(groups)
     seconds["load"] = time.perf_counter() - t
     say("load", seconds["load"], f"{lod0_tris} triangles, {len(materials)} materials")
@@ -344,39 +436,42 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
         raise InputError(f"{src}: all vertices coincide (zero-size mesh)")
 
     t = time.perf_counter()
-    levels = build_levels(groups, settings, bounds["radius"], progress, materials)
+    notes: list[str] = []
+    levels = build_levels(groups, settings, bounds["radius"], progress, materials, notes=notes, step=step)
     area0 = surface_area(levels[0].data)
     for lv in levels:
         lv.area_ratio = surface_area(lv.data) / area0
     seconds["decimate"] = sum(lv.seconds_decimate for lv in levels)
     seconds["measure"] = sum(lv.seconds_measure for lv in levels)
+    seconds["reunwrap"] = sum(lv.seconds_reunwrap for lv in levels)
     seconds["levels"] = time.perf_counter() - t
+    warnings += [f"{src}: {n}" for n in notes] + level_warnings(src, levels)
 
     imposter = None
     if settings.imposter:
         from instlod.bake.atlas import bake_imposter  # noqa: PLC0415 (pyrender/OSMesa)
 
         t = time.perf_counter()
+        views = (lambda done, total: step("imposter: render views", done, total)) if step else None
         imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),
-                                 radius=bounds["radius"], tile=settings.imposter_tile_px)
+                                 radius=bounds["radius"], tile=settings.imposter_tile_px, step=views)
         seconds["imposter"] = time.perf_counter() - t
         say("imposter", seconds["imposter"], f"16 views, {settings.imposter_tile_px} px tiles")
 
     t = time.perf_counter()
     source = {"name": src.name, "sha256": file_sha256(src)}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
-                               levels=levels, hygiene=hygiene, imposter=imposter)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
+                                   levels=levels, hygiene=hygiene, imposter=imposter)
+    except OSError as err:
+        raise OutputError(f"{out}: cannot write the pack ({err.strerror or err})") from err
     seconds["write"] = time.perf_counter() - t
     say("write", seconds["write"], f"{out} ({nbytes / 1e6:.2f} MB)")
     seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "imposter", "write"))
 
-    warnings = [f"LOD{i} keeps {lv.area_ratio:.0%} of LOD0's surface area: thin parts collapsed"
-                for i, lv in enumerate(levels) if lv.area_ratio < WARN_AREA_RATIO]
-    result = BakeResult(
-        source=str(src), output=str(out),
-        levels=[{"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
-                 "error_max": lv.error.max, "error_rms": lv.error.rms, "ratio": lv.ratio,
-                 "area_ratio": lv.area_ratio, "uv_source": lv.data.uv_source} for i, lv in enumerate(levels)],
-        imposter=imposter is not None, bytes=nbytes, seconds=seconds, hygiene=hygiene, warnings=warnings)
+    result = BakeResult(source=str(src), output=str(out), levels=load_pack(out).level_summaries(),
+                        imposter=imposter is not None, bytes=nbytes,
+                        seconds={k: round(v, 4) for k, v in seconds.items()}, hygiene=hygiene,
+                        warnings=warnings)
     return result.to_json()

@@ -53,20 +53,28 @@ def _resolve(ref: str) -> Callable:
 def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN) -> dict:
     """Bake ``src`` into the file ``partial``; never raises for a bad asset.
 
-    Returns {"status": "ok"|"failed", "seconds", "error", "traceback", "instlod", "toolchain"}.
+    Returns {"status": "ok"|"failed", "seconds", "error", "traceback", "instlod", "toolchain",
+    "warnings", "stage_seconds", "remember"}: ``warnings`` and ``stage_seconds`` from the bake's
+    summary; ``remember`` is True for a failure the bake itself reported (bad input or a bug: it
+    recurs with the same content), False for running out of memory.
     """
     t0 = time.perf_counter()
     res: dict[str, Any] = {"status": "ok", "error": None, "traceback": None, "instlod": INSTLOD_VERSION,
-                           "toolchain": cache.toolchain()}
+                           "toolchain": cache.toolchain(), "warnings": [], "stage_seconds": {},
+                           "remember": False}
     try:
-        _resolve(bake_fn)(Path(src), Path(partial), settings)
+        summary = _resolve(bake_fn)(Path(src), Path(partial), settings)
+        if isinstance(summary, dict):
+            res["warnings"] = [one_line(w) for w in summary.get("warnings") or []]
+            res["stage_seconds"] = {k: float(v) for k, v in (summary.get("seconds") or {}).items()}
     except InstlodError as err:
-        res.update(status="failed", error=one_line(err))
+        # An output that cannot be written (disk full) may not recur: tried again next time.
+        res.update(status="failed", error=one_line(err), remember=not isinstance(err, OSError))
     except MemoryError:
         res.update(status="failed", error=f"{src}: out of memory while baking")
     except Exception as err:  # a bug in a stage, not bad input: keep the traceback for the report
         res.update(status="failed", error=one_line(f"{src}: internal error ({type(err).__name__}: {err})"),
-                   traceback=traceback.format_exc())
+                   traceback=traceback.format_exc(), remember=True)
     res["seconds"] = time.perf_counter() - t0
     return res
 

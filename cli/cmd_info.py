@@ -1,21 +1,21 @@
 """``instlod info PACK [--json]``: what a pack holds, read from its manifest alone."""
 from __future__ import annotations
 
-import json
-
 import click
 
+from instlod.cli import options
 
-@click.command("info")
+
+@click.command("info", cls=options.Command)
 @click.argument("pack", type=click.Path(dir_okay=False, path_type=str))
-@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@options.as_json
 def command(pack: str, as_json: bool):
     """Show a pack's format, bounds, levels (triangles, measured error) and imposter."""
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
     info = load_pack(pack).info()
     if as_json:
-        click.echo(json.dumps(info, indent=2, sort_keys=True))
+        options.emit_json(info)
         return
     b = info["bounds"]
     click.echo(f"{info['path']}: {info['format']} {info['version']}, {info['file_bytes'] / 1e6:.2f} MB, "
@@ -23,10 +23,12 @@ def command(pack: str, as_json: bool):
     click.echo(f"bounds: centre ({', '.join(f'{x:.4g}' for x in b['center'])}), radius {b['radius']:.4g}; "
                f"up {info['up_axis']}; {len(info['materials'])} materials")
     click.echo(f"{'level':>5} {'triangles':>10} {'vertices':>10} {'error_max':>11} {'error_rms':>11} "
-               f"{'max/radius':>10} {'area':>6}  uvs")
+               f"{'max/radius':>10} {'area':>6} {'tris (asked)':>14}  uvs")
     for lv in info["levels"]:
+        asked = "(-)" if lv["ratio"] is None else f"({lv['ratio']:.0%})"
         click.echo(f"{lv['index']:>5} {lv['triangles']:>10} {lv['vertices']:>10} {lv['error_max']:>11.4g} "
-                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%}  {lv['uv_source']}")
+                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%} "
+                   f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}")
     imp = info["imposter"]
     if imp is None:
         click.echo("imposter: none")

@@ -1,7 +1,10 @@
 """Options that several ``instlod`` subcommands share, defined once (rasterio's ``rio`` style).
 
 Each is a decorator: ``@options.threads``.  Their values reach the command function under the names
-given here (``threads``, ``arrangement``, ``as_json``, ``verbosity``).
+given here (``threads``, ``arrangement``, ``as_json``; ``quiet`` and ``verbose`` from
+``@options.verbosity``, which :func:`level` and :func:`reporter` fold into one).  Also here: what every
+command shares beyond flags -- the JSON document (:func:`emit_json`, ``schema_version``), the early
+output check (:func:`check_writable`) and the :class:`Command` class.
 """
 from __future__ import annotations
 
@@ -35,3 +38,63 @@ def level(quiet: bool, verbose: int) -> int:
     if quiet and verbose:
         raise click.UsageError("-q/--quiet and -v/--verbose exclude each other")
     return -1 if quiet else verbose
+
+
+def reporter(quiet: bool, verbose: int):
+    """The :class:`~instlod.cli.progress.Reporter` of ``-q`` / ``-v`` (stderr)."""
+    from instlod.cli.progress import Reporter  # noqa: PLC0415
+
+    return Reporter(level(quiet, verbose))
+
+
+#: The ``schema_version`` of every JSON document the command prints (``docs/cli.md``).  Raised when
+#: a key is renamed or removed or changes type; adding a key keeps it.
+SCHEMA_VERSION = 1
+
+
+def emit_json(doc: dict) -> None:
+    """Print ``doc`` on stdout as the command's JSON document: ``schema_version`` and ``instlod`` (the
+    version) first, then ``doc``'s keys."""
+    import json  # noqa: PLC0415
+
+    from instlod import __version__  # noqa: PLC0415
+
+    click.echo(json.dumps({"schema_version": SCHEMA_VERSION, "instlod": __version__, **doc}, indent=2,
+                          sort_keys=True))
+
+
+def check_writable(path, what: str) -> None:
+    """Raise :class:`~instlod.runtime.errors.OutputError` now, before any work, if ``path`` (a file
+    to write, or a folder to create) could not be written: its nearest existing ancestor is not a
+    writable folder.  Creates nothing."""
+    import os  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    from instlod.runtime.errors import OutputError  # noqa: PLC0415
+
+    p = Path(path)
+    if p.is_dir() and what != "folder":
+        raise OutputError(f"{p}: cannot write the {what} (it is a folder)")
+    parent = p if what == "folder" else p.parent
+    anc = parent if str(parent) else Path(".")
+    while not anc.exists():
+        if anc.parent == anc:
+            break
+        anc = anc.parent
+    if not anc.is_dir():
+        raise OutputError(f"{p}: cannot write the {what} ({anc} is not a folder)")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        raise OutputError(f"{p}: cannot write the {what} ({anc} is not writable)")
+
+
+class Command(click.Command):
+    """A subcommand whose :class:`~instlod.runtime.errors.UsageError` (arguments that cannot be used
+    together, found by the library) is shown as click's usage error, exit 2."""
+
+    def invoke(self, ctx):
+        from instlod.runtime.errors import UsageError  # noqa: PLC0415
+
+        try:
+            return super().invoke(ctx)
+        except UsageError as err:
+            raise click.UsageError(str(err), ctx=ctx) from err

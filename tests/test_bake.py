@@ -220,8 +220,8 @@ def test_missing_file(tmp_path):
 
 def test_bad_ratios_are_a_one_line_error(sphere_obj, tmp_path):
     r = CliRunner().invoke(main, ["bake", str(sphere_obj), "-o", str(tmp_path / "o.lodpack"), "--ratios", "0.1,0.5"])
-    assert r.exit_code == 4
-    assert r.stderr.strip() == "instlod: error: --ratios must be strictly decreasing numbers in (0, 1), not [0.1, 0.5]"
+    assert r.exit_code == 2  # a usage error, in click's words
+    assert r.stderr.strip().splitlines()[-1] == "Error: Invalid value for '--ratios': ratios must be strictly decreasing, not '0.1,0.5'"
 
 
 # --- the CLI ---------------------------------------------------------------------------------

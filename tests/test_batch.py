@@ -22,7 +22,7 @@ from instlod.bake import cache, install, runners
 from instlod.bake.batch import discover, run_batch
 from instlod.bake.load import source_dependencies
 from instlod.bake.pipeline import BakeSettings, bake_file
-from instlod.runtime.errors import InputError
+from instlod.runtime.errors import InputError, UsageError
 from instlod.runtime.pack import load_pack, write_pack
 
 SETTINGS = BakeSettings(ratios=(0.5, 0.25), imposter=False, hausdorff_samples=2000)
@@ -146,16 +146,16 @@ def test_discover_refuses_two_inputs_for_one_pack(tmp_path):
     for d in ("x", "y"):
         (tmp_path / d).mkdir()
         (tmp_path / d / "a.obj").write_text("")
-    with pytest.raises(InputError, match="would both be baked to"):
+    with pytest.raises(UsageError, match="would both be baked to"):
         discover([tmp_path / "x" / "a.obj", tmp_path / "y" / "a.obj"], tmp_path / "out")
 
 
 def test_discover_refuses_missing_unsupported_and_empty_inputs(tmp_path):
-    with pytest.raises(InputError, match="no such file or folder"):
-        discover([tmp_path / "nope.obj"], tmp_path / "out")
+    # a missing or unsupported file named directly fails alone (tests/test_cli_contract.py)
     (tmp_path / "a.txt").write_text("")
-    with pytest.raises(InputError, match="unsupported file type '.txt'"):
-        discover([tmp_path / "a.txt"], tmp_path / "out")
+    assert [a.problem for a in discover([tmp_path / "nope.obj", tmp_path / "a.txt"], tmp_path / "out")] == [
+        f"{tmp_path / 'nope.obj'}: no such file",
+        f"{tmp_path / 'a.txt'}: unsupported file type '.txt' (expected one of .glb, .gltf, .obj, .ply, .stl)"]
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="no .glb/.gltf/.obj/.ply/.stl files found"):
         discover([tmp_path / "empty"], tmp_path / "out")
@@ -163,7 +163,7 @@ def test_discover_refuses_missing_unsupported_and_empty_inputs(tmp_path):
 
 def test_jobs_below_one_is_refused(tmp_path):
     write_obj(tmp_path / "a.obj")
-    with pytest.raises(InputError, match="at least 1"):
+    with pytest.raises(UsageError, match="at least 1"):
         run_batch([tmp_path / "a.obj"], tmp_path / "out", SETTINGS, jobs=0, **quiet())
 
 

@@ -73,8 +73,27 @@ def sphere(tmp_path_factory) -> Path:
 # Exit codes: usage (2), output (3), input (4), pack (5)
 # ----------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("flag, value, words", [
+    ("--ratios", "2", "each ratio must be a fraction of LOD0's triangles in (0, 1), not '2'"),
+    ("--ratios", "0.5,x", "expected comma-separated numbers such as 0.5,0.1, not '0.5,x'"),
+    ("--imposter-tile-px", "0", "0 is not in the range 8<=x<=2048."),
+    ("--error-max-rel", "-1", "-1.0 is not in the range 0<x<10."),
+    ("--error-samples", "-5", "-5 is not in the range x>=1."),
+    ("--baked-texture-px", "8", "8 is not in the range 16<=x<=8192."),
+    ("-j", "0", "0 is not in the range x>=1."),
+])
+def test_a_bad_flag_value_is_a_usage_error_in_clicks_words(sphere, tmp_path, flag, value, words):
+    r = run("bake", sphere, "-o", tmp_path / "o.lodpack", flag, value)
+    assert r.exit_code == 2
+    assert r.stderr.strip().splitlines()[-1].endswith(words), r.stderr
+    assert "Invalid value for" in r.stderr and "Traceback" not in r.output
+    assert list(tmp_path.iterdir()) == []
 
 
+def test_quiet_and_verbose_together_are_a_usage_error(sphere, tmp_path):
+    r = run("bake", sphere, "-o", tmp_path / "o.lodpack", "-q", "-v")
+    assert r.exit_code == 2 and "-q/--quiet and -v/--verbose exclude each other" in r.stderr
+    assert list(tmp_path.iterdir()) == []
 
 
 def _blocked(tmp_path: Path) -> Path:
@@ -106,38 +125,192 @@ def test_a_missing_pack_is_a_file_not_found_error_and_one_line_exit_5(tmp_path):
 # What -o means
 # ----------------------------------------------------------------------------------------------
 
+def test_one_input_into_a_folder_ending_in_a_slash_creates_it(sphere, tmp_path):
+    r = run("bake", sphere, "-o", str(tmp_path / "out") + "/", *FAST, "-q")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "out" / "sphere.lodpack").is_file()
+    load_pack(tmp_path / "out" / "sphere.lodpack")
 
 
+def test_two_inputs_and_a_lodpack_output_are_a_usage_error(sphere, tmp_path):
+    v, f = box()
+    other = write_obj(tmp_path / "box.obj", v, f)
+    r = run("bake", sphere, other, "-o", tmp_path / "two.lodpack")
+    assert r.exit_code == 2
+    assert r.stderr.strip().splitlines()[-1] == (
+        f"Error: -o {tmp_path / 'two.lodpack'}: 2 inputs need an output folder (such as out/), not a file")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["box.obj"]
 
 
+def test_a_batch_where_every_asset_fails_leaves_no_output_folder(tmp_path):
+    (tmp_path / "src").mkdir()
+    (tmp_path / "src" / "bad.obj").write_text("this is not a mesh\n")
+    (tmp_path / "src" / "empty.stl").write_bytes(b"")
+    r = run("bake", tmp_path / "src", "-o", str(tmp_path / "out") + "/", *FAST)
+    assert r.exit_code == 6
+    assert not (tmp_path / "out").exists()
+    # an output folder that already existed stays
+    (tmp_path / "kept").mkdir()
+    r = run("bake", tmp_path / "src", "-o", str(tmp_path / "kept") + "/", *FAST)
+    assert r.exit_code == 6 and (tmp_path / "kept").is_dir()
 
 
+def test_an_unsupported_or_missing_file_named_in_a_batch_fails_alone_in_the_words_of_a_single_bake(sphere, tmp_path):
+    fbx = tmp_path / "mesh.fbx"
+    fbx.write_text("Kaydara FBX Binary")
+    missing = tmp_path / "gone.obj"
+    r = run("bake", sphere, fbx, missing, "-o", str(tmp_path / "out") + "/", *FAST, "--json")
+    assert r.exit_code == 6, r.output
+    doc = json.loads(r.stdout)
+    by_name = {Path(a["source"]).name: a for a in doc["assets"]}
+    assert by_name["sphere.obj"]["status"] == "ok" and (tmp_path / "out" / "sphere.lodpack").is_file()
+    for path in (fbx, missing):
+        rec = by_name[path.name]
+        assert rec["status"] == "failed" and rec["output"] is None
+        alone = run("bake", path, "-o", tmp_path / "alone.lodpack", *FAST)
+        assert alone.exit_code == 4
+        assert error_line(alone) == f"instlod: error: {rec['error']}"
+    assert by_name["mesh.fbx"]["error"] == (f"{fbx}: unsupported file type '.fbx' "
+                                            f"(expected one of .glb, .gltf, .obj, .ply, .stl)")
+    assert by_name["gone.obj"]["error"] == f"{missing}: no such file"
 
 
+def test_the_same_bad_file_gets_the_same_words_alone_and_in_a_batch(tmp_path):
+    (tmp_path / "src").mkdir()
+    bad = tmp_path / "src" / "nan.obj"
+    bad.write_text("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n")
+    v, f = box()
+    write_obj(tmp_path / "src" / "box.obj", v, f)
+    alone = run("bake", bad, "-o", tmp_path / "x.lodpack", *FAST)
+    batch = run("bake", tmp_path / "src", "-o", str(tmp_path / "out") + "/", *FAST, "--json")
+    rec = next(a for a in json.loads(batch.stdout)["assets"] if a["source"] == str(bad))
+    assert error_line(alone) == f"instlod: error: {rec['error']}" == \
+        f"instlod: error: {bad}: 1 vertex positions are NaN or infinite"
 
 
 # ----------------------------------------------------------------------------------------------
 # Requested levels, warnings, --ratios with --error-max-rel
 # ----------------------------------------------------------------------------------------------
 
+def test_a_level_the_decimator_did_not_deliver_is_recorded_and_warned(tmp_path):
+    out = tmp_path / "tree.lodpack"
+    r = run("bake", ROOT / "assets" / "tree.glb", "-o", out, *FAST, "--json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    lv = doc["levels"]
+    assert [x["ratio"] for x in lv] == [1.0, 0.5, 0.1]
+    assert lv[2]["ratio_achieved"] == lv[2]["triangles"] / lv[0]["triangles"] and lv[2]["ratio_achieved"] > 0.4
+    src = ROOT / "assets" / "tree.glb"
+    expected = [f"{src}: LOD{i} keeps {lv[i]['ratio_achieved']:.1%} of LOD0's triangles (ratio {lv[i]['ratio']:g} "
+                f"requested): the decimator could not reduce it further" for i in (1, 2)]
+    assert doc["warnings"] == expected
+    assert [line for line in r.stderr.splitlines() if "warning" in line] == [f"instlod: warning: {w}" for w in expected]
+    info = json.loads(run("info", out, "--json").stdout)
+    assert info["levels"] == lv  # the same shape and figures, read back from the pack
+    table = run("info", out).stdout
+    assert f"{lv[2]['ratio_achieved']:.1%} (10%)" in table
 
 
+def test_ratios_too_small_for_the_mesh_and_a_hull_adding_nothing_are_warnings(sphere, tmp_path):
+    v, f = box()
+    small = write_obj(tmp_path / "box.obj", v, f)
+    r = run("bake", small, "-o", tmp_path / "box.lodpack", *FAST, "--json")
+    assert json.loads(r.stdout)["warnings"] == [
+        f"{small}: ratios 0.5, 0.1 not baked: 6 triangles would be below the minimum of 12"]
+    r = run("bake", sphere, "-o", tmp_path / "s.lodpack", *FAST, "--hull", "--json")
+    doc = json.loads(r.stdout)
+    n_last = doc["levels"][-1]["triangles"]
+    assert len(doc["levels"]) == 3
+    assert len(doc["warnings"]) == 1 and re.fullmatch(
+        rf"{re.escape(str(sphere))}: --hull added no level: the convex hull has \d+ triangles, not fewer than "
+        rf"90% of LOD2's {n_last}", doc["warnings"][0]), doc["warnings"]
+    assert "--hull added no level" in r.stderr
 
 
+def test_ratios_with_error_max_rel_stop_at_the_first_level_over_the_limit(sphere, tmp_path):
+    free = json.loads(run("bake", sphere, "-o", tmp_path / "a.lodpack", *FAST, "--ratios", "0.5,0.25,0.1",
+                          "--json").stdout)
+    rel = [lv["error_max_rel"] for lv in free["levels"]]
+    assert rel[1] < rel[2] < rel[3]
+    limit = (rel[2] + rel[3]) / 2
+    r = run("bake", sphere, "-o", tmp_path / "b.lodpack", *FAST, "--ratios", "0.5,0.25,0.1",
+            "--error-max-rel", f"{limit:.6f}", "--json")
+    doc = json.loads(r.stdout)
+    assert [lv["ratio"] for lv in doc["levels"]] == [1.0, 0.5, 0.25]
+    assert [lv["triangles"] for lv in doc["levels"]] == [lv["triangles"] for lv in free["levels"][:3]]
+    assert doc["warnings"] == [f"{sphere}: ratio 0.1 not baked: at ratio 0.1 the measured error_max is "
+                               f"{rel[3]:.2%} of the radius, over --error-max-rel {float(f'{limit:.6f}'):g}"]
+    # alone, --error-max-rel halves the count while the limit holds; the pack says no ratios were asked
+    alone = json.loads(run("bake", sphere, "-o", tmp_path / "c.lodpack", *FAST, "--error-max-rel", "0.02",
+                           "--json").stdout)
+    assert [lv["ratio"] for lv in alone["levels"]][:3] == [1.0, 0.5, 0.25] and alone["warnings"] == []
+    assert load_pack(tmp_path / "c.lodpack").manifest["settings"]["ratios"] is None
 
 
 # ----------------------------------------------------------------------------------------------
 # Missing material libraries and textures: load the geometry, warn
 # ----------------------------------------------------------------------------------------------
 
+def test_an_obj_whose_mtllib_is_missing_bakes_with_the_default_material_and_one_warning(tmp_path):
+    v, f = uv_sphere(8, 16)
+    src = write_obj(tmp_path / "a.obj", v, f, mtl="a.mtl", material="steel")
+    r = run("bake", src, "-o", tmp_path / "a.lodpack", *FAST, "--json")
+    assert r.exit_code == 0, r.output
+    warning = f"{src}: material library 'a.mtl' is missing: default material used"
+    assert json.loads(r.stdout)["warnings"] == [warning]
+    assert [line for line in r.stderr.splitlines() if "warning" in line] == [f"instlod: warning: {warning}"]
+    pack = load_pack(tmp_path / "a.lodpack")
+    assert [m.name for m in pack.materials] == ["default"] and pack.materials[0].texture_blob is None
+    assert pack.levels[0].triangles == len(f)
 
 
+def test_a_missing_texture_is_a_warning_for_obj_and_gltf_and_the_batch_still_keys_and_caches_it(tmp_path):
+    v, f = uv_sphere(16, 32)
+    vt = np.column_stack([(np.arctan2(v[:, 2], v[:, 0]) / (2 * np.pi)) % 1.0, v[:, 1] * 0.5 + 0.5])
+    src = tmp_path / "src"
+    src.mkdir()
+    obj = write_obj(src / "t.obj", v, f, vt=vt, mtl="t.mtl", material="skin")
+    (src / "t.mtl").write_text("newmtl skin\nKd 1 1 1\nmap_Kd tex/skin.png\n")
+    g = write_gltf(src / "g.gltf", [(v, f, 0)], [{"mesh": 0}], [(1, 1, 1, 1)])
+    doc = json.loads(g.read_text())
+    doc["images"] = [{"uri": "wood.png"}]
+    g.write_text(json.dumps(doc))
+    alone = run("bake", obj, "-o", tmp_path / "t.lodpack", *FAST, "--json")
+    assert alone.exit_code == 0 and json.loads(alone.stdout)["warnings"] == [
+        f"{obj}: texture 'tex/skin.png' is missing: loaded without it"]
+    r = run("bake", src, "-o", str(tmp_path / "out") + "/", *FAST, "--json")
+    assert r.exit_code == 0, r.output
+    recs = {Path(a["source"]).name: a for a in json.loads(r.stdout)["assets"]}
+    assert recs["t.obj"]["warnings"] == [f"{obj}: texture 'tex/skin.png' is missing: loaded without it"]
+    assert recs["g.gltf"]["warnings"] == [f"{g}: texture 'wood.png' is missing: loaded without it"]
+    assert all(a["status"] == "ok" and a["cache_key"] for a in recs.values())
+    again = json.loads(run("bake", src, "-o", str(tmp_path / "out") + "/", *FAST, "--json").stdout)
+    assert {a["status"] for a in again["assets"]} == {"cached"}
+    assert {Path(a["source"]).name: a["warnings"] for a in again["assets"]} == \
+        {n: a["warnings"] for n, a in recs.items()}  # a cached asset keeps its bake's warnings
+    write_png(src / "wood.png")  # the missing dependency appears: the key changes, it is baked again
+    third = json.loads(run("bake", src, "-o", str(tmp_path / "out") + "/", *FAST, "--json").stdout)
+    g_rec = next(a for a in third["assets"] if a["source"].endswith("g.gltf"))
+    assert g_rec["status"] == "ok" and g_rec["reason"] == "wood.png changed" and g_rec["warnings"] == []
 
 
 # ----------------------------------------------------------------------------------------------
 # Batches carry warnings; one JSON shape with a schema_version
 # ----------------------------------------------------------------------------------------------
 
+def test_a_batch_carries_each_bakes_warnings_in_text_and_json(tmp_path):
+    (tmp_path / "src").mkdir()
+    shutil.copy(ROOT / "assets" / "tree.glb", tmp_path / "src" / "tree.glb")
+    single = json.loads(run("bake", tmp_path / "src" / "tree.glb", "-o", tmp_path / "t.lodpack", *FAST,
+                            "--json").stdout)
+    assert single["warnings"]
+    r = run("bake", tmp_path / "src", "-o", str(tmp_path / "out") + "/", *FAST, "--json")
+    rec = json.loads(r.stdout)["assets"][0]
+    assert rec["warnings"] == single["warnings"]
+    assert json.loads(r.stdout)["summary"]["warnings"] == len(single["warnings"])
+    text = run("bake", tmp_path / "src", "-o", str(tmp_path / "out2") + "/", *FAST)
+    assert [line for line in text.stdout.splitlines() if line.startswith("warning: ")] == \
+        [f"warning: {w}" for w in single["warnings"]]
 
 
 
@@ -151,10 +324,48 @@ class _Tty(io.StringIO):
         return True
 
 
+def test_the_reporter_draws_a_bar_on_a_terminal_and_only_stage_lines_elsewhere():
+    from instlod.cli.progress import Reporter
+
+    for stream, bar in ((_Tty(), True), (io.StringIO(), False)):
+        rep = Reporter(0, stream)
+        rep.step("LOD1: measure error", 1, 4)
+        rep.stage("LOD1", 1.5, "100 triangles")
+        rep.close()
+        text = stream.getvalue()
+        assert ("[" in text and "1/4  LOD1: measure error" in text) is bar
+        assert text.endswith("  LOD1         1.50 s  100 triangles\n")
+    quiet = _Tty()
+    rep = Reporter(-1, quiet)
+    rep.step("x", 0, 1)
+    rep.stage("load", 1.0, "")
+    rep.warn("w")
+    assert quiet.getvalue() == "instlod: warning: w\n"
 
 
+def test_bake_stage_lines_quiet_and_verbose(sphere, tmp_path):
+    r = run("bake", sphere, "-o", tmp_path / "a.lodpack", *FAST)
+    assert [line.split()[0] for line in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "write"]
+    assert all(re.search(r"; decimate \d+\.\d\d s, measure \d+\.\d\d s$", line)
+               for line in r.stderr.splitlines() if line.strip().startswith("LOD"))
+    r = run("bake", sphere, "-o", tmp_path / "b.lodpack", *FAST, "-q")
+    assert r.exit_code == 0 and r.stderr == ""
+    r = run("bake", sphere, "-o", tmp_path / "c.lodpack", *FAST, "-v")
+    assert "  hygiene: input triangles 2208, merged vertices 0" in r.stderr
 
 
+def test_re_unwrap_time_is_in_the_stage_lines(tmp_path):
+    v, f = uv_sphere(12, 24)
+    vt = np.column_stack([(np.arctan2(v[:, 2], v[:, 0]) / (2 * np.pi)) % 1.0, v[:, 1] * 0.5 + 0.5])
+    src = write_obj(tmp_path / "t.obj", v, f, vt=vt, mtl="t.mtl", material="skin")
+    (tmp_path / "t.mtl").write_text("newmtl skin\nmap_Kd skin.png\n")
+    write_png(tmp_path / "skin.png")
+    r = run("bake", src, "-o", tmp_path / "t.lodpack", *FAST, "--reunwrap", "always", "--baked-texture-px", "64",
+            "--json")
+    assert r.exit_code == 0, r.output
+    lod_lines = [line for line in r.stderr.splitlines() if line.strip().startswith("LOD")]
+    assert lod_lines and all(re.search(r", re-unwrap \d+\.\d\d s$", line) for line in lod_lines), r.stderr
+    assert json.loads(r.stdout)["seconds"]["reunwrap"] > 0
 
 
 
@@ -174,6 +385,32 @@ def _counting_bake(src, out, settings):
     return bake_file(src, out, settings)
 
 
+def test_an_unchanged_failing_asset_is_not_baked_again_until_it_changes_or_force(tmp_path):
+    from instlod.bake.batch import run_batch
+    from instlod.bake.pipeline import BakeSettings
+
+    settings = BakeSettings(imposter=False, hausdorff_samples=2000)
+    src = tmp_path / "src"
+    src.mkdir()
+    v, f = box()
+    write_obj(src / "good.obj", v, f)
+    (src / "bad.obj").write_text("this is not a mesh\n")
+    kw = dict(progress=False, echo=lambda s: None, bake_fn=f"{__name__}:_counting_bake")
+    first = run_batch([src], tmp_path / "out", settings, **kw)
+    second = run_batch([src], tmp_path / "out", settings, **kw)
+    assert [(r.status, r.cache_hit) for r in second.records] == [("failed", True), ("cached", True)]
+    bad1, bad2 = first.records[0], second.records[0]
+    assert bad2.error == bad1.error == f"{src / 'bad.obj'}: contains no triangles (empty mesh)"
+    assert bad2.reason == "failed before with the same content (--force retries it)"
+    assert second.exit_code == 6
+    assert (src / "bad.calls").read_text() == "x" and (src / "good.calls").read_text() == "x"
+    forced = run_batch([src], tmp_path / "out", settings, force=True, **kw)
+    assert forced.records[0].status == "failed" and not forced.records[0].cache_hit
+    assert (src / "bad.calls").read_text() == "xx"
+    write_obj(src / "bad.obj", v, f)  # fixed: baked, and the failure is forgotten
+    fixed = run_batch([src], tmp_path / "out", settings, **kw)
+    assert fixed.records[0].status == "ok" and fixed.exit_code == 0
+    assert not (tmp_path / "out" / ".instlod-cache" / "bad.lodpack.failed.json").exists()
 
 
 # ----------------------------------------------------------------------------------------------
