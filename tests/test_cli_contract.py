@@ -442,15 +442,22 @@ def readme_python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
 
 
+def test_the_trade_plot_labels_do_not_overlap():
+    pytest.importorskip("matplotlib")
+    from instlod.harness.plot import figure, label_boxes
 
-
-
-
-
-
-
-
-
-
-
-
+    rows = [{"reference": True, "triangles": 2e7, "frame_s": 0.05, "coverage_error": 0.0, "error_px": 0,
+             "imposter_px": 0, "hysteresis": 0.1},
+            {"floor": True, "triangles": 2e7, "frame_s": 0.05, "coverage_error": 0.022, "error_px": 0,
+             "imposter_px": 0, "hysteresis": 0.1}]
+    for imp in (0, 8, 16, 32):  # close points, as on the demo scene: labels would sit on each other
+        for b in (0.5, 1, 2, 4, 8):
+            rows.append({"triangles": 1e5 * (40 - imp) / b ** 0.2, "frame_s": 0.05 + 0.001 * b - 0.0002 * imp,
+                         "coverage_error": 0.03 + 0.001 * b + 0.0003 * imp, "error_px": b, "imposter_px": imp,
+                         "hysteresis": 0.1})
+    fig = figure(rows, title="t")
+    boxes = label_boxes(fig)
+    assert len(boxes) >= 10
+    for a in range(len(boxes)):
+        for b in range(a + 1, len(boxes)):
+            assert not boxes[a].overlaps(boxes[b]), (a, b)
