@@ -5,7 +5,6 @@ what it returns; the measuring is the harness's.
 """
 from __future__ import annotations
 
-import json
 import math
 
 import click
@@ -67,22 +66,33 @@ def _fractions(ctx, param, value):
 @click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=str), default=None,
               help="Folder for tradeoff.md, tradeoff.json, tradeoff.png (the plot) and run.json.")
 @options.as_json
+@options.verbosity
 def command(scene_file, budgets, imposters, hysteresis, width, height, samples, frames, accuracy_frames,
-            step, yaw_deg, threads, arrangement, peers, isolate, out_dir, as_json):
+            step, yaw_deg, threads, arrangement, peers, isolate, out_dir, as_json, quiet, verbose):
     """Measure the accuracy/cost trade of LOD settings on SCENE_FILE along a short camera path."""
     from instlod.harness import report  # noqa: PLC0415
+    from instlod.runtime.errors import OutputError  # noqa: PLC0415
 
-    def say(msg: str) -> None:
-        click.echo(msg, err=True)
-
-    rows, meta = report.run_bench(scene_file, budgets=budgets, imposters=imposters, hysteresis=hysteresis,
-                                  width=width, height=height, samples=samples, frames=frames,
-                                  accuracy_frames=accuracy_frames, step=step, yaw_deg=yaw_deg,
-                                  threads=threads, arrangement=arrangement, peers=peers, isolate=isolate,
-                                  say=say)
+    rep = options.reporter(quiet, verbose)
     if out_dir:
-        written, notes = report.write_outputs(rows, meta, out_dir)
+        options.check_writable(out_dir, "folder")  # before minutes of measuring, not after
+    try:
+        rows, meta = report.run_bench(scene_file, budgets=budgets, imposters=imposters, hysteresis=hysteresis,
+                                      width=width, height=height, samples=samples, frames=frames,
+                                      accuracy_frames=accuracy_frames, step=step, yaw_deg=yaw_deg,
+                                      threads=threads, arrangement=arrangement, peers=peers, isolate=isolate,
+                                      say=rep.info, detail=rep.detail, progress_step=rep.step)
+    finally:
+        rep.close()
+    if out_dir:
+        try:
+            written, notes = report.write_outputs(rows, meta, out_dir)
+        except OSError as err:
+            raise OutputError(f"{out_dir}: cannot write the report ({err.strerror or err})") from err
         for n in notes:
-            say(f"instlod: note: {n}")
-        say("wrote " + ", ".join(str(p) for p in written))
-    click.echo(json.dumps(report.jsonable(rows), indent=1) if as_json else report.markdown(rows, meta))
+            rep.note(n)
+        rep.info("wrote " + ", ".join(str(p) for p in written))
+    if as_json:
+        options.emit_json({"rows": report.jsonable(rows), "run": report.jsonable(meta)})
+    else:
+        click.echo(report.markdown(rows, meta))

@@ -33,11 +33,15 @@ def run_isolated(isolate: bool, fn, *args, **kwargs):
 def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 320, height: int = 180,
               samples: int = 16, frames: int = 8, accuracy_frames: int = 3, step: float | None = None,
               yaw_deg: float = 0.5, threads: int | None = None, arrangement: str | None = None,
-              peers: bool = False, isolate: bool = True, say: Callable[[str], None] = lambda s: None
+              peers: bool = False, isolate: bool = True, say: Callable[[str], None] = lambda s: None,
+              detail: Callable[[str], None] = lambda s: None,
+              progress_step: Callable[[str, int, int], None] = lambda label, done, total: None
               ) -> tuple[list, dict]:
     """Measure the reference (LOD0 everywhere, ``error_px`` 0), its noise floor, every ``budgets`` x
     ``imposters`` x ``hysteresis`` setting and (``peers``) the trimesh and Mitsuba peers on
-    ``scene_file`` along the default camera path; ``say`` gets one progress line per measurement.
+    ``scene_file`` along the default camera path; ``say`` gets one progress line per measurement,
+    ``detail`` the rest of each row's figures, ``progress_step(label, done, total)`` is called before
+    each measurement (for a progress bar).
 
     Returns (rows, meta): the table's rows (dicts, see ``docs/tradeoff.md``) and the run's settings.
     Raises ValueError for a hysteresis outside [0, 1); the scene file's own errors propagate.
@@ -64,6 +68,8 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
         f"(step {step:.4g}, yaw {yaw_deg:g} deg a frame), accuracy on frames {acc_idx} at {samples} spp, "
         f"{threads} threads")
 
+    total = 1 + len(settings) + (2 if peers else 0)
+    progress_step("reference (LOD0)", 0, total)
     ref = run_isolated(isolate, tr.measure_setting, scene_file, ref_setting, path, seeds=(0, 1), **common)
     hit_px = ref.pop("hit_samples_own")
     ref_acc = ref["accuracy"][0]
@@ -76,7 +82,8 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
     floor_row = row(ref, tr.accuracy_metrics(floor_acc, ref_acc), ref)
     floor_row.update({"floor": True, "reference": False})
     rows += [ref_row, floor_row]
-    for s in settings:
+    for k, s in enumerate(settings, start=1):
+        progress_step(f"{s.error_px:g} px, imposter {s.imposter_px:g} px, hysteresis {s.hysteresis:g}", k, total)
         m = run_isolated(isolate, tr.measure_setting, scene_file, s, path, seeds=(1,), hit_samples=hit_px,
                          hit_seed=0, **common)
         m.pop("hit_samples_own", None)
@@ -85,6 +92,9 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
         say(f"  {s.error_px:g} px, imposter {s.imposter_px:g} px, hysteresis {s.hysteresis:g}: "
             f"{r['triangles']:,} triangles, frame {r['frame_s'] * 1e3:.1f} ms, "
             f"coverage_error {r['coverage_error']:.4f}")
+        detail(f"    scene {r['scene_bytes'] / 1e6:.1f} MB, first frame {r['first_frame_s']:.3f} s, "
+               f"trace {r['trace_s'] * 1e3:.1f} ms, coverage_bias {fmt(r.get('coverage_bias'), '{:+.2%}')}, "
+               f"psnr {fmt(r.get('psnr_db'), '{:.1f}')} dB, depth_error {fmt(r.get('depth_error'), '{:.4f}')}")
     peer_notes = []
     if peers:
         from instlod.harness import peers as pr  # noqa: PLC0415
@@ -95,6 +105,7 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
                 peer_notes.append(f"{name}: skipped: {avail[name]}")
                 say(f"  {peer_notes[-1]}")
                 continue
+            progress_step(f"peer {name}", total - 2 + (name == "mitsuba"), total)
             say(f"  peer {name}...")
             try:
                 m = run_isolated(isolate, fn, scene_file, path, samples=samples, accuracy_frames=acc_idx,
@@ -133,7 +144,7 @@ def write_outputs(rows: list, meta: dict, out_dir) -> tuple[list, list]:
         plot(rows, d / "tradeoff.png", title=f"{Path(meta['scene']).name}: {meta['width']}x{meta['height']}, "
                                               f"{meta['samples']} spp, {meta['frames']} frames")
     except ImportError as err:
-        return written, [f"no plot: {err.name or 'matplotlib'} is not installed (pip install matplotlib)"]
+        return written, [f"no plot: {(err.name or 'matplotlib').split('.')[0]} is not installed (pip install matplotlib)"]
     written.append(d / "tradeoff.png")
     return written, []
 

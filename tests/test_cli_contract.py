@@ -102,10 +102,35 @@ def _blocked(tmp_path: Path) -> Path:
     return tmp_path / "file.txt" / "sub"
 
 
+def test_render_to_an_unwritable_path_is_one_line_exit_3(tmp_path):
+    scene = box_scene_file(tmp_path)
+    target = _blocked(tmp_path) / "frame.png"
+    r = run("render", scene, "-o", target)
+    assert r.exit_code == 3
+    assert error_line(r) == (f"instlod: error: {target}: cannot write the image "
+                             f"({tmp_path / 'file.txt'} is not a folder)")
 
 
+def test_render_to_a_format_nobody_writes_is_an_output_error(tmp_path):
+    scene = box_scene_file(tmp_path)
+    r = run("render", scene, "-o", tmp_path / "frame.nosuchformat")
+    assert r.exit_code == 3
+    assert error_line(r).startswith(f"instlod: error: {tmp_path / 'frame.nosuchformat'}: cannot write the image (")
+    assert not (tmp_path / "frame.nosuchformat").exists()
 
 
+def test_bake_preview_and_bench_to_unwritable_paths_exit_3_before_working(sphere, tmp_path):
+    blocked = _blocked(tmp_path)
+    r = run("bake", sphere, "-o", blocked / "s.lodpack", *FAST)
+    assert r.exit_code == 3
+    assert error_line(r) == f"instlod: error: {blocked / 's.lodpack'}: cannot write the pack ({tmp_path / 'file.txt'} is not a folder)"
+    assert r.stdout == ""  # no stage ran
+    box_pack(tmp_path / "box.lodpack", n_levels=2)
+    r = run("preview", tmp_path / "box.lodpack", "-o", blocked / "sheet.png")
+    assert r.exit_code == 3 and error_line(r).startswith(f"instlod: error: {blocked / 'sheet.png'}: cannot write the contact sheet")
+    scene = scene_in(tmp_path / "scene")
+    r = run("bench", scene, "-o", blocked / "report", "--budgets", "1", "--imposter-px", "0", "--no-isolate")
+    assert r.exit_code == 3 and error_line(r).startswith(f"instlod: error: {blocked / 'report'}: cannot write the folder")
 
 
 def test_a_missing_pack_is_a_file_not_found_error_and_one_line_exit_5(tmp_path):
@@ -313,6 +338,31 @@ def test_a_batch_carries_each_bakes_warnings_in_text_and_json(tmp_path):
         [f"warning: {w}" for w in single["warnings"]]
 
 
+def test_every_json_document_has_a_schema_version_and_one_per_level_shape(sphere, tmp_path):
+    bake = json.loads(run("bake", sphere, "-o", tmp_path / "s.lodpack", *FAST, "--json").stdout)
+    info = json.loads(run("info", tmp_path / "s.lodpack", "--json").stdout)
+    (tmp_path / "src").mkdir()
+    shutil.copy(sphere, tmp_path / "src" / "sphere.obj")
+    batch = json.loads(run("bake", tmp_path / "src", "-o", str(tmp_path / "out") + "/", *FAST, "--json").stdout)
+    scene = scene_in(tmp_path / "scene")
+    render = json.loads(run("render", scene, "-o", tmp_path / "f.png", "--json").stdout)
+    bench = json.loads(run("bench", scene, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height",
+                           "8", "--frames", "1", "--accuracy-frames", "1", "--no-isolate", "--json").stdout)
+    import instlod
+
+    for doc in (bake, info, batch, render, bench):
+        assert doc["schema_version"] == 1 and doc["instlod"] == instlod.__version__
+    rec = batch["assets"][0]
+    for levels in (bake["levels"], info["levels"], rec["levels"]):
+        assert [set(lv) for lv in levels] == [LEVEL_KEYS] * 3
+    assert bake["levels"] == info["levels"] == rec["levels"]  # same bytes in: same figures out
+    for seconds in (bake["seconds"], rec["seconds"], batch["summary"]["seconds"]):
+        assert isinstance(seconds, dict) and seconds["total"] > 0
+    assert {"load", "levels", "decimate", "measure", "reunwrap", "write"} <= set(bake["seconds"]) & set(rec["seconds"])
+    assert isinstance(bench["rows"], list) and bench["run"]["width"] == 16
+    cached = json.loads(run("bake", tmp_path / "src", "-o", str(tmp_path / "out") + "/", *FAST, "--json").stdout)
+    assert cached["assets"][0]["status"] == "cached" and cached["assets"][0]["levels"] == rec["levels"]
+    assert set(cached["assets"][0]["seconds"]) == {"total"}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -368,8 +418,28 @@ def test_re_unwrap_time_is_in_the_stage_lines(tmp_path):
     assert json.loads(r.stdout)["seconds"]["reunwrap"] > 0
 
 
+def test_render_preview_and_bench_take_quiet_and_verbose(tmp_path):
+    scene = box_scene_file(tmp_path)
+    r = run("render", scene, "-o", tmp_path / "f.png", "-v")
+    assert r.exit_code == 0 and re.search(r"^  select .* ms, build .* ms, trace .* ms \(.* rays\)$", r.stderr, re.M)
+    assert run("render", scene, "-o", tmp_path / "f.png", "-q").stderr == ""
+    r = run("preview", tmp_path / "box.lodpack", "-o", tmp_path / "s.png", "--size", "32", "-v")
+    assert r.exit_code == 0 and "rendered 2 levels at 32 px" in r.stderr
+    args = ["bench", scene, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height", "8", "--frames",
+            "1", "--accuracy-frames", "1", "--no-isolate"]
+    assert run(*args, "-q").stderr == ""
+    assert "coverage_bias" in run(*args, "-v").stderr
 
 
+def test_bench_without_matplotlib_writes_the_table_and_a_note(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    scene = box_scene_file(tmp_path)
+    r = run("bench", scene, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height", "8", "--frames",
+            "1", "--accuracy-frames", "1", "--no-isolate", "-o", tmp_path / "b", "-q")
+    assert r.exit_code == 0, r.output
+    assert r.stderr.strip() == "instlod: note: no plot: matplotlib is not installed (pip install matplotlib)"
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["run.json", "tradeoff.json", "tradeoff.md"]
+    assert "Targets" not in r.stdout
 
 
 # ----------------------------------------------------------------------------------------------
@@ -440,6 +510,51 @@ def test_version_write_image_and_a_short_frame_summary(tmp_path):
 
 def readme_python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+
+
+
+
+
+
+
+
+def test_the_lod_colour_view_has_a_legend_with_every_colour(tmp_path):
+    from instlod.cli.cmd_render import legend_entries
+    from instlod.runtime.render import IMPOSTER_COLOR, LOD_COLORS, to_srgb8
+
+    scene = box_scene_file(tmp_path)
+    doc = json.loads(scene.read_text())
+    doc["camera"].update(width=320, height=200)  # room for the legend
+    scene.write_text(json.dumps(doc))
+    r = run("render", scene, "-o", tmp_path / "f.png", "--lod-colors-out", tmp_path / "lod.png", "--json")
+    per = json.loads(r.stdout)["instances_per_level"]
+    entries = legend_entries(per, True)
+    assert [label for label, _ in entries] == [f"LOD0  {per[0]}", f"LOD1  {per[1]}", f"imposter  {per[2]}", "terrain"]
+    import OpenImageIO as oiio
+
+    img = oiio.ImageBuf(str(tmp_path / "lod.png")).get_pixels(oiio.UINT8)
+    plain = oiio.ImageBuf(str(tmp_path / "f.png")).get_pixels(oiio.UINT8)
+    corner = img[:60, :30].reshape(-1, 3)
+    for colour in (LOD_COLORS[0], LOD_COLORS[1], IMPOSTER_COLOR):
+        assert (corner == to_srgb8(colour)).all(axis=1).any(), colour
+    assert not (plain[:60, :30].reshape(-1, 3) == to_srgb8(LOD_COLORS[0])).all(axis=1).any()
+
+
+def test_the_contact_sheet_says_when_each_level_takes_over_by_the_runtimes_rule(tmp_path):
+    from instlod.cli.cmd_preview import REFERENCE_FOV_Y_DEG, REFERENCE_HEIGHT_PX, takeover_label, takeover_px
+    from instlod.runtime.lod import LodSettings, PackLevels, ViewParams, select_levels
+
+    pack = box_pack(tmp_path / "b.lodpack", n_levels=3, errors=[0.0, 0.01, 0.05], imposter=True)
+    sizes = takeover_px(pack)
+    assert sizes[0] == math.inf and sizes[-1] == LodSettings().imposter_px
+    levels = PackLevels(np.array([lv.error_max for lv in pack.levels]), pack.radius, True)
+    view = ViewParams(np.zeros(3), REFERENCE_HEIGHT_PX, REFERENCE_FOV_Y_DEG)
+    k = REFERENCE_HEIGHT_PX / (2 * math.tan(math.radians(REFERENCE_FOV_Y_DEG) / 2))
+    for lv in (1, 2):
+        d = 2 * pack.radius * k / sizes[lv]  # the distance at which the sphere spans that many pixels
+        got = select_levels(np.array([d * 0.999, d * 1.001]), 1.0, levels, view, LodSettings())
+        assert got.tolist() == [lv - 1, lv], (lv, sizes[lv])
+    assert takeover_label(sizes[1]) == f"below {sizes[1]:,.0f} px" and takeover_label(None) == "never chosen"
 
 
 def test_the_trade_plot_labels_do_not_overlap():

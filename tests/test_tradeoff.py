@@ -192,7 +192,7 @@ def test_bench_writes_the_table_the_rows_and_the_plot(scene_file, tmp_path):
     r = bench(scene_file, "--budgets", "0,1,4", "--imposter-px", "0,16", "--width", "48", "--height", "32",
               "--frames", "3", "--accuracy-frames", "2", "--no-isolate", "-o", out, "--json")
     assert r.exit_code == 0, r.output
-    rows = json.loads(r.stdout)
+    rows = json.loads(r.stdout)["rows"]
     assert rows == json.loads((out / "tradeoff.json").read_text())
     assert len(rows) == 2 + 2 * 2  # reference, floor, 2 budgets x 2 imposter sizes
     for row in rows:
@@ -220,7 +220,7 @@ def test_bench_in_fresh_processes_measures_memory(scene_file):
     r = bench(scene_file, "--budgets", "0,2", "--imposter-px", "16", "--width", "32", "--height", "24",
               "--frames", "2", "--accuracy-frames", "1", "--json")
     assert r.exit_code == 0, r.output
-    rows = json.loads(r.stdout)
+    rows = json.loads(r.stdout)["rows"]
     assert all(x["memory_bytes"] > 0 for x in rows)
 
 
@@ -230,7 +230,7 @@ def test_bench_peers_agree_with_the_reference(scene_file):
     r = bench(scene_file, "--budgets", "0", "--width", "32", "--height", "24", "--frames", "2",
               "--accuracy-frames", "1", "--no-isolate", "--peers", "--json")
     assert r.exit_code == 0, r.output
-    rows = json.loads(r.stdout)
+    rows = json.loads(r.stdout)["rows"]
     peers = {x["peer"]: x for x in rows if x.get("peer")}
     floor = next(x for x in rows if x["floor"])
     for name, note in available().items():
