@@ -7,7 +7,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 INSTLOD = $(VENV)/bin/instlod
 STAMP   = $(VENV)/.instlod-setup
-OUT    ?= build
+OUT    ?= out
 
 .PHONY: setup demo test bench assets bake-assets clean
 
@@ -26,16 +26,15 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e ".[bake,test,benchmarks]"
 	@touch $(STAMP)
 
-# The packs land in build/ (assets/demo_scene.json points at ../build/*.lodpack).
+# Everything lands in out/ (assets/demo_scene.json points at ../out/*.lodpack); build/ is setuptools'.
 demo: setup
-	mkdir -p build
-	$(INSTLOD) bake assets/tower.glb -o build/tower.lodpack
-	$(INSTLOD) info build/tower.lodpack
-	$(INSTLOD) preview build/tower.lodpack -o build/tower-sheet.png
-	$(INSTLOD) bake assets/tree.glb -o build/tree.lodpack -q
-	$(INSTLOD) bake assets/house.glb -o build/house.lodpack -q
-	$(INSTLOD) render assets/demo_scene.json -o build/demo.png --lod-colors-out build/demo-lod.png --json
-	@echo "contact sheet: build/tower-sheet.png; frame: build/demo.png; LOD colours: build/demo-lod.png"
+	$(INSTLOD) bake assets/tower.glb -o out/tower.lodpack
+	$(INSTLOD) info out/tower.lodpack
+	$(INSTLOD) preview out/tower.lodpack -o out/tower-sheet.png
+	$(INSTLOD) bake assets/tree.glb -o out/tree.lodpack -q
+	$(INSTLOD) bake assets/house.glb -o out/house.lodpack -q
+	$(INSTLOD) render assets/demo_scene.json -o out/demo.png --lod-colors-out out/demo-lod.png --json
+	@echo "contact sheet: out/tower-sheet.png; frame: out/demo.png; LOD colours: out/demo-lod.png"
 
 test: setup
 	$(PY) -m pytest -q

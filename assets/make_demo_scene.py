@@ -6,10 +6,10 @@ Writes (deterministically: the same bytes on every run)::
     assets/demo/{towers,trees,houses}.npy       (N, 3) float64 positions (x, y, 0: snapped onto the terrain)
     assets/demo/{towers,trees,houses}_yaw.npy   (N,) float64 degrees
     assets/demo/trees_scale.npy                 (N,) float64
-    assets/demo_scene.json                      the scene file (docs/scene-file.md), packs at ../build/
+    assets/demo_scene.json                      the scene file (docs/scene-file.md), packs at ../out/
 
-Usage: ``python assets/make_demo_scene.py [--out assets] [--packs ../build]`` (then bake the packs to
-build/tower.lodpack, build/tree.lodpack, build/house.lodpack and run ``instlod render``).
+Usage: ``python assets/make_demo_scene.py [--out assets] [--packs ../out]`` (then bake the packs to
+out/tower.lodpack, out/tree.lodpack, out/house.lodpack, as ``make demo`` does, and run ``instlod render``).
 """
 from __future__ import annotations
 
@@ -63,7 +63,7 @@ def scatter(rng: np.random.Generator, n: int, lo: float, hi: float, min_gap: flo
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent), help="assets folder")
-    ap.add_argument("--packs", default="../build", help="pack folder, relative to the scene file")
+    ap.add_argument("--packs", default="../out", help="pack folder, relative to the scene file")
     ap.add_argument("--towers", type=int, default=400)
     ap.add_argument("--trees", type=int, default=2000)
     ap.add_argument("--houses", type=int, default=150)
@@ -83,13 +83,15 @@ def main(argv=None) -> None:
         np.save(demo / f"{name}_yaw.npy", rng.uniform(0.0, 360.0, len(xy)))
     np.save(demo / "trees_scale.npy", rng.uniform(0.7, 1.4, len(trees)))
 
-    # Camera: 1.8 m above the ground inside the field, looking across it.
+    # Camera: 60 m above the ground near the field's edge, looking down the field through a 20-degree
+    # lens onto the ground 500 m ahead: the frame is filled from ~200 m (full-detail towers at the
+    # bottom) to the horizon (imposters), with only a strip of sky, so the LOD fall-off shows.
     from instlod.runtime.terrain import Terrain  # noqa: PLC0415
 
     ground = Terrain(terrain(), spacing=SIZE_M / (GRID - 1))
-    eye_xy, target_xy = (2048.0, 700.0), (2048.0, 2600.0)
-    eye_z = float(ground.height_at(np.array([eye_xy[0]]), np.array([eye_xy[1]]))[0]) + 1.8
-    target_z = float(ground.height_at(np.array([target_xy[0]]), np.array([target_xy[1]]))[0]) + 12.0
+    eye_xy, target_xy = (2048.0, 300.0), (2048.0, 800.0)
+    eye_z = float(ground.height_at(np.array([eye_xy[0]]), np.array([eye_xy[1]]))[0]) + 60.0
+    target_z = float(ground.height_at(np.array([target_xy[0]]), np.array([target_xy[1]]))[0])
     packs = args.packs.rstrip("/")
     scene = {
         "comment": "instlod demo: towers, trees and houses on rolling terrain (assets/make_demo_scene.py)",
@@ -107,7 +109,7 @@ def main(argv=None) -> None:
              "on_terrain": True},
         ],
         "camera": {"position": [eye_xy[0], eye_xy[1], round(eye_z, 3)],
-                   "look_at": [target_xy[0], target_xy[1], round(target_z, 3)], "fov_y_deg": 50.0,
+                   "look_at": [target_xy[0], target_xy[1], round(target_z, 3)], "fov_y_deg": 20.0,
                    "width": 1280, "height": 720, "projection": "perspective"},
         "lod": {"mode": "error", "error_px": 1.0, "imposter_px": 16.0, "hysteresis": 0.1},
         "render": {"samples": 4},

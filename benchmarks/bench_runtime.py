@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_runtime.py [--quick] [--no-mitsuba] [--lod0-cap 200] [--threads 2]
 
-Prints markdown tables and writes ``build/bench_runtime.json``.  Every configuration runs in a fresh
+Prints markdown tables and writes ``out/bench_runtime.json``.  Every configuration runs in a fresh
 process (spawned), so "first frame" includes reading the pack arrays it needs and "memory" is the
 process's peak resident size above its size after imports (embree's own memory is invisible to
 Python, so the resident size is the honest figure; ``scene_bytes`` is the runtime's own estimate).
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-BUILD = ROOT / "build"
+BUILD = ROOT / "out"  # the packs make demo bakes (assets/demo_scene.json points at ../out/)
 PACKS = {name: BUILD / f"{name}.lodpack" for name in ("tower", "tree", "house")}
 W, H = 640, 360
 

@@ -1,5 +1,5 @@
 # Example GitHub Actions workflow: bake every asset under assets/ into LOD packs on each push, reuse
-# the packs of unchanged assets (the content cache in build/packs/.instlod-cache), and fail the job if
+# the packs of unchanged assets (the content cache in out/packs/.instlod-cache), and fail the job if
 # any asset fails to bake.  Copy to .github/workflows/bake-assets.yml.  See docs/pipeline.md.
 name: bake-assets
 
@@ -30,7 +30,7 @@ jobs:
       - name: Restore baked packs
         uses: actions/cache@v4
         with:
-          path: build/packs
+          path: out/packs
           key: packs-${{ runner.os }}-${{ hashFiles('pyproject.toml') }}-${{ github.sha }}
           restore-keys: |
             packs-${{ runner.os }}-${{ hashFiles('pyproject.toml') }}-
@@ -40,12 +40,12 @@ jobs:
       - name: Bake
         run: |
           status=0
-          instlod bake assets/ -o build/packs/ -j "$(nproc)" --json > bake-report.json || status=$?
+          instlod bake assets/ -o out/packs/ -j "$(nproc)" --json > bake-report.json || status=$?
           python - <<'EOF'
           import json
           s = json.load(open("bake-report.json"))["summary"]
           print(f"{s['total']} assets: {s['ok']} baked, {s['cached']} cached, {s['failed']} failed "
-                f"in {s['seconds']:.1f} s")
+                f"in {s['seconds']['total']:.1f} s")
           EOF
           exit "$status"
 
@@ -57,6 +57,8 @@ jobs:
           for a in json.load(open("bake-report.json"))["assets"]:
               if a["status"] == "failed":
                   print(f"::error file={a['source']}::{a['error']}")
+              for w in a["warnings"]:
+                  print(f"::warning file={a['source']}::{w}")
           EOF
 
       - name: Upload the report and the packs
@@ -66,5 +68,5 @@ jobs:
           name: lod-packs
           path: |
             bake-report.json
-            build/packs/**/*.lodpack
+            out/packs/**/*.lodpack
           if-no-files-found: warn

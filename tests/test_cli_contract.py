@@ -144,6 +144,16 @@ def test_a_missing_pack_is_a_file_not_found_error_and_one_line_exit_5(tmp_path):
     assert error_line(r) == f"instlod: error: {tmp_path / 'nope.lodpack'}: cannot read (No such file or directory)"
 
 
+def test_the_exit_codes_are_documented_once_and_in_the_hierarchy():
+    from instlod.runtime import errors
+
+    doc = (ROOT / "docs" / "cli.md").read_text()
+    for code, cls in ((3, errors.OutputError), (4, errors.InputError), (5, errors.PackFormatError),
+                      (2, errors.UsageError)):
+        assert cls.exit_code == code
+        assert f"| {code} |" in doc
+        assert re.search(rf"^{code}\s", errors.__doc__, re.M)
+    assert issubclass(errors.OutputError, OSError) and issubclass(errors.PackNotFoundError, FileNotFoundError)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -512,10 +522,52 @@ def readme_python_blocks() -> list[str]:
     return re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
 
 
+def test_every_python_block_of_the_readme_runs_as_written_after_make_demo(tmp_path):
+    """From a copy of the layout ``make demo`` leaves (its packs in out/; the tower without imposter and
+    with fewer error samples, for time), each block in a fresh interpreter at the repository root."""
+    blocks = readme_python_blocks()
+    assert len(blocks) >= 2
+    (tmp_path / "out").mkdir()
+    r = run("bake", ROOT / "assets" / "tower.glb", "-o", tmp_path / "out" / "tower.lodpack", *FAST, "-q")
+    assert r.exit_code == 0, r.output
+    for i, code in enumerate(blocks):
+        res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0, f"README python block {i + 1} failed:\n{code}\n{res.stderr[-3000:]}"
+    assert (tmp_path / "out" / "towers.png").is_file()
 
 
+def test_make_demo_writes_into_out_and_the_demo_scene_points_there():
+    make = (ROOT / "Makefile").read_text()
+    demo = make[make.index("\ndemo:"):make.index("\ntest:")]
+    assert "build/" not in demo and "out/tower.lodpack" in demo and "out/demo-lod.png" in demo
+    scene = json.loads((ROOT / "assets" / "demo_scene.json").read_text())
+    assert scene["packs"] == {k: f"../out/{k}.lodpack" for k in ("tower", "tree", "house")}
+    assert "out/" in (ROOT / ".gitignore").read_text().split()
 
 
+def test_the_demo_camera_sees_the_instances_fall_off_from_near_to_far():
+    """The demo's instances fill the frame from near (the lower half) to the horizon, not a thin band
+    at the horizon over bare terrain: their projected feet cover the rows evenly enough."""
+    from instlod.runtime.scenefile import load_scene_file  # noqa: F401 (the same camera the file gives)
+    from instlod.runtime.camera import Camera
+
+    doc = json.loads((ROOT / "assets" / "demo_scene.json").read_text())
+    cam = doc["camera"]
+    camera = Camera.look_at(cam["position"], cam["look_at"], width=cam["width"], height=cam["height"],
+                            fov_y_deg=cam["fov_y_deg"])
+    feet = np.concatenate([np.load(ROOT / "assets" / g["positions_file"]) for g in doc["instances"]])
+    ground = np.load(ROOT / "assets" / doc["terrain"]["heights_file"])
+    spacing = doc["terrain"]["spacing"]
+    i = np.clip(np.round(feet[:, 1] / spacing).astype(int), 0, ground.shape[0] - 1)
+    j = np.clip(np.round(feet[:, 0] / spacing).astype(int), 0, ground.shape[1] - 1)
+    feet[:, 2] = ground[i, j]
+    col, row, depth = camera.project(feet)
+    seen = (depth > 0) & (col >= 0) & (col < cam["width"]) & (row >= 0) & (row < cam["height"])
+    lower_half = seen & (row >= cam["height"] / 2)
+    assert seen.sum() > 500 and lower_half.sum() >= 8  # (the eye-level camera it replaces: 0)
+    # the horizon is in the top quarter: most of the frame is the field, little of it sky (was: the middle)
+    horizon = camera.project(np.array([[cam["position"][0], 1e7, cam["position"][2]]]))[1][0]
+    assert horizon < cam["height"] / 4
 
 
 def test_the_lod_colour_view_has_a_legend_with_every_colour(tmp_path):
