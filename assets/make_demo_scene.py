@@ -7,6 +7,7 @@ Writes (deterministically: the same bytes on every run)::
     assets/demo/{towers,trees,houses}_yaw.npy   (N,) float64 degrees
     assets/demo/trees_scale.npy                 (N,) float64
     assets/demo_scene.json                      the scene file (docs/scene-file.md), packs at ../out/
+    assets/demo_ground.json                     the same scene from 1.8 m above the ground (the benchmarks')
 
 Usage: ``python assets/make_demo_scene.py [--out assets] [--packs ../out]`` (then bake the packs to
 out/tower.lodpack, out/tree.lodpack, out/house.lodpack, as ``make demo`` does, and run ``instlod render``).
@@ -83,15 +84,25 @@ def main(argv=None) -> None:
         np.save(demo / f"{name}_yaw.npy", rng.uniform(0.0, 360.0, len(xy)))
     np.save(demo / "trees_scale.npy", rng.uniform(0.7, 1.4, len(trees)))
 
-    # Camera: 60 m above the ground near the field's edge, looking down the field through a 20-degree
-    # lens onto the ground 500 m ahead: the frame is filled from ~200 m (full-detail towers at the
-    # bottom) to the horizon (imposters), with only a strip of sky, so the LOD fall-off shows.
     from instlod.runtime.terrain import Terrain  # noqa: PLC0415
 
     ground = Terrain(terrain(), spacing=SIZE_M / (GRID - 1))
+
+    def height(xy) -> float:
+        return float(ground.height_at(np.array([xy[0]]), np.array([xy[1]]))[0])
+
+    # demo_scene.json (make demo's frame): 60 m above the ground near the field's edge, looking down
+    # the field through a 20-degree lens onto the ground 500 m ahead: the frame is filled from ~200 m
+    # (full-detail towers at the bottom) to the horizon (imposters), with only a strip of sky, so the
+    # LOD fall-off shows.
     eye_xy, target_xy = (2048.0, 300.0), (2048.0, 800.0)
-    eye_z = float(ground.height_at(np.array([eye_xy[0]]), np.array([eye_xy[1]]))[0]) + 60.0
-    target_z = float(ground.height_at(np.array([target_xy[0]]), np.array([target_xy[1]]))[0])
+    framed = {"position": [eye_xy[0], eye_xy[1], round(height(eye_xy) + 60.0, 3)],
+              "look_at": [target_xy[0], target_xy[1], round(height(target_xy), 3)], "fov_y_deg": 20.0}
+    # demo_ground.json (the trade-off and runtime benchmarks' scene, docs/tradeoff.md): the same
+    # scene from 1.8 m above the ground inside the field, looking across it (most instances far).
+    eye_xy, target_xy = (2048.0, 700.0), (2048.0, 2600.0)
+    eye_level = {"position": [eye_xy[0], eye_xy[1], round(height(eye_xy) + 1.8, 3)],
+                 "look_at": [target_xy[0], target_xy[1], round(height(target_xy) + 12.0, 3)], "fov_y_deg": 50.0}
     packs = args.packs.rstrip("/")
     scene = {
         "comment": "instlod demo: towers, trees and houses on rolling terrain (assets/make_demo_scene.py)",
@@ -108,14 +119,14 @@ def main(argv=None) -> None:
             {"pack": "house", "positions_file": "demo/houses.npy", "yaw_deg_file": "demo/houses_yaw.npy",
              "on_terrain": True},
         ],
-        "camera": {"position": [eye_xy[0], eye_xy[1], round(eye_z, 3)],
-                   "look_at": [target_xy[0], target_xy[1], round(target_z, 3)], "fov_y_deg": 20.0,
-                   "width": 1280, "height": 720, "projection": "perspective"},
+        "camera": None,
         "lod": {"mode": "error", "error_px": 1.0, "imposter_px": 16.0, "hysteresis": 0.1},
         "render": {"samples": 4},
     }
-    (out / "demo_scene.json").write_text(json.dumps(scene, indent=2) + "\n", encoding="utf-8")
-    print(f"wrote {out / 'demo_scene.json'}: {len(towers)} towers, {len(trees)} trees, {len(houses)} houses")
+    for name, camera in (("demo_scene.json", framed), ("demo_ground.json", eye_level)):
+        scene["camera"] = {**camera, "width": 1280, "height": 720, "projection": "perspective"}
+        (out / name).write_text(json.dumps(scene, indent=2) + "\n", encoding="utf-8")
+        print(f"wrote {out / name}: {len(towers)} towers, {len(trees)} trees, {len(houses)} houses")
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ Scenes
   masts : 2,000 copies of assets/tower.glb (49,728 triangles at LOD0: 99 M triangles at full detail)
           on a jittered 60 m grid (2.7 km square), random yaw; camera 2 m above the ground at the
           field's edge, 640 x 360, 60 degrees.  Selection: error mode, 1 px, imposters below 16 px.
-  demo  : assets/demo_scene.json (towers, trees, houses on a 4 km terrain), its camera at 640 x 360.
+  demo  : assets/demo_ground.json (towers, trees, houses on a 4 km terrain, seen from 1.8 m above the ground), its camera at 640 x 360.
 Peer: Mitsuba 3 ``llvm_ad_rgb`` with true instancing (one ``shapegroup`` per pack at LOD0, one
 ``instance`` per placement), ``ray_intersect_preliminary`` on the same rays.
 """
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-BUILD = ROOT / "out"  # the packs make demo bakes (assets/demo_scene.json points at ../out/)
+BUILD = ROOT / "out"  # the packs make demo bakes (the demo scene files point at ../out/)
 PACKS = {name: BUILD / f"{name}.lodpack" for name in ("tower", "tree", "house")}
 W, H = 640, 360
 
@@ -66,7 +66,7 @@ def build_scene(kind: str, arrangement: str, n_masts: int = 2000, threads: int =
     if kind == "demo":
         import dataclasses
         from instlod.runtime.scenefile import load_scene_file
-        sf = load_scene_file(ROOT / "assets" / "demo_scene.json", arrangement=arrangement, threads=threads)
+        sf = load_scene_file(ROOT / "assets" / "demo_ground.json", arrangement=arrangement, threads=threads)
         return sf.scene, dataclasses.replace(sf.camera, width=W, height=H), sf.lod
     raise ValueError(kind)
 
@@ -371,8 +371,8 @@ def main(argv=None):
     ap.add_argument("--out", default=str(BUILD / "bench_runtime.json"))
     args = ap.parse_args(argv)
     ensure_packs()
-    if not (ROOT / "assets" / "demo_scene.json").exists():
-        raise SystemExit("assets/demo_scene.json missing: run assets/make_demo_scene.py")
+    if not (ROOT / "assets" / "demo_ground.json").exists():
+        raise SystemExit("assets/demo_ground.json missing: run assets/make_demo_scene.py")
     results = {"machine": {"cpus": os.cpu_count(), "load_avg_start": os.getloadavg()}, "args": vars(args)}
     th, rep = args.threads, args.repeat
 

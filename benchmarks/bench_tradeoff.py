@@ -95,7 +95,7 @@ def targets(rows: list) -> list:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scene", nargs="?", default=str(ROOT / "assets" / "demo_scene.json"))
+    ap.add_argument("scene", nargs="?", default=str(ROOT / "assets" / "demo_ground.json"))
     ap.add_argument("-o", "--output", default=None, help="folder for the table, JSON and plot")
     ap.add_argument("--peers", action="store_true", help="also run the trimesh and Mitsuba peers")
     ap.add_argument("--width", type=int, default=320)

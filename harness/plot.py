@@ -36,6 +36,7 @@ def _place_labels(fig, ax, items: list, obstacles: list) -> int:
             ann = ax.annotate(text, (x, y), textcoords="offset points", xytext=(dx, dy), fontsize=7, color=colour,
                               ha="left" if dx > 0 else ("right" if dx < 0 else "center"),
                               va="bottom" if dy > 0 else ("top" if dy < 0 else "center"),
+                              bbox=dict(boxstyle="square,pad=0.05", fc="white", ec="none", alpha=0.75),
                               arrowprops=dict(arrowstyle="-", lw=0.5, color=colour, shrinkA=0, shrinkB=3)
                               if far else None)
             box = ann.get_window_extent(renderer)
