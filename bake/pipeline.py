@@ -273,7 +273,8 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
         data = groups_to_level(reduced, uv_source)
         t = time.perf_counter()
         if materials is not None:
-            tick(f"{name}: re-unwrap and bake colour" if rebake else f"{name}: check UVs", k, len(ladder))
+            if rebake or rebake_ok:
+                tick(f"{name}: re-unwrap and bake colour" if rebake else f"{name}: check UVs", k, len(ladder))
             data = _with_appearance(data, err, lod0_data, materials, settings, radius, force=rebake)
         t_re = time.perf_counter() - t  # the UV check, and the re-unwrap and colour bake if it ran
         lv = BuiltLevel(reduced, data, err, ratio, t_dec, t_meas, seconds_reunwrap=t_re)
@@ -425,6 +426,8 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     warnings: list[str] = []
 
     t = time.perf_counter()
+    if step:
+        step(f"load: read and clean {src.name}", 0, 1)
     groups, materials, hygiene = load_groups(src, warnings)
     lod0_tris = _triangles(groups)
     seconds["load"] = time.perf_counter() - t

@@ -47,6 +47,22 @@ def draw_legend(image: "np.ndarray", entries: list) -> "np.ndarray":
     return np.clip(np.round(buf.get_pixels(oiio.FLOAT) * 255.0), 0, 255).astype(np.uint8)
 
 
+def check_image_path(path, what: str = "image") -> None:
+    """Before rendering: the folder can be written and OpenImageIO has a writer for the extension."""
+    import OpenImageIO as oiio  # noqa: PLC0415
+
+    from instlod.runtime.errors import OutputError  # noqa: PLC0415
+
+    options.check_writable(path, what)
+    writer = oiio.ImageOutput.create(str(path))
+    if writer is None:
+        oiio.geterror()  # clear it
+        ext = Path(path).suffix
+        why = f"no image format is written as {ext!r}" if ext else "no extension names its format"
+        raise OutputError(f"{path}: cannot write the {what} ({why}: use .png, .exr, .tif or .jpg)")
+    del writer
+
+
 def _write(path: Path, pixels, what: str) -> None:
     from instlod.runtime.errors import OutputError  # noqa: PLC0415
     from instlod.runtime.render import write_image  # noqa: PLC0415
@@ -55,7 +71,8 @@ def _write(path: Path, pixels, what: str) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_image(path, pixels)
     except OSError as err:
-        raise OutputError(f"{path}: cannot write the {what} ({err.strerror or err})") from err
+        reason = err.strerror or str(err).removeprefix(f"{path}: ")
+        raise OutputError(f"{path}: cannot write the {what} ({reason})") from err
 
 
 @click.command("render", cls=options.Command)
@@ -85,9 +102,9 @@ def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, ar
 
     rep = options.reporter(quiet, verbose)
     out = Path(output)
-    options.check_writable(out, "image")
+    check_image_path(out)
     if lod_colors_out:
-        options.check_writable(lod_colors_out, "image")
+        check_image_path(lod_colors_out, "LOD-colour image")
     if aov_dir:
         options.check_writable(aov_dir, "folder")
     t = time.perf_counter()

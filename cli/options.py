@@ -66,8 +66,9 @@ def emit_json(doc: dict) -> None:
 def check_writable(path, what: str) -> None:
     """Raise :class:`~instlod.runtime.errors.OutputError` now, before any work, if ``path`` (a file
     to write, or a folder to create) could not be written: its nearest existing ancestor is not a
-    writable folder.  Creates nothing."""
+    folder in which a file can be created.  Leaves nothing behind."""
     import os  # noqa: PLC0415
+    import tempfile  # noqa: PLC0415
     from pathlib import Path  # noqa: PLC0415
 
     from instlod.runtime.errors import OutputError  # noqa: PLC0415
@@ -85,6 +86,10 @@ def check_writable(path, what: str) -> None:
         raise OutputError(f"{p}: cannot write the {what} ({anc} is not a folder)")
     if not os.access(anc, os.W_OK | os.X_OK):
         raise OutputError(f"{p}: cannot write the {what} ({anc} is not writable)")
+    try:  # access() says yes to root everywhere: try it (an unnamed file, gone when closed)
+        tempfile.TemporaryFile(dir=anc).close()
+    except OSError as err:
+        raise OutputError(f"{p}: cannot write the {what} ({anc} is not writable)") from err
 
 
 class Command(click.Command):

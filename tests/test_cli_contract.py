@@ -115,8 +115,17 @@ def test_render_to_a_format_nobody_writes_is_an_output_error(tmp_path):
     scene = box_scene_file(tmp_path)
     r = run("render", scene, "-o", tmp_path / "frame.nosuchformat")
     assert r.exit_code == 3
-    assert error_line(r).startswith(f"instlod: error: {tmp_path / 'frame.nosuchformat'}: cannot write the image (")
-    assert not (tmp_path / "frame.nosuchformat").exists()
+    assert error_line(r) == (f"instlod: error: {tmp_path / 'frame.nosuchformat'}: cannot write the image (no image "
+                             f"format is written as '.nosuchformat': use .png, .exr, .tif or .jpg)")
+    assert r.stdout == "" and not (tmp_path / "frame.nosuchformat").exists()
+
+
+def test_an_output_folder_nobody_can_write_into_is_refused_before_the_work(tmp_path):
+    # /proc accepts no new files, even from root (for whom os.access says yes everywhere)
+    r = run("render", box_scene_file(tmp_path), "-o", "/proc/instlod-test/frame.png")
+    assert r.exit_code == 3
+    assert error_line(r) == "instlod: error: /proc/instlod-test/frame.png: cannot write the image (/proc is not writable)"
+    assert r.stdout == ""
 
 
 def test_bake_preview_and_bench_to_unwritable_paths_exit_3_before_working(sphere, tmp_path):
