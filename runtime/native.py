@@ -89,8 +89,9 @@ def _declare(lib) -> None:
         "inl_group_set_levels": (c.c_int, [P, c.c_int, I16]),
         "inl_terrain": (c.c_int, [P, F, c.c_size_t, U32, c.c_size_t]),
         "inl_commit": (c.c_int, [P]),
-        "inl_trace": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, D, I32, I64, I16, I64, F, F, F, I16, U8]),
-        "inl_occluded": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, U8]),
+        "inl_trace": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, c.c_int, I64, D, I32, I64, I16, I64, F, F,
+                                F, I16, U8]),
+        "inl_occluded": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, c.c_int, I64, U8]),
         "inl_trace_camera": (c.c_int, [P, D, c.c_int, c.c_int, c.c_int, c.c_size_t, I64, c.c_int, c.c_int,
                                        c.c_uint64, U64, c.c_double, c.c_int, U64, D, D, D, I32, I64, I16, I64,
                                        F, F, F, I16, U8]),
@@ -157,6 +158,11 @@ def selftest_embree_error() -> None:
 
 def _ptr(a: np.ndarray, ctype):
     return a.ctypes.data_as(ctypes.POINTER(ctype))
+
+
+def _raise_bad(status: int, bad) -> None:
+    if status == 2:
+        raise ValueError(f"ray origins, directions and t_max must be finite (ray {bad.value} is not): nothing traced")
 
 
 def _check(lib, status: int, what: str) -> None:
@@ -315,9 +321,12 @@ class NativeScene:
     def commit(self) -> None:
         _check(self.lib, self.lib.inl_commit(self.handle), "commit")
 
-    def trace(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray, seeds: np.ndarray, threads: int) -> RawHits:
+    def trace(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray, seeds: np.ndarray, threads: int,
+              checked: bool = False) -> RawHits:
         """Nearest hits of rays ``o`` (n, 3) float64 world, unit ``d`` (n, 3), ``tmax`` (n,) float64
-        (<= 0: not traced), ``seeds`` (n,) uint64."""
+        (<= 0: not traced), ``seeds`` (n,) uint64.  ``checked``: ``d`` need not be unit (normalised in
+        compiled code; zero: not traced), and a ray that is not finite (or a NaN ``tmax``) is a
+        ValueError naming it, nothing traced."""
         n = o.shape[0]
         raw = RawHits(np.empty(n), np.empty(n, bool), np.empty(n, np.int32), np.empty(n, np.int64),
                       np.empty(n, np.int16), np.empty(n, np.int64), np.empty(n, np.float32),
@@ -327,14 +336,16 @@ class NativeScene:
             return raw
         oo, dd, tm, sd = _c(o, np.float64), _c(d, np.float64), _c(tmax, np.float64), _c(seeds, np.uint64)
         terrain = np.empty(n, np.uint8)
+        bad = ctypes.c_int64(-1)
         with self.lock.read():
             st = self.lib.inl_trace(self.handle, n, _ptr(oo, ctypes.c_double), _ptr(dd, ctypes.c_double),
                                     _ptr(tm, ctypes.c_double), _ptr(sd, ctypes.c_uint64), int(threads),
-                                    _ptr(raw.t, ctypes.c_double), _ptr(raw.group, ctypes.c_int32),
+                                    int(checked), ctypes.byref(bad), _ptr(raw.t, ctypes.c_double), _ptr(raw.group, ctypes.c_int32),
                                     _ptr(raw.inst, ctypes.c_int64), _ptr(raw.level, ctypes.c_int16),
                                     _ptr(raw.tri, ctypes.c_int64), _ptr(raw.u, ctypes.c_float),
                                     _ptr(raw.v, ctypes.c_float), _ptr(raw.ng, ctypes.c_float),
                                     _ptr(raw.view, ctypes.c_int16), _ptr(terrain, ctypes.c_uint8))
+        _raise_bad(st, bad)
         _check(self.lib, st, "trace")
         raw.terrain = terrain.astype(bool)
         raw.ng_object = ~raw.terrain
@@ -377,16 +388,18 @@ class NativeScene:
         raw.ng_object = ~raw.terrain
         return raw, o, d
 
-    def occluded(self, o, d, tmax, seeds, threads: int) -> np.ndarray:
+    def occluded(self, o, d, tmax, seeds, threads: int, checked: bool = False) -> np.ndarray:
         n = o.shape[0]
         out = np.zeros(n, np.uint8)
         if n == 0:
             return out.astype(bool)
         oo, dd, tm, sd = _c(o, np.float64), _c(d, np.float64), _c(tmax, np.float64), _c(seeds, np.uint64)
+        bad = ctypes.c_int64(-1)
         with self.lock.read():
             st = self.lib.inl_occluded(self.handle, n, _ptr(oo, ctypes.c_double), _ptr(dd, ctypes.c_double),
                                        _ptr(tm, ctypes.c_double), _ptr(sd, ctypes.c_uint64), int(threads),
-                                       _ptr(out, ctypes.c_uint8))
+                                       int(checked), ctypes.byref(bad), _ptr(out, ctypes.c_uint8))
+        _raise_bad(st, bad)
         _check(self.lib, st, "occluded")
         return out.astype(bool)
 
@@ -417,11 +430,11 @@ class NativeSnapshot:
         self.terrain_color = None if s.terrain is None else s.terrain.color
 
     def trace_raw(self, o_world: np.ndarray, d: np.ndarray, tmax: np.ndarray, seeds: np.ndarray,
-                  threads: int) -> RawHits:
-        return self._arr.native.trace(o_world, d, tmax, seeds, threads)
+                  threads: int, checked: bool = False) -> RawHits:
+        return self._arr.native.trace(o_world, d, tmax, seeds, threads, checked)
 
-    def occluded(self, o_world, d, tmax, seeds, threads: int) -> np.ndarray:
-        return self._arr.native.occluded(o_world, d, tmax, seeds, threads)
+    def occluded(self, o_world, d, tmax, seeds, threads: int, checked: bool = False) -> np.ndarray:
+        return self._arr.native.occluded(o_world, d, tmax, seeds, threads, checked)
 
     def trace_camera_raw(self, camera, pixels, samples, jitter_seed, sample_seeds, tmax, threads):
         return self._arr.native.trace_camera(camera, pixels, samples, jitter_seed, sample_seeds, tmax, threads)

@@ -255,40 +255,55 @@ def rect_mask(camera, lo: np.ndarray, hi: np.ndarray, cam_rel: np.ndarray) -> np
 def _rays(origins, directions, t_max, seeds):
     """Checked rays: (origins (n, 3) float64, unit directions (n, 3), tmax (n,) float64 (-1 where the
     direction is zero: not traced), seeds (n,) uint64, good (n,) bool).  Raises ValueError for shapes
-    that are not (n, 3), and for NaN or infinite origins, directions or t_max."""
+    that are not (n, 3), and for NaN or infinite origins or directions, or a NaN t_max (an infinite
+    t_max is unlimited)."""
     o = np.asarray(origins, dtype=np.float64)
     dd = np.asarray(directions, dtype=np.float64)
     if o.ndim != 2 or o.shape[1] != 3 or dd.shape != o.shape:
         raise ValueError(f"origins and directions must both be (n, 3), not {o.shape} and {dd.shape}")
     n = o.shape[0]
-    if not (np.isfinite(o).all() and np.isfinite(dd).all()):
-        bad = int(np.flatnonzero(~(np.isfinite(o).all(axis=1) & np.isfinite(dd).all(axis=1)))[0])
-        raise ValueError(f"ray origins and directions must be finite (ray {bad} is not): nothing traced")
-    length = np.linalg.norm(dd, axis=1)
-    good = (length > 0) & np.isfinite(length)
-    d = np.divide(dd, length[:, None], out=np.zeros_like(dd), where=good[:, None])
     if t_max is None:
         tmax = np.full(n, np.inf)
     else:
         tmax = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,)).copy()
-        if np.isnan(tmax).any():
-            raise ValueError("t_max must not be NaN: nothing traced")
+    finite = np.isfinite(o).all(axis=1) & np.isfinite(dd).all(axis=1) & ~np.isnan(tmax)
+    if not finite.all():
+        raise ValueError(f"ray origins, directions and t_max must be finite (ray {int(np.flatnonzero(~finite)[0])} "
+                         f"is not): nothing traced")
+    length = np.linalg.norm(dd, axis=1)
+    good = (length > 0) & np.isfinite(length)
+    d = np.divide(dd, length[:, None], out=np.zeros_like(dd), where=good[:, None])
     tmax = np.where(good, tmax, -1.0)
     seeds = np.arange(n, dtype=np.uint64) if seeds is None else np.broadcast_to(
         np.asarray(seeds).astype(np.uint64), (n,))
     return o, d, tmax, seeds, good
 
 
+def _given(origins, directions, t_max, seeds):
+    """Rays for the compiled tracer, which checks and normalises them itself: (origins (n, 3) float64,
+    directions (n, 3) float64 as given, tmax (n,) float64, seeds (n,) uint64)."""
+    o = np.asarray(origins, dtype=np.float64)
+    dd = np.asarray(directions, dtype=np.float64)
+    if o.ndim != 2 or o.shape[1] != 3 or dd.shape != o.shape:
+        raise ValueError(f"origins and directions must both be (n, 3), not {o.shape} and {dd.shape}")
+    n = o.shape[0]
+    tmax = np.full(n, np.inf) if t_max is None else np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,))
+    seeds = np.arange(n, dtype=np.uint64) if seeds is None else np.broadcast_to(
+        np.asarray(seeds).astype(np.uint64), (n,))
+    return o, dd, tmax, seeds
+
+
 def occluded(arr, origins, directions, t_max, *, seeds=None, threads: int = 1) -> np.ndarray:
     """(n,) bool: something (an instance at its current level, or the terrain) lies on each ray within
     ``t_max`` (n,) or a number, world units.  The same rays and alpha rule as :func:`trace`."""
-    o, d, tmax, seeds, good = _rays(origins, directions, t_max, seeds)
     if _native(arr):
+        o, dd, tmax, seeds = _given(origins, directions, t_max, seeds)
         n = o.shape[0]
         parts = [slice(i, min(i + NATIVE_BATCH_RAYS, n)) for i in range(0, n, NATIVE_BATCH_RAYS)]
         if not parts:
             return np.zeros(0, bool)
-        return np.concatenate([arr.occluded(o[p], d[p], tmax[p], seeds[p], threads) for p in parts])
+        return np.concatenate([arr.occluded(o[p], dd[p], tmax[p], seeds[p], threads, checked=True) for p in parts])
+    o, d, tmax, seeds, good = _rays(origins, directions, t_max, seeds)
     hits = trace(arr, o, d, t_max=np.where(good, tmax, 0.0), seeds=seeds, threads=threads, attributes=False)
     return hits.hit & good
 
@@ -311,14 +326,23 @@ def trace(arr, origins, directions, *, t_max=None, seeds=None, threads: int = 1,
     -------
     :class:`Hits`.
     """
+    if _native(arr):
+        o, dd, tmax, seeds = _given(origins, directions, t_max, seeds)
+        n = o.shape[0]
+        parts = [slice(i, min(i + NATIVE_BATCH_RAYS, n)) for i in range(0, n, NATIVE_BATCH_RAYS)] or [slice(0, 0)]
+        out = []
+        for p in parts:
+            raw = arr.trace_raw(o[p], dd[p], tmax[p], seeds[p], threads, checked=True)
+            if attributes:  # resolving needs the unit directions (zero ones stay zero: those rays missed)
+                length = np.linalg.norm(dd[p], axis=1, keepdims=True)
+                d = np.divide(dd[p], length, out=np.zeros_like(dd[p]), where=length > 0)
+                out.append(resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, o[p] - arr.origin, d, True))
+            else:
+                out.append(resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, o[p], dd[p], False))
+        return concat_hits(out)
     o, d, tmax, seeds, good = _rays(origins, directions, t_max, seeds)
     n = o.shape[0]
     o_rel = np.where(good[:, None], o - arr.origin, 0.0)
-    if _native(arr):
-        parts = [slice(i, min(i + NATIVE_BATCH_RAYS, n)) for i in range(0, n, NATIVE_BATCH_RAYS)] or [slice(0, 0)]
-        return concat_hits([resolve(arr.groups, arr.up, arr.origin, arr.terrain_color,
-                                    arr.trace_raw(o[p], d[p], tmax[p], seeds[p], threads), o_rel[p], d[p],
-                                    attributes) for p in parts])
     per = max(1, min(BATCH_RAYS, -(-n // max(threads, 1))))
     parts = [slice(i, min(i + per, n)) for i in range(0, n, per)] or [slice(0, 0)]
 

@@ -151,12 +151,16 @@ def test_nan_or_infinite_rays_are_a_value_error_and_trace_nothing(tmp_path, trac
     sc, _, _ = grid_scene(tmp_path, tracer)
     o = np.array([[0.0, -5.0, 0.5], [np.nan, 0.0, 0.0]])
     d = np.array([[0.0, 1.0, 0.0], [0.0, 1.0, 0.0]])
-    with pytest.raises(ValueError, match=r"ray origins and directions must be finite \(ray 1 is not\)"):
+    msg = r"ray origins, directions and t_max must be finite \(ray {} is not\): nothing traced"
+    with pytest.raises(ValueError, match=msg.format(1)):
         sc.trace(o, d)
-    with pytest.raises(ValueError, match="finite"):
+    with pytest.raises(ValueError, match=msg.format(0)):
         sc.occluded(o[:1], np.array([[0.0, np.inf, 0.0]]), 10.0)
-    with pytest.raises(ValueError, match="t_max must not be NaN"):
-        sc.trace(o[:1], d[:1], t_max=np.nan)
+    with pytest.raises(ValueError, match=msg.format(1)):
+        sc.trace(o[[0, 0]], d[[0, 0]], t_max=[5.0, np.nan])
+    # a zero direction is no error: that ray is not traced
+    h = sc.trace(o[:1], np.zeros((1, 3)))
+    assert not h.hit[0] and h.instance[0] == -1
 
 
 @pytest.mark.parametrize("tracer", ["native", "combined"])

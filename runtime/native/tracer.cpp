@@ -543,6 +543,8 @@ struct Batch {
   Out out;
   uint8_t* occluded;        // occlusion queries: (n,) 1 if something lies within tmax
   const CameraRays* cam;    // camera rays instead of o, d, tmax
+  int checked = 0;          // given rays: check they are finite and normalise their directions here
+  std::atomic<int64_t>* bad = nullptr;  // ... the first ray that is not finite (n: none)
 };
 
 // Ray j of a batch: origin (world), unit direction, tmax; camera rays also get their seed written.
@@ -550,6 +552,21 @@ inline void get_ray(const Batch& b, size_t j, double o[3], double d[3], double* 
   if (!b.cam) {
     for (int k = 0; k < 3; ++k) { o[k] = b.o[3 * j + k]; d[k] = b.d[3 * j + k]; }
     *tmax = b.tmax[j];
+    if (b.checked) {  // as runtime/trace.py _rays: finite or refused; zero directions are not traced
+      double len = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
+      if (!(std::isfinite(o[0]) && std::isfinite(o[1]) && std::isfinite(o[2]) && std::isfinite(len)) ||
+          std::isnan(*tmax)) {
+        int64_t cur = b.bad->load();
+        while (static_cast<int64_t>(j) < cur && !b.bad->compare_exchange_weak(cur, static_cast<int64_t>(j))) {}
+        *tmax = -1.0;
+        return;
+      }
+      if (len > 0.0) {
+        for (int k = 0; k < 3; ++k) d[k] /= len;
+      } else {
+        *tmax = -1.0;
+      }
+    }
     return;
   }
   const CameraRays& c = *b.cam;
@@ -1032,16 +1049,24 @@ INL_EXPORT int inl_commit(void* scene) {
 
 // Nearest hits of ``n`` rays: origins (n, 3) float64 world, unit directions (n, 3) float64, tmax (n,)
 // float64 (<= 0 or NaN: the ray is not traced), seeds (n,) uint64 for the alpha rule.
+// ``checked``: refuse rays that are not finite (status 2, the first such ray's index in *bad) and
+// normalise directions here (zero directions are not traced); else directions must be unit already.
 INL_EXPORT int inl_trace(void* scene, size_t n, const double* o, const double* d, const double* tmax,
-                         const uint64_t* seeds, int threads, double* t, int32_t* group, int64_t* inst,
-                         int16_t* level, int64_t* tri, float* u, float* v, float* ng, int16_t* view,
+                         const uint64_t* seeds, int threads, int checked, int64_t* bad, double* t, int32_t* group,
+                         int64_t* inst, int16_t* level, int64_t* tri, float* u, float* v, float* ng, int16_t* view,
                          uint8_t* terrain) {
   Scene* s = static_cast<Scene*>(scene);
   if (s->dirty) return fail("the scene was changed and not committed");
   if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
+  std::atomic<int64_t> first_bad{static_cast<int64_t>(n)};
   Batch b{s, n, o, d, tmax, const_cast<uint64_t*>(seeds),
-          Out{t, group, inst, level, tri, u, v, ng, view, terrain, nullptr, nullptr}, nullptr, nullptr};
+          Out{t, group, inst, level, tri, u, v, ng, view, terrain, nullptr, nullptr}, nullptr, nullptr, checked,
+          &first_bad};
   parallel(b, threads, intersect_range);
+  if (first_bad.load() < static_cast<int64_t>(n)) {
+    *bad = first_bad.load();
+    return 2;
+  }
   return check(s->dev, "tracing");
 }
 
@@ -1069,18 +1094,23 @@ INL_EXPORT int inl_trace_camera(void* scene, const double* cam_f64, int width, i
   c.pixels = pixels; c.samples = samples; c.jitter = jitter; c.jitter_seed = jitter_seed;
   c.sample_seeds = sample_seeds; c.tmax = tmax;
   Batch b{s, n, nullptr, nullptr, nullptr, seeds_out,
-          Out{t, group, inst, level, tri, u, v, ng, view, terrain, ray_o, ray_d}, nullptr, &c};
+          Out{t, group, inst, level, tri, u, v, ng, view, terrain, ray_o, ray_d}, nullptr, &c, 0, nullptr};
   parallel(b, threads, intersect_range);
   return check(s->dev, "tracing a camera");
 }
 
 INL_EXPORT int inl_occluded(void* scene, size_t n, const double* o, const double* d, const double* tmax,
-                            const uint64_t* seeds, int threads, uint8_t* occluded) {
+                            const uint64_t* seeds, int threads, int checked, int64_t* bad, uint8_t* occluded) {
   Scene* s = static_cast<Scene*>(scene);
   if (s->dirty) return fail("the scene was changed and not committed");
   if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
-  Batch b{s, n, o, d, tmax, const_cast<uint64_t*>(seeds), Out{}, occluded, nullptr};
+  std::atomic<int64_t> first_bad{static_cast<int64_t>(n)};
+  Batch b{s, n, o, d, tmax, const_cast<uint64_t*>(seeds), Out{}, occluded, nullptr, checked, &first_bad};
   parallel(b, threads, occluded_range);
+  if (first_bad.load() < static_cast<int64_t>(n)) {
+    *bad = first_bad.load();
+    return 2;
+  }
   return check(s->dev, "tracing occlusion");
 }
 

@@ -1,0 +1,391 @@
+"""The compiled tracer against the embreex one and Mitsuba 3 (true instancing), same rays, one run.
+
+    .venv/bin/python benchmarks/bench_tracer.py [--scenes masts,demo,mixed] [--scaling 1e3,1e4,1e5,1e6]
+        [--threads 2] [--repeat 7] [--no-mitsuba] [--no-embreex] [--json out/bench_tracer.json]
+
+Every configuration is measured in a fresh spawned process (first frame and peak memory are its own).
+Per scene and configuration, 640 x 360 primary rays, 1 sample a pixel:
+
+* ``first frame``: load the packs, select, build, trace once (Mitsuba: build + the first, kernel-
+  compiling trace);
+* ``trace``: median of ``--repeat`` traces of the camera's rays, distances and ids only:
+  instlod ``trace_camera(..., attributes=False)`` (rays generated in the call; the compiled tracer
+  makes them in compiled code), Mitsuba ``ray_intersect_preliminary`` on the same rays built once in
+  numpy (its fastest path: the rays are already evaluated);
+* ``trace, given rays``: instlod ``Scene.trace`` on those prebuilt rays (the harness's ``hit-ray`` path);
+* ``memory``: peak resident size above the size after imports.
+
+Hits are compared ray by ray with the compiled tracer at full detail: the same instance (or both
+nothing) on the fraction reported; Mitsuba does not alpha-test, so rays it ends on a MASK or BLEND
+material are left out of its comparison (the demo's leaf cards).
+
+Scenes
+  masts : 2,000 copies of assets/tower.glb (49,728 triangles) on a jittered 60 m grid, camera 2 m up at
+          the field's edge (the runtime benchmark's).
+  demo  : assets/demo_scene.json (towers, trees, houses on 4 km of terrain) at 640 x 360.
+  mixed : 4,100 opaque instances on 3 km: 1,500 lattice towers, 2,000 vehicles (CesiumMilkTruck) and
+          600 statues (spot), from ../shared/realassets (the house stands in for each where missing),
+          camera 25 m up looking ~3 km out.
+Scaling: 1e3 .. 1e6 towers ~30 m apart on a square, camera 25 m up at one edge: first update (build),
+a 10 m camera move (update, median of 5, and how many instances changed level), a trace, and a level
+change of 10 % of the instances by one level; compiled tracer, and the embreex tracer up to 1e5.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+OUT = ROOT / "out"
+PACK_DIR = OUT / "bench-packs"
+REAL = ROOT.parent / "shared" / "realassets"
+W, H = 640, 360
+
+
+# ----------------------------------------------------------------------------------------------
+# Packs and scenes
+# ----------------------------------------------------------------------------------------------
+
+def pack_path(name: str) -> Path:
+    """A baked pack of a bundled or real asset, baked once into out/bench-packs/ (content-cached)."""
+    sources = {"tower": ROOT / "assets" / "tower.glb", "tree": ROOT / "assets" / "tree.glb",
+               "house": ROOT / "assets" / "house.glb", "truck": REAL / "CesiumMilkTruck.glb",
+               "spot": REAL / "spot" / "spot_triangulated.obj"}
+    src = sources[name]
+    if not src.exists():
+        return pack_path("house")
+    out = PACK_DIR / f"{name}.lodpack"
+    if not out.exists():
+        PACK_DIR.mkdir(parents=True, exist_ok=True)
+        print(f"baking {src} -> {out}", file=sys.stderr, flush=True)
+        subprocess.run([str(Path(sys.executable).with_name("instlod")), "bake", str(src), "-o", str(out), "-q"],
+                       check=True)
+    return out
+
+
+def ensure_demo_packs() -> None:
+    for name in ("tower", "tree", "house"):
+        out = OUT / f"{name}.lodpack"
+        if not out.exists():
+            OUT.mkdir(exist_ok=True)
+            subprocess.run([str(Path(sys.executable).with_name("instlod")), "bake", str(ROOT / "assets" / f"{name}.glb"),
+                            "-o", str(out), "-q"], check=True)
+
+
+def mast_layout(n=2000, spacing=60.0, seed=7):
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    x, y = np.meshgrid(np.arange(side) * spacing, np.arange(side) * spacing)
+    p = np.column_stack([x.ravel(), y.ravel(), np.zeros(side * side)])[:n]
+    p[:, :2] += rng.uniform(-spacing / 4, spacing / 4, (n, 2))
+    return p, rng.uniform(0, 360, n)
+
+
+def build(kind: str, tracer: str | None, threads: int):
+    """(scene, camera, lod settings) of a benchmark scene, packs freshly opened."""
+    from instlod.runtime import Camera, LodSettings, Scene, load_pack
+    if kind == "masts":
+        sc = Scene(arrangement=tracer, threads=threads)
+        pos, yaw = mast_layout()
+        sc.add_group(load_pack(pack_path("tower")), pos, yaw_deg=yaw)
+        cam = Camera.look_at([1350.0, -40.0, 2.0], [1350.0, 1000.0, 12.0], width=W, height=H, fov_y_deg=60.0)
+        return sc, cam, LodSettings()
+    if kind == "demo":
+        from instlod.runtime.scenefile import load_scene_file
+        sf = load_scene_file(ROOT / "assets" / "demo_scene.json", arrangement=tracer, threads=threads)
+        return sf.scene, dataclasses.replace(sf.camera, width=W, height=H), sf.lod
+    if kind == "mixed":
+        rng = np.random.default_rng(11)
+        sc = Scene(arrangement=tracer, threads=threads)
+        for name, n in (("tower", 1500), ("truck", 2000), ("spot", 600)):
+            p = np.column_stack([rng.uniform(0, 3000, n), rng.uniform(0, 3000, n), np.zeros(n)])
+            scale = 4.0 if name == "spot" else 1.0  # spot is ~1 unit: a statue of ~4 m
+            sc.add_group(load_pack(pack_path(name)), p, yaw_deg=rng.uniform(0, 360, n), scale=scale)
+        cam = Camera.look_at([1500.0, -30.0, 25.0], [1500.0, 3000.0, 0.0], width=W, height=H, fov_y_deg=60.0)
+        return sc, cam, LodSettings()
+    raise ValueError(kind)
+
+
+# ----------------------------------------------------------------------------------------------
+# Measurements (each in a fresh process)
+# ----------------------------------------------------------------------------------------------
+
+def _rss() -> int:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _peak() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _median(fn, repeat):
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def measure_instlod(kind, tracer, mode, threads, repeat):
+    import instlod.runtime  # noqa: F401  (imports before the baseline)
+    from instlod.runtime import LodSettings
+    from instlod.runtime.trace import trace_camera
+    base = _rss()
+    t0 = time.perf_counter()
+    sc, cam, lod = build(kind, tracer, threads)
+    if mode == "full":
+        lod = LodSettings(mode="full")
+    upd = sc.update(cam, lod)
+    arr = sc.arrangement_snapshot()
+    trace_camera(arr, cam, threads=threads, attributes=False)
+    first = time.perf_counter() - t0
+    trace = _median(lambda: trace_camera(arr, cam, threads=threads, attributes=False), repeat)
+    o, d = cam.rays()
+    given = _median(lambda: sc.trace(o, d, threads=threads, attributes=False), repeat)
+    h = sc.trace(o, d, threads=threads, attributes=False)
+    st = sc.stats()
+    alpha = _alpha_hits(sc, h)
+    return {"kind": kind, "who": f"instlod {sc.arrangement}", "mode": mode, "first_frame_s": first,
+            "update_s": upd["update_s"] + upd["build_s"], "trace_s": trace, "trace_given_s": given,
+            "memory_bytes": _peak() - base, "instances": st["instances"],
+            "instances_per_level": st["instances_per_level"], "triangles": st["instanced_triangles"],
+            "instance": h.instance.tolist(), "alpha_hit": alpha.tolist()}
+
+
+def _alpha_hits(sc, h) -> np.ndarray:
+    """(n,) bool: the ray ends on a MASK/BLEND material (or an imposter card)."""
+    from instlod.runtime.materials import pack_look
+    out = np.zeros(h.instance.shape, bool)
+    for gi, g in enumerate(sc.groups):
+        sel = np.flatnonzero(h.group == gi)
+        if sel.size == 0:
+            continue
+        look = pack_look(g.pack)
+        lv = h.level[sel]
+        card = lv == g.imposter_level
+        out[sel[card]] = True
+        for level in np.unique(lv[~card]):
+            s = sel[lv == level]
+            out[s] = look.alpha_test[look.face_materials(int(level))[h.triangle[s]]]
+    return out
+
+
+def measure_mitsuba(kind, threads, repeat):
+    import drjit as dr
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_rgb")
+    dr.set_thread_count(threads)
+    base = _rss()
+    t0 = time.perf_counter()
+    sc, cam, _ = build(kind, "combined", threads)
+    origin = sc.origin
+    doc = {"type": "scene"}
+    first_of = []
+    for gi, g in enumerate(sc.groups):
+        lv = g.pack.levels[0]
+        mesh = mi.Mesh(f"m{gi}", lv.vertices, lv.triangles)
+        prm = mi.traverse(mesh)
+        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(lv.positions).ravel())
+        prm["faces"] = mi.UInt(np.ascontiguousarray(lv.indices).ravel())
+        prm.update()
+        sg = mi.load_dict({"type": "shapegroup", "m": mesh})
+        doc[f"sg{gi}"] = sg
+        idx = np.arange(g.n)
+        lin = g.rotations(idx, sc.up) * g.scales(idx)[:, None, None]
+        for i in range(g.n):
+            m = np.eye(4)
+            m[:3, :3] = lin[i]
+            m[:3, 3] = g.positions[i] - origin
+            doc[f"i{g.first + i}"] = {"type": "instance", "shapegroup": sg, "to_world": mi.ScalarTransform4f(m)}
+        first_of.append(g.first)
+    if sc.terrain is not None:
+        verts, idx = sc.terrain.mesh(origin)
+        tm = mi.Mesh("terrain", len(verts), len(idx))
+        prm = mi.traverse(tm)
+        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, dtype=np.float32).ravel())
+        prm["faces"] = mi.UInt(np.ascontiguousarray(idx, dtype=np.uint32).ravel())
+        prm.update()
+        doc["terrain"] = tm
+    scene = mi.load_dict(doc)
+    reg = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), dtype=np.int64)
+    table = np.full(int(reg.max()) + 1 if reg.size else 1, -1, np.int64)
+    for r, s in zip(reg, scene.shapes()):
+        name = s.id()
+        if name.startswith("i") and name[1:].isdigit():
+            table[r] = int(name[1:])
+    o, d = cam.rays()
+    o32 = (o - origin).astype(np.float32)
+    d32 = d.astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o32[:, k])) for k in range(3)]),
+                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d32[:, k])) for k in range(3)]))
+    dr.eval(ray)
+
+    def go():
+        si = scene.ray_intersect_preliminary(ray)
+        inst = dr.reinterpret_array(mi.UInt32, si.instance)
+        dr.eval(si.t, si.prim_index, inst)
+        return np.array(si.t), np.array(inst, dtype=np.int64)
+
+    go()
+    first = time.perf_counter() - t0
+    trace = _median(go, repeat)
+    t, r = go()
+    inst = np.where((r > 0) & (r < table.size), table[np.clip(r, 0, table.size - 1)], -1)
+    inst = np.where(np.isfinite(t), inst, -1)
+    return {"kind": kind, "who": "Mitsuba 3 llvm_ad_rgb (instanced)", "mode": "full", "first_frame_s": first,
+            "update_s": 0.0, "trace_s": trace, "trace_given_s": trace, "memory_bytes": _peak() - base,
+            "instances": int(sum(g.n for g in sc.groups)), "instances_per_level": None,
+            "triangles": int(sum(g.n * g.pack.levels[0].triangles for g in sc.groups)),
+            "instance": inst.tolist(), "alpha_hit": None}
+
+
+def measure_scaling(n, tracer, threads):
+    from instlod.runtime import Camera, LodSettings, Scene, load_pack
+    from instlod.runtime.trace import trace_camera
+    rng = np.random.default_rng(1)
+    side = 30.0 * np.sqrt(n)
+    p = np.column_stack([rng.uniform(0, side, n), rng.uniform(0, side, n), np.zeros(n)])
+    pack = load_pack(pack_path("tower"))
+    base = _rss()
+    sc = Scene(arrangement=tracer, threads=threads)
+    sc.add_group(pack, p, yaw_deg=rng.uniform(0, 360, n))
+    cam = Camera.look_at([side / 2, -50.0, 25.0], [side / 2, side / 2, 0.0], width=W, height=H)
+    lod = LodSettings(error_px=1.0, imposter_px=16.0)
+    t = time.perf_counter()
+    sc.update(cam, lod)
+    first = time.perf_counter() - t
+    arr = sc.arrangement_snapshot()
+    trace = _median(lambda: trace_camera(arr, cam, threads=threads, attributes=False), 3)
+    moves, changed = [], []
+    for k in range(1, 6):
+        c = dataclasses.replace(cam, position=cam.position + [0.0, 10.0 * k, 0.0])
+        t = time.perf_counter()
+        u = sc.update(c, lod)
+        moves.append(time.perf_counter() - t)
+        changed.append(u["changed_instances"])
+    # A level change of 10 % of the instances by one level (mesh levels up, the imposter down).
+    lv = sc.groups[0].level.copy()
+    sel = rng.choice(n, n // 10, replace=False)
+    top = sc.groups[0].imposter_level
+    lv[sel] = np.where(lv[sel] < top, lv[sel] + 1, lv[sel] - 1)
+    t = time.perf_counter()
+    sc.set_levels([lv])
+    change = time.perf_counter() - t
+    return {"n": n, "who": sc.arrangement, "first_update_s": first, "trace_s": trace,
+            "move_update_s": statistics.median(moves), "move_changed": int(statistics.median(changed)),
+            "change_10pct_s": change, "memory_bytes": _peak() - base,
+            "instances_per_level": sc.stats()["instances_per_level"]}
+
+
+def run_isolated(fn, *args):
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(1) as pool:
+        return pool.apply(fn, args)
+
+
+# ----------------------------------------------------------------------------------------------
+# Driver
+# ----------------------------------------------------------------------------------------------
+
+def agreement(a: list, b: list, skip=None) -> float:
+    a, b = np.asarray(a), np.asarray(b)
+    keep = np.ones(a.shape, bool) if skip is None else ~np.asarray(skip)
+    return float((a[keep] == b[keep]).mean())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", default="masts,demo,mixed")
+    ap.add_argument("--scaling", default="1e3,1e4,1e5,1e6")
+    ap.add_argument("--embreex-scaling-max", type=float, default=1e5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument("--no-mitsuba", action="store_true")
+    ap.add_argument("--no-embreex", action="store_true")
+    ap.add_argument("--json", default=str(OUT / "bench_tracer.json"))
+    a = ap.parse_args(argv)
+    from instlod.runtime import native
+    ok, why = native.available()
+    if not ok:
+        sys.exit(f"the compiled tracer is not available: {why}")
+    ensure_demo_packs()
+    load = os.getloadavg()[0]
+    rows, scaling = [], []
+    for kind in [s for s in a.scenes.split(",") if s]:
+        ref = None
+        for tracer, mode in [("native", "full"), ("native", "lod")] + (
+                [] if a.no_embreex else [("combined", "full"), ("combined", "lod")]):
+            print(f"{kind}: instlod {tracer} {mode}", file=sys.stderr, flush=True)
+            r = run_isolated(measure_instlod, kind, tracer, mode, a.threads, a.repeat)
+            if ref is None:
+                ref = r
+            r["same_hits"] = agreement(r["instance"], ref["instance"])
+            rows.append(r)
+        if not a.no_mitsuba:
+            print(f"{kind}: Mitsuba", file=sys.stderr, flush=True)
+            try:
+                r = run_isolated(measure_mitsuba, kind, a.threads, a.repeat)
+            except Exception as err:  # noqa: BLE001
+                print(f"  Mitsuba failed: {type(err).__name__}: {err}", file=sys.stderr)
+            else:
+                r["same_hits"] = agreement(r["instance"], ref["instance"], skip=ref["alpha_hit"])
+                rows.append(r)
+    for n in [int(float(x)) for x in a.scaling.split(",") if x]:
+        for tracer in ["native"] + ([] if a.no_embreex or n > a.embreex_scaling_max else ["combined"]):
+            print(f"scaling {n:g}: {tracer}", file=sys.stderr, flush=True)
+            scaling.append(run_isolated(measure_scaling, n, tracer, a.threads))
+    print(report(rows, scaling, a, load))
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    for r in rows:
+        r.pop("instance", None)
+        r.pop("alpha_hit", None)
+    Path(a.json).write_text(json.dumps({"rows": rows, "scaling": scaling, "threads": a.threads,
+                                        "load_before": load, "load_after": os.getloadavg()[0]}, indent=1))
+    return 0
+
+
+def report(rows, scaling, a, load) -> str:
+    out = [f"{a.threads} threads, {W} x {H} rays, 1 sample a pixel; load average {load:.2f} before, "
+           f"{os.getloadavg()[0]:.2f} after.", ""]
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        rs = [r for r in rows if r["kind"] == kind]
+        mi = next((r for r in rs if r["who"].startswith("Mitsuba")), None)
+        full = next(r for r in rs if r["who"] == "instlod native" and r["mode"] == "full")
+        out += [f"**{kind}** ({full['instances']:,} instances)", "",
+                "| tracer | levels | triangles | first frame s | trace ms | trace, given rays ms | vs Mitsuba full "
+                "| vs own full | same hits | memory MB |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rs:
+            own = next(x for x in rs if x["who"] == r["who"] and x["mode"] == "full")
+            vs_mi = f"{r['trace_s'] / mi['trace_s']:.2f}x" if mi else "-"
+            lv = "LOD0" if r["mode"] == "full" else "1 px / 16 px " + str(r["instances_per_level"])
+            out.append(f"| {r['who']} | {lv} | {r['triangles']:,} | {r['first_frame_s']:.2f} | "
+                       f"{r['trace_s'] * 1e3:.1f} | {r['trace_given_s'] * 1e3:.1f} | {vs_mi} | "
+                       f"{own['trace_s'] / r['trace_s']:.2f}x faster | {100 * r['same_hits']:.2f} % | "
+                       f"{r['memory_bytes'] / 1e6:.0f} |")
+        out.append("")
+    if scaling:
+        out += ["**Scaling** (towers ~30 m apart, 1 px / 16 px)", "",
+                "| instances | tracer | first update s | 10 m move: update ms (changed) | 10 % level change ms "
+                "| trace ms | memory MB |", "|---|---|---|---|---|---|---|"]
+        for s in scaling:
+            out.append(f"| {s['n']:,} | {s['who']} | {s['first_update_s']:.2f} | {s['move_update_s'] * 1e3:.1f} "
+                       f"({s['move_changed']}) | {s['change_10pct_s'] * 1e3:.1f} | {s['trace_s'] * 1e3:.1f} | "
+                       f"{s['memory_bytes'] / 1e6:.0f} |")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
