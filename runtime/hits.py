@@ -131,7 +131,7 @@ def resolve(groups, up: str, origin: np.ndarray, terrain_color, raw: RawHits, o_
     along unit ``d`` (n, 3); ``groups`` the scene's instance groups, ``terrain_color`` (3,) linear RGB
     (or None without terrain).  Without ``attributes`` only distance, instance, group, level, triangle
     and terrain are filled (the rest None)."""
-    n = o_rel.shape[0]
+    n = raw.t.shape[0]
     t = raw.t
     hit = np.isfinite(t)
     terrain = raw.terrain

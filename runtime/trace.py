@@ -62,11 +62,13 @@ def _native_camera(arr, camera, *, offsets, get_off, seeds, threads, t_max, cons
         px = pixels[i:i + per]
         if pattern is not None:
             samples, seed = pattern
-            raw, o, d = arr.trace_camera_raw(camera, px, samples, None if samples == 1 else seed, seeds, tm, threads)
+            raw, o, d = arr.trace_camera_raw(camera, px, samples, None if samples == 1 else seed, seeds, tm, threads,
+                                             attributes)
         else:
             o, d = camera.rays(np.asarray(get_off(px), dtype=np.float64), px)
             raw = arr.trace_raw(o, d, np.full(o.shape[0], tm), ray_seeds(px, s, seeds), threads)
-        hits = resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw, (o - arr.origin) if attributes else o, d, attributes)
+        hits = resolve(arr.groups, arr.up, arr.origin, arr.terrain_color, raw,
+                       (o - arr.origin) if attributes else None, d, attributes)
         if consume is not None:
             consume(px, s, hits)
         else:
@@ -332,7 +334,7 @@ def trace(arr, origins, directions, *, t_max=None, seeds=None, threads: int = 1,
         parts = [slice(i, min(i + NATIVE_BATCH_RAYS, n)) for i in range(0, n, NATIVE_BATCH_RAYS)] or [slice(0, 0)]
         out = []
         for p in parts:
-            raw = arr.trace_raw(o[p], dd[p], tmax[p], seeds[p], threads, checked=True)
+            raw = arr.trace_raw(o[p], dd[p], tmax[p], seeds[p], threads, checked=True, attributes=attributes)
             if attributes:  # resolving needs the unit directions (zero ones stay zero: those rays missed)
                 length = np.linalg.norm(dd[p], axis=1, keepdims=True)
                 d = np.divide(dd[p], length, out=np.zeros_like(dd[p]), where=length > 0)

@@ -95,20 +95,46 @@ def test_compiled_and_embreex_tracers_agree_on_opaque_meshes(tmp_path, mode):
 
 
 def test_a_level_change_writes_levels_and_rebuilds_nothing(tmp_path):
+    """Mixed levels go through the pack's proxy: changing them rebuilds nothing.  A group whose
+    instances all have one mesh level instances that level directly (Embree's own instancing):
+    entering or leaving that state re-commits the top level, once."""
     sc, pack, pos = grid_scene(tmp_path, "native", levels=3)
     n = len(pos)
     first = sc.set_levels([np.zeros(n, np.int16)])
     assert first["top_rebuilt"] and first["rebuilt_chunks"] == 1  # the top level, and LOD0 built once
-    both = sc.set_levels([(np.arange(n) % 2).astype(np.int16)])
-    assert both["changed_instances"] == n // 2 and not both["top_rebuilt"] and both["rebuilt_chunks"] == 1
+    mixed = sc.set_levels([(np.arange(n) % 2).astype(np.int16)])
+    assert mixed["changed_instances"] == n // 2 and mixed["top_rebuilt"] and mixed["rebuilt_chunks"] == 1
     again = sc.set_levels([(1 - np.arange(n) % 2).astype(np.int16)])
     assert again["changed_instances"] == n and again["rebuilt_chunks"] == 0 and not again["top_rebuilt"]
     assert sc.stats()["mesh_blocks"] == 2
-    sc.set_levels([np.full(n, 2, np.int16)])  # LOD0 and LOD1 are no longer used: released
-    assert sc.stats()["mesh_blocks"] == 1
+    imp = np.full(n, 3, np.int16)
+    imp[0] = 1
+    cards = sc.set_levels([imp])  # still mixed (an imposter is no mesh level): nothing rebuilt
+    assert not cards["top_rebuilt"] and cards["rebuilt_chunks"] == 0 and sc.stats()["mesh_blocks"] == 1
+    uniform = sc.set_levels([np.full(n, 2, np.int16)])  # all LOD2: instanced directly, LOD1 released
+    assert uniform["top_rebuilt"] and uniform["rebuilt_chunks"] == 1 and sc.stats()["mesh_blocks"] == 1
     h = sc.trace(np.array([[0.0, -5.0, 0.5]]), np.array([[0.0, 1.0, 0.0]]))
     assert (h.instance[0], h.level[0]) == (0, 2)
     assert h.distance[0] == pytest.approx(5.0 - 0.5 * 0.98, abs=1e-5)  # level 2: the box shrunk by 2 %
+
+
+@pytest.mark.parametrize("levels", ["uniform", "mixed"])
+def test_direct_and_proxy_instancing_give_the_same_hits(tmp_path, levels, monkeypatch):
+    """The two regimes of a group (every instance at one level: Embree instances that level; mixed:
+    the proxy) are the same scene: same ids, distances and triangles on every ray."""
+    out = []
+    for proxy_only in ("", "1"):
+        monkeypatch.setenv("INSTLOD_NATIVE_PROXY_ONLY", proxy_only)
+        sc, _, pos = grid_scene(tmp_path, "native", levels=3, yaw_step_deg=17.0)
+        lv = np.ones(len(pos), np.int16) if levels == "uniform" else (np.arange(len(pos)) % 3).astype(np.int16)
+        sc.set_levels([lv])
+        o, d = CAM.rays(Stratified(4)(np.arange(CAM.width * CAM.height)), None)
+        out.append(sc.trace(o, d))
+    a, b = out
+    np.testing.assert_array_equal(a.instance, b.instance)
+    np.testing.assert_array_equal(a.triangle, b.triangle)
+    np.testing.assert_array_equal(a.level, b.level)
+    np.testing.assert_allclose(a.distance[a.hit], b.distance[a.hit], rtol=1e-6)
 
 
 def test_culled_instances_are_not_hit(tmp_path):

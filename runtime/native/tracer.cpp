@@ -24,6 +24,7 @@
 // trace of that scene (runtime/native.py holds a readers-writer lock).
 #include "emb_api.h"
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <cstdint>
@@ -151,6 +152,8 @@ struct Group {
   std::vector<float> xfm;      // (n, 12) column-major 3x4 + 16 bytes of padding (Embree reads 16 at a time)
   std::vector<int16_t> level;  // (n,) current level: -1 none, 0..L-1 mesh, L imposter
   RTCGeometry ia = nullptr;
+  RTCScene instanced = nullptr; // what the instance array instances: the pack's proxy, or one level's
+                                // scene when every instance has that level (Embree's own instancing)
 };
 
 struct Scene {
@@ -161,6 +164,7 @@ struct Scene {
   unsigned terrain_id = RTC_INVALID_GEOMETRY_ID;
   double origin[3] = {0, 0, 0};
   double lo[3] = {0, 0, 0}, hi[3] = {0, 0, 0};  // scene-relative box of everything traceable (padded)
+  double near_lo[3] = {0, 0, 0}, near_hi[3] = {0, 0, 0};  // that box grown by its largest side
   bool dirty = true;                              // the top scene needs a commit
 };
 
@@ -230,7 +234,11 @@ void level_filter(const RTCFilterFunctionNArguments* args) {
       keep = a >= m.cutoff;
     } else {
       unsigned rid = RTCRayN_id(args->ray, N, i);
-      keep = hash_uniform3(ctx->seeds[rid], static_cast<uint64_t>(ctx->instance), tri) < static_cast<double>(a);
+      // Nested (through a proxy): the instance is the query's; direct instancing: Embree's stack.
+      int64_t inst = ctx->instance >= 0 ? ctx->instance
+                                        : ctx->scene->groups[args->context->instID[0]]->first +
+                                              static_cast<int64_t>(args->context->instPrimID[0]);
+      keep = hash_uniform3(ctx->seeds[rid], static_cast<uint64_t>(inst), tri) < static_cast<double>(a);
     }
     if (!keep) args->valid[i] = 0;
   }
@@ -339,7 +347,7 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
       RTCHitN_geomID(hit, N, i) = a->geomID;
       RTCHitN_instID(hit, N, i, 0) = gid;
       RTCHitN_instPrimID(hit, N, i, 0) = ip;
-      if (ctx->out_level) { ctx->out_level[rid] = static_cast<int16_t>(lv); ctx->out_view[rid] = static_cast<int16_t>(c.view); }
+      if (ctx->out_view) ctx->out_view[rid] = static_cast<int16_t>(c.view);
     }
     return;
   }
@@ -351,26 +359,27 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
   rtcInitIntersectArguments(&args);
   args.context = &nested.base;
   const EmbreeApi& A = ctx->scene->dev->api;
-  if (N == 1) {
-    if (a->valid[0] == 0) return;
+  static const bool per_lane = getenv("INL_PER_LANE") != nullptr;
+  if (N == 1 || per_lane) {
+   for (unsigned i = 0; i < N; ++i) {
+    if (a->valid[i] == 0) continue;
     alignas(16) RTCRayHit rh;
-    rh.ray = RTCRay{RTCRayN_org_x(ray, 1, 0), RTCRayN_org_y(ray, 1, 0), RTCRayN_org_z(ray, 1, 0),
-                    RTCRayN_tnear(ray, 1, 0), RTCRayN_dir_x(ray, 1, 0), RTCRayN_dir_y(ray, 1, 0),
-                    RTCRayN_dir_z(ray, 1, 0), 0.0f, RTCRayN_tfar(ray, 1, 0), 0xFFFFFFFFu, RTCRayN_id(ray, 1, 0), 0u};
+    rh.ray = RTCRay{RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                    RTCRayN_tnear(ray, N, i), RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i),
+                    RTCRayN_dir_z(ray, N, i), 0.0f, RTCRayN_tfar(ray, N, i), 0xFFFFFFFFu, RTCRayN_id(ray, N, i), 0u};
     rh.hit.geomID = RTC_INVALID_GEOMETRY_ID;
     rh.hit.instID[0] = RTC_INVALID_GEOMETRY_ID;
     A.rtcIntersect1(L->scene, &rh, &args);
-    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) return;
-    RTCRayN_tfar(ray, 1, 0) = rh.ray.tfar;
-    RTCHitN_Ng_x(hit, 1, 0) = rh.hit.Ng_x; RTCHitN_Ng_y(hit, 1, 0) = rh.hit.Ng_y; RTCHitN_Ng_z(hit, 1, 0) = rh.hit.Ng_z;
-    RTCHitN_u(hit, 1, 0) = rh.hit.u; RTCHitN_v(hit, 1, 0) = rh.hit.v;
-    RTCHitN_primID(hit, 1, 0) = rh.hit.primID;
-    RTCHitN_geomID(hit, 1, 0) = a->geomID;
-    RTCHitN_instID(hit, 1, 0, 0) = gid;
-    RTCHitN_instPrimID(hit, 1, 0, 0) = ip;
-    unsigned rid = RTCRayN_id(ray, 1, 0);
-    if (ctx->out_level) { ctx->out_level[rid] = static_cast<int16_t>(lv); ctx->out_view[rid] = -1; }
-    return;
+    if (rh.hit.geomID == RTC_INVALID_GEOMETRY_ID) continue;
+    RTCRayN_tfar(ray, N, i) = rh.ray.tfar;
+    RTCHitN_Ng_x(hit, N, i) = rh.hit.Ng_x; RTCHitN_Ng_y(hit, N, i) = rh.hit.Ng_y; RTCHitN_Ng_z(hit, N, i) = rh.hit.Ng_z;
+    RTCHitN_u(hit, N, i) = rh.hit.u; RTCHitN_v(hit, N, i) = rh.hit.v;
+    RTCHitN_primID(hit, N, i) = rh.hit.primID;
+    RTCHitN_geomID(hit, N, i) = a->geomID;
+    RTCHitN_instID(hit, N, i, 0) = gid;
+    RTCHitN_instPrimID(hit, N, i, 0) = ip;
+   }
+   return;
   }
   // A packet: all its lanes are inside this one instance, so they share the level; trace them together.
   alignas(64) RTCRayHit16 rh;
@@ -405,8 +414,6 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
     RTCHitN_geomID(hit, N, i) = a->geomID;
     RTCHitN_instID(hit, N, i, 0) = gid;
     RTCHitN_instPrimID(hit, N, i, 0) = ip;
-    unsigned rid = rh.ray.id[i];
-    if (ctx->out_level) { ctx->out_level[rid] = static_cast<int16_t>(lv); ctx->out_view[rid] = -1; }
   }
 }
 
@@ -489,10 +496,13 @@ inline Prepared prepare(const Scene* s, const double* o_world, const double* d, 
   p.shift = 0.0;
   double o[3] = {o_world[0] - s->origin[0], o_world[1] - s->origin[1], o_world[2] - s->origin[2]};
   if (!(tmax > 0.0)) return p;
-  bool inside = o[0] >= s->lo[0] && o[0] <= s->hi[0] && o[1] >= s->lo[1] && o[1] <= s->hi[1] &&
-                o[2] >= s->lo[2] && o[2] <= s->hi[2];
+  // Near the box (within its own size of it) float32 origins are as precise as the scene's own
+  // coordinates: no clipping.  Farther, the ray is advanced to the box first.
+  bool near = o[0] >= s->near_lo[0] && o[0] <= s->near_hi[0] && o[1] >= s->near_lo[1] &&
+              o[1] <= s->near_hi[1] && o[2] >= s->near_lo[2] && o[2] <= s->near_hi[2];
+  bool inside = near;
   double a = 0.0, b = tmax;
-  if (!inside) {  // clip to the box: the part [a, b] of the ray inside it
+  if (!near) {  // clip to the box: the part [a, b] of the ray inside it
     for (int k = 0; k < 3; ++k) {
       if (d[k] == 0.0) {
         if (o[k] < s->lo[k] || o[k] > s->hi[k]) return p;
@@ -611,9 +621,11 @@ inline void miss(const Out& o, size_t j) {
   o.inst[j] = -1;
   o.level[j] = -1;
   o.tri[j] = -1;
-  o.u[j] = 0.0f;
-  o.v[j] = 0.0f;
-  o.ng[3 * j] = o.ng[3 * j + 1] = o.ng[3 * j + 2] = 0.0f;
+  if (o.u) {
+    o.u[j] = 0.0f;
+    o.v[j] = 0.0f;
+    o.ng[3 * j] = o.ng[3 * j + 1] = o.ng[3 * j + 2] = 0.0f;
+  }
   o.view[j] = -1;
   o.terrain[j] = 0;
 }
@@ -645,7 +657,7 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
         double o[3], d[3], tm;
         get_ray(b, j, o, d, &tm);
         p = prepare(s, o, d, tm);
-        if (b.cam) {  // camera rays: the caller gets them back
+        if (b.out.ray_o) {  // camera rays: the caller gets them back (for attributes)
           for (int k = 0; k < 3; ++k) { b.out.ray_o[3 * j + k] = o[k]; b.out.ray_d[3 * j + k] = d[k]; }
         }
       }
@@ -671,11 +683,13 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
         continue;
       }
       b.out.t[j] = shift[i] + static_cast<double>(rh.ray.tfar[i]);
-      b.out.u[j] = rh.hit.u[i];
-      b.out.v[j] = rh.hit.v[i];
-      b.out.ng[3 * j] = rh.hit.Ng_x[i];
-      b.out.ng[3 * j + 1] = rh.hit.Ng_y[i];
-      b.out.ng[3 * j + 2] = rh.hit.Ng_z[i];
+      if (b.out.u) {  // attributes wanted: where on the triangle, and its normal
+        b.out.u[j] = rh.hit.u[i];
+        b.out.v[j] = rh.hit.v[i];
+        b.out.ng[3 * j] = rh.hit.Ng_x[i];
+        b.out.ng[3 * j + 1] = rh.hit.Ng_y[i];
+        b.out.ng[3 * j + 2] = rh.hit.Ng_z[i];
+      }
       if (rh.hit.instID[0][i] == RTC_INVALID_GEOMETRY_ID) {  // the terrain (the only non-instance)
         b.out.terrain[j] = 1;
         b.out.group[j] = -1;
@@ -683,11 +697,16 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
         b.out.tri[j] = rh.hit.primID[i];
         b.out.level[j] = -1;
         b.out.view[j] = -1;
-      } else {  // level and view were written by the proxy callback of this (closest) hit
+      } else {  // the instance's level now; a card's view was written by the callback of this hit
+        const unsigned gid = rh.hit.instID[0][i], ip = rh.hit.instPrimID[0][i];
+        const Group* g = s->groups[gid];
+        const int16_t lv = g->level[ip];
         b.out.terrain[j] = 0;
-        b.out.group[j] = static_cast<int32_t>(rh.hit.instID[0][i]);
-        b.out.inst[j] = rh.hit.instPrimID[0][i];
+        b.out.group[j] = static_cast<int32_t>(gid);
+        b.out.inst[j] = ip;
         b.out.tri[j] = rh.hit.primID[i];
+        b.out.level[j] = lv;
+        if (lv < g->pack->n_levels) b.out.view[j] = -1;
       }
     }
   }
@@ -807,7 +826,12 @@ INL_EXPORT void* inl_scene_new(void* dev, const double* origin, const double* lo
   s->top = new_scene(d);
   // Built once (levels change without a rebuild): the best build quality pays for itself in every ray.
   if (s->top) d->api.rtcSetSceneBuildQuality(s->top, RTC_BUILD_QUALITY_HIGH);
-  for (int k = 0; k < 3; ++k) { s->origin[k] = origin[k]; s->lo[k] = lo[k]; s->hi[k] = hi[k]; }
+  double size = 0.0;
+  for (int k = 0; k < 3; ++k) {
+    s->origin[k] = origin[k]; s->lo[k] = lo[k]; s->hi[k] = hi[k];
+    size = std::max(size, hi[k] - lo[k]);
+  }
+  for (int k = 0; k < 3; ++k) { s->near_lo[k] = lo[k] - size; s->near_hi[k] = hi[k] + size; }
   if (!s->top || check(d, "rtcNewScene") != 0) { delete s; return nullptr; }
   return s;
 }
@@ -962,6 +986,7 @@ INL_EXPORT int inl_level_release(void* scene, int pack, int level) {
   if (!L) return 0;
   for (Group* g : s->groups) {
     if (g->pack != p) continue;
+    if (g->instanced == L->scene) return fail("the level is still instanced");
     for (int16_t x : g->level)
       if (x == level) return fail("the level is still in use");
   }
@@ -992,6 +1017,7 @@ INL_EXPORT int inl_group_new(void* scene, int pack, size_t n, const float* xfm, 
   std::memcpy(g->xfm.data(), xfm, 48 * n);
   g->ia = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_INSTANCE_ARRAY);
   A.rtcSetGeometryInstancedScene(g->ia, g->pack->proxy);
+  g->instanced = g->pack->proxy;
   A.rtcSetSharedGeometryBuffer(g->ia, RTC_BUFFER_TYPE_TRANSFORM, 0, RTC_FORMAT_FLOAT3X4_COLUMN_MAJOR, g->xfm.data(),
                                0, 48, n);
   A.rtcCommitGeometry(g->ia);
@@ -1003,18 +1029,39 @@ INL_EXPORT int inl_group_new(void* scene, int pack, size_t n, const float* xfm, 
 }
 
 // Set every level of group ``group`` at once: ``levels`` (n,) int16 in -1 .. L (L = the imposter).
-INL_EXPORT int inl_group_set_levels(void* scene, int group, const int16_t* levels) {
+// When every instance then has the same mesh level, the group's instance array instances that level's
+// scene directly (Embree's own instancing: no callback per instance a ray enters); otherwise the pack's
+// proxy, whose callback reads each instance's level.  Switching between the two re-commits the top
+// level (``*top_changed`` = 1); a level change within the proxy's regime rebuilds nothing.
+INL_EXPORT int inl_group_set_levels(void* scene, int group, const int16_t* levels, int* top_changed) {
   Scene* s = static_cast<Scene*>(scene);
   if (group < 0 || group >= static_cast<int>(s->groups.size())) return fail("no such group");
   Group* g = s->groups[group];
   const Pack* p = g->pack;
+  bool uniform = g->n > 0;
   for (uint32_t i = 0; i < g->n; ++i) {
     int l = levels[i];
     if (l < -1 || l > p->n_levels || (l == p->n_levels && !p->has_imp))
       return fail("a level out of range for the pack");
     if (l >= 0 && l < p->n_levels && p->levels[l] == nullptr) return fail("a level that is not built");
+    if (l != levels[0]) uniform = false;
   }
   std::memcpy(g->level.data(), levels, 2 * static_cast<size_t>(g->n));
+  *top_changed = 0;
+  if (!g->ia) return 0;
+  RTCScene want = p->proxy;
+  const char* proxy_only = getenv("INSTLOD_NATIVE_PROXY_ONLY");  // diagnostics: the proxy always
+  if (uniform && levels[0] >= 0 && levels[0] < p->n_levels && !(proxy_only && proxy_only[0] == '1'))
+    want = p->levels[levels[0]]->scene;
+  if (want != g->instanced) {
+    const EmbreeApi& A = s->dev->api;
+    A.rtcSetGeometryInstancedScene(g->ia, want);
+    A.rtcCommitGeometry(g->ia);
+    g->instanced = want;
+    s->dirty = true;
+    *top_changed = 1;
+    return check(s->dev, "switching a group's instancing");
+  }
   return 0;
 }
 
