@@ -366,7 +366,9 @@ def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParam
 
 
 def _clip_known(cur, lo, hi, raw, n_levels, cur_imp):
-    known = (cur >= 0) & (cur < n_levels)
+    # The imposter (``n_levels``) is the level beyond the last mesh level: an instance leaving it
+    # clips down to ``hi``, the coarsest mesh level whose widened interval holds it.
+    known = (cur >= 0) & (cur <= n_levels)
     return np.where(known, np.clip(cur, lo, hi), raw).astype(np.int16, copy=False)
 
 
