@@ -13,6 +13,8 @@ ERRORS = np.array([0.0, 0.125, 0.5, 2.0])  # object units, levels 0..3
 RADIUS = 1.0
 PERSP = ViewParams(np.zeros(3), height_px=1000, fov_y_deg=90.0)
 NO_IMPOSTER = PackLevels(ERRORS, RADIUS, has_imposter=False)
+#: Pixels per unit at unit distance of PERSP, from the formula H / (2 tan(fov_y / 2)) (not the module's).
+K = 1000 / (2.0 * math.tan(math.radians(90.0) / 2.0))
 WITH_IMPOSTER = PackLevels(ERRORS, RADIUS, has_imposter=True)
 
 
@@ -20,6 +22,12 @@ def levels(d, pack=NO_IMPOSTER, view=PERSP, current=None, scale=1.0, **kw):
     d = np.atleast_1d(np.asarray(d, dtype=np.float64))
     cur = None if current is None else np.broadcast_to(np.asarray(current), d.shape)
     return select_levels(d, scale, pack, view, LodSettings(**kw), cur).tolist()
+
+
+def test_focal_length_is_the_formulas():
+    assert focal_px(1000, 90.0) == pytest.approx(500.0, rel=1e-15)
+    assert focal_px(360, 60.0) == pytest.approx(180.0 * math.sqrt(3.0), rel=1e-15)
+    assert focal_px(1080, 30.0) == pytest.approx(1080 / (2 * (2 - math.sqrt(3.0))), rel=1e-14)  # tan 15 deg
 
 
 def test_distance_levels_are_rtxpys_compute_lod_level():
@@ -42,7 +50,7 @@ def test_distance_mode_clamps_to_the_packs_last_level():
 
 def boundary(level, error_px=1.0, scale=1.0):
     """Distance (to the bounding-sphere centre) at which ``level``'s error projects to ``error_px``."""
-    return scale * (RADIUS + (ERRORS[level] / error_px) * focal_px(1000, 90.0))
+    return scale * (RADIUS + (ERRORS[level] / error_px) * K)
 
 
 @pytest.mark.parametrize("level", [1, 2, 3])
@@ -87,7 +95,7 @@ def test_instance_scale_multiplies_the_error():
 
 
 def test_imposter_when_the_projected_diameter_falls_below_imposter_px():
-    k = focal_px(1000, 90.0)
+    k = K
     d = 2 * RADIUS * k / 0.5  # the sphere's diameter projects to exactly 0.5 px here (past LOD3's 1001)
     assert 2 * RADIUS * k / d == pytest.approx(0.5)
     assert levels([d * BELOW, d, d * ABOVE], pack=WITH_IMPOSTER, imposter_px=0.5) == [3, 3, 4]  # 4 = imposter
@@ -129,7 +137,7 @@ def test_a_camera_jittering_inside_the_hysteresis_band_changes_nothing(mode):
 
 
 def test_hysteresis_band_around_the_imposter_switch():
-    k = focal_px(1000, 90.0)
+    k = K
     d = 2 * RADIUS * k / 16.0
     assert levels(d * 1.05, pack=WITH_IMPOSTER, current=0) == [0]   # not yet past the band
     assert levels(d * 1.11, pack=WITH_IMPOSTER, current=0) == [4]
