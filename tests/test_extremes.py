@@ -32,7 +32,7 @@ from instlod.runtime.pack import load_pack
 from instlod.runtime.scene import Scene
 
 #: Everything moved this far for the "same image as at the origin" check (world units).
-FAR = np.array([1e7, -1e7, 0.0])
+FAR = np.array([1e7 + 0.37, -1e7 - 0.61, 0.29])  # float32 cannot hold these (spacing 1 at 1e7)
 #: Depth tolerance of that check, relative.
 DEPTH_RTOL = 1e-5
 #: Colour tolerance (linear RGB) of that check.
@@ -205,7 +205,7 @@ def test_scene_offsets_up_to_1e7_give_the_same_image(packs, offset):
     pos = np.concatenate([[[2.0, 2.0, 0.0]], row_of_masts([9.0, 20.0, 45.0, 120.0, 400.0])])
     cam = eye()
     base = build(packs["mast"], pos).render(cam, lod=LOD)
-    off = np.array([offset, -offset, offset / 10.0])
+    off = np.array([offset, -offset, offset / 10.0]) + [0.37, -0.61, 0.29]
     sc = build(packs["mast"], pos, offset=off)
     r = sc.render(moved(cam, off), lod=LOD)
     assert_finite(r)

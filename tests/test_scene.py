@@ -76,7 +76,7 @@ def frame(sc, cam, **kw):
 @pytest.mark.parametrize("arrangement", ["combined", "flat", "instanced"])
 def test_a_scene_1e7_from_the_origin_gives_the_same_image(box, arrangement):
     results = []
-    for offset in ((0.0, 0.0, 0.0), (1e7, -1e7, 5e6)):
+    for offset in ((0.0, 0.0, 0.0), (1e7 + 0.37, -1e7 - 0.61, 5e6 + 0.29)):  # not float32-representable
         sc = Scene(arrangement=arrangement, chunk_instances=8, deep_min_triangles=1)
         sc.add_group(box, grid_positions(offset=offset), yaw_deg=np.arange(36) * 10.0)
         cam = Camera.look_at(np.array([-4.0, -5.0, 6.0]) + offset, np.array([8.0, 8.0, 0.0]) + offset,

@@ -56,7 +56,7 @@ def test_a_ray_through_a_transparent_texel_continues_behind_the_card(tmp_path):
 
 def test_alpha_continuation_is_as_robust_1e7_from_the_origin(tmp_path):
     near = card_scene(tmp_path, stripes(), name="a")
-    far = card_scene(tmp_path, stripes(), offset=(1e7, 1e7, 1e6), name="b")
+    far = card_scene(tmp_path, stripes(), offset=(1e7 + 0.37, 1e7 - 0.61, 1e6 + 0.29), name="b")
     xs = np.linspace(-0.85, 0.85, 41)
     hits = []
     for sc, _, off in (near, far):
