@@ -327,9 +327,9 @@ class Material:
         if self.texture_blob is None:
             return None
         tex = self._reader.get(self.texture_blob)
-        if tex.dtype != np.uint8 or tex.ndim != 3 or tex.shape[2] != 4:
-            raise _fail(self._reader.path, f"material {self.name!r}: texture must be (H, W, 4) uint8, "
-                                           f"found {tex.shape} {tex.dtype}")
+        if tex.dtype != np.uint8 or tex.ndim != 3 or tex.shape[2] != 4 or tex.shape[0] < 1 or tex.shape[1] < 1:
+            raise _fail(self._reader.path, f"material {self.name!r}: texture must be (H, W, 4) uint8 with "
+                                           f"H, W >= 1, found {tex.shape} {tex.dtype}")
         return tex
 
 
@@ -396,6 +396,8 @@ class Level:
                 if a.dtype != np.float32 or a.shape != (self.vertices, width):
                     raise _fail(path, f"level {self.index}: {key} must be ({self.vertices}, {width}) "
                                       f"float32, found {a.shape} {a.dtype}")
+                if not np.isfinite(a).all():  # texel lookups index with the UVs
+                    raise _fail(path, f"level {self.index}: {key} are not all finite")
         self._checked = True
 
     @property
