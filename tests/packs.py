@@ -94,16 +94,17 @@ def box_pack(path: Path, n_levels: int = 3, errors=None, imposter: bool = False)
     return make_pack(path, levels, errors=errors, imposter=imp)
 
 
-def box_scene_file(folder: Path, *, imposter: bool = True) -> Path:
+def box_scene_file(folder: Path, *, imposter: bool = True, heights=None) -> Path:
     """``folder/scene.json``: 25 boxes of ``folder/box.lodpack`` (2 levels, errors 0 and 0.05, an
-    imposter) on a 5 x 5 grid 3 units apart on flat terrain, two more scaled and turned, a 48 x 32
+    imposter) on a 5 x 5 grid 3 units apart standing on the terrain (``heights``, (6, 6) samples 5
+    units apart from (-10, -10); default flat at 0), two more scaled and turned at z = 0, a 48 x 32
     perspective camera looking across them; the positions and heights as ``.npy`` files beside it."""
     import json  # noqa: PLC0415
 
     box_pack(folder / "box.lodpack", n_levels=2, errors=[0.0, 0.05], imposter=imposter)
     x, y = np.meshgrid(np.arange(5) * 3.0, np.arange(5) * 3.0)
     np.save(folder / "pos.npy", np.column_stack([x.ravel(), y.ravel(), np.zeros(25)]))
-    np.save(folder / "heights.npy", np.zeros((6, 6)))
+    np.save(folder / "heights.npy", np.zeros((6, 6)) if heights is None else np.asarray(heights, float))
     doc = {"up": "+Z", "packs": {"box": "box.lodpack"},
            "instances": [{"pack": "box", "positions_file": "pos.npy", "yaw_deg": 30.0, "on_terrain": True},
                          {"pack": "box", "positions": [[40.0, 40.0, 0.0], [-30.0, 5.0, 0.0]],

@@ -228,7 +228,7 @@ def _crashing_bake(src, out, settings):
 
 def _hanging_bake(src, out, settings):
     if "hang" in Path(src).name:
-        time.sleep(60)
+        time.sleep(3600)
     return bake_file(src, out, settings)
 
 
@@ -262,12 +262,14 @@ def test_a_crashing_worker_fails_only_its_asset(tmp_path):
 def test_a_bake_past_its_timeout_is_stopped_and_fails(tmp_path):
     write_obj(tmp_path / "hang.obj")
     write_obj(tmp_path / "fine.obj")
+    # The timeout is generous for the fine asset (a ~1 s bake) on a loaded machine; the hanging one
+    # sleeps far longer than the batch takes, so only the timeout can have stopped it.
     t = time.perf_counter()
-    r = run_batch([tmp_path], tmp_path / "out", SETTINGS, jobs=2, timeout_s=3,
+    r = run_batch([tmp_path], tmp_path / "out", SETTINGS, jobs=2, timeout_s=15,
                   bake_fn=f"{__name__}:_hanging_bake", **quiet())
-    assert time.perf_counter() - t < 30
+    assert time.perf_counter() - t < 600
     assert statuses(r) == {"hang.obj": "failed", "fine.obj": "ok"}
-    assert "took longer than 3 s" in r.failed[0].error
+    assert "took longer than 15 s" in r.failed[0].error
 
 
 def test_an_internal_error_keeps_its_traceback(tmp_path):

@@ -10,6 +10,7 @@ import importlib.util
 import os
 import threading
 import time
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,7 @@ def test_fifo_is_refused_without_blocking(tmp_path):
     result = []
     t = threading.Thread(target=lambda: result.append(_refusal(fifo)), daemon=True)
     t.start()
-    t.join(5)
+    t.join(60)  # a refusal takes microseconds; only a blocked open waits this long
     if t.is_alive():  # unblock the reader so the test process can exit, then fail
         with open(fifo, "wb"):
             pass
@@ -144,10 +145,20 @@ def test_fuzzed_pack_is_valid_or_a_pack_format_error(fuzz_base, kind, rng):
     _, data = mc.mutate(base, rng, kind)
     path = folder / "case.lodpack"
     path.write_bytes(data)
-    t = time.perf_counter()
-    outcome = mc.exercise(path)  # raises anything that is not a PackFormatError
+    # Bounded work, measured rather than timed: the memory the reader allocates for a file is a small
+    # multiple of its size (no inflating a bomb, no allocating what a header merely claims), and a
+    # CPU-time ceiling far above the ~3 ms an example takes catches only a runaway (process time, so
+    # other load on the machine does not count).
+    tracemalloc.start()
+    cpu = time.process_time()
+    try:
+        outcome = mc.exercise(path)  # raises anything that is not a PackFormatError
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
     assert outcome in ("valid", "rejected")
-    assert time.perf_counter() - t < 2.0
+    assert peak <= 64 * len(data) + (8 << 20), f"{peak} bytes allocated for a {len(data)}-byte file"
+    assert time.process_time() - cpu < 30.0
     if outcome == "valid":
         pack = load_pack(path)
         _use(pack)

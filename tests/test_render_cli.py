@@ -54,11 +54,43 @@ def test_text_summary_and_lod_colors(scene_dir):
     assert "27 instances" in r.output and "triangles traced" in r.output
 
 
-def test_scene_file_places_instances_on_the_terrain(scene_dir):
-    sf = load_scene_file(scene_dir / "scene.json")
+#: Non-flat, non-planar terrain heights (6 x 6 samples 5 units apart from (-10, -10)): a bowl and a tilt.
+HEIGHTS = np.array([[0.5 * c + 0.3 * (r - 2.5) ** 2 + (1.7 if (r, c) == (3, 2) else 0.0) for c in range(6)]
+                    for r in range(6)])
+
+
+def terrain_height(x, y, heights=HEIGHTS, origin=(-10.0, -10.0), spacing=5.0):
+    """The documented triangulation (docs/scene-file.md, runtime/terrain.py), written out: cell (r, c)
+    split along its diagonal from sample (r, c) to (r + 1, c + 1), linear on each triangle."""
+    fc, fr = (x - origin[0]) / spacing, (y - origin[1]) / spacing
+    c, r = int(np.floor(fc)), int(np.floor(fr))
+    u, v = fc - c, fr - r
+    h00, h01, h10, h11 = heights[r, c], heights[r, c + 1], heights[r + 1, c], heights[r + 1, c + 1]
+    if u >= v:  # (r, c), (r, c + 1), (r + 1, c + 1)
+        return h00 + u * (h01 - h00) + v * (h11 - h01)
+    return h00 + v * (h10 - h00) + u * (h11 - h10)
+
+
+def test_scene_file_places_instances_on_the_terrain(tmp_path):
+    box_scene_file(tmp_path, heights=HEIGHTS)
+    sf = load_scene_file(tmp_path / "scene.json")
     sf.scene.origin  # places them
-    assert np.allclose(sf.scene.groups[0].positions[:, 2], 0.0)
+    xy = sf.scene.groups[0].positions[:, :2]
+    want = np.array([terrain_height(x, y) for x, y in xy])
+    assert np.ptp(want) > 2.0  # not flat
+    np.testing.assert_allclose(sf.scene.groups[0].positions[:, 2], want, atol=1e-5)
+    np.testing.assert_array_equal(sf.scene.groups[1].positions[:, 2], [0.0, 0.0])  # on_terrain false
     assert sf.camera.width == 48 and sf.lod.error_px == 1.0
+    # The boxes (1 unit tall) stand on the traced ground: a ray down onto each meets its top at h + 1.
+    o = np.column_stack([xy, np.full(len(xy), 50.0)])
+    h = sf.scene.trace(o, np.tile([0.0, 0.0, -1.0], (len(o), 1)))
+    assert (h.instance == np.arange(25)).all()
+    np.testing.assert_allclose(h.distance, 50.0 - (want + 1.0), atol=1e-4)
+    # Beside them, the ray meets the terrain itself at its height.
+    o = np.column_stack([xy + 1.4, np.full(len(xy), 50.0)])
+    h = sf.scene.trace(o, np.tile([0.0, 0.0, -1.0], (len(o), 1)))
+    assert h.terrain.all()
+    np.testing.assert_allclose(h.distance, 50.0 - np.array([terrain_height(x, y) for x, y in xy + 1.4]), atol=1e-4)
 
 
 @pytest.mark.parametrize("edit, message", [
