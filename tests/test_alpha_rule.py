@@ -77,6 +77,38 @@ def test_blend_keeps_a_hit_exactly_when_its_hash_is_below_alpha():
             != keep).any()
 
 
+def _splitmix_reference(*keys: int) -> float:
+    """hash_uniform in plain Python integers (runtime/hashes.py; the compiled tracer computes the same
+    function bit for bit): per key ``h = (h ^ k) * C1; h ^= h >> 31``, then the splitmix64 finaliser,
+    the top 53 bits as a fraction."""
+    mask = (1 << 64) - 1
+    c1, c2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
+    h = 0x9E3779B97F4A7C15
+    for k in keys:
+        h = ((h ^ (k & mask)) * c1) & mask
+        h ^= h >> 31
+    h ^= h >> 30
+    h = (h * c1) & mask
+    h ^= h >> 27
+    h = (h * c2) & mask
+    h ^= h >> 31
+    return (h >> 11) / float(1 << 53)
+
+
+def test_the_coverage_hash_is_pinned_bit_for_bit():
+    """Every tracer draws its coverage decisions from this function: a change of it changes every
+    stochastic image, so it is pinned to its definition and to stored values."""
+    seeds, inst, prim = [0, 1, 2, 12345, 2 ** 40], [0, 0, 7, 3, 99], [0, 5, CARD_KEY, 17, 2 ** 31]
+    got = hash_uniform(np.array(seeds, np.uint64), np.array(inst), np.array(prim)).tolist()
+    assert got == [_splitmix_reference(*k) for k in zip(seeds, inst, prim)]
+    assert got == [0.6462888214224575, 0.12474080275340704, 0.24319357264295471, 0.22264380295992214,
+                   0.11314598244023966]
+    rng = np.random.default_rng(11)
+    keys = rng.integers(0, 2 ** 62, (200, 3), dtype=np.int64)
+    np.testing.assert_array_equal(hash_uniform(keys[:, 0], keys[:, 1], keys[:, 2]),
+                                  [_splitmix_reference(*map(int, k)) for k in keys])
+
+
 def test_blend_at_alpha_equal_to_the_hash_is_rejected_and_just_above_kept():
     seeds, inst, prim = np.arange(50, dtype=np.uint64), np.arange(50) * 3, np.arange(50) + 9
     u = hash_uniform(seeds, inst, prim)
@@ -201,6 +233,47 @@ def test_mask_keeps_texels_at_or_above_the_cutoff_when_traced(tmp_path, cutoff, 
     assert want_quad.any() and not want_quad.all()
     assert h.instance.tolist() == np.where(want_quad, 1, 0).tolist()
     np.testing.assert_allclose(h.distance, np.where(want_quad, 20.0, 20.0 + WALL_Y - 0.1), atol=1e-4)
+
+
+@pytest.mark.parametrize("shift", [1.0, -1.0, 7.0])
+def test_textures_repeat_outside_the_unit_square(tmp_path, shift):
+    """UVs shifted by whole numbers look up the same texels (repeat wrapping)."""
+    alpha = np.array([[0, 255, 0, 255], [255, 255, 0, 0]], np.uint8)
+    tex = np.full(alpha.shape + (4,), 255, np.uint8)
+    tex[..., 3] = alpha
+    mats = [{"name": "leaf", "base_color_factor": [1, 1, 1, 1], "alpha_mode": "MASK", "alpha_cutoff": 0.5,
+             "double_sided": True, "base_color_texture": "textures/0"}]
+    pack = make_pack(tmp_path / "wrap.lodpack", [(QUAD, QUAD_TRIS, QUAD_UV + np.float32(shift))], errors=[0.0],
+                     materials=mats, textures={"textures/0": tex})
+    h = scene_with(tmp_path, (pack, 0.0)).trace(*rays_through(texel_centres(4, 2)))
+    assert h.instance.tolist() == np.where(alpha.ravel() > 0, 1, 0).tolist()
+    np.testing.assert_allclose(h.uv[h.instance == 1] - shift, texel_uvs(4, 2)[alpha.ravel() > 0], atol=1e-5)
+
+
+def texel_uvs(w, h):
+    j, i = np.divmod(np.arange(w * h), w)
+    return np.column_stack([(i + 0.5) / w, 1.0 - (j + 0.5) / h])
+
+
+def test_each_triangle_uses_its_own_materials_mode_and_cutoff(tmp_path):
+    """Triangle 0 (below the diagonal) MASK with cutoff 0.2, triangle 1 MASK with cutoff 1.0, over one
+    texture of alpha 51 (exactly 0.2): triangle 0 keeps it, triangle 1 cuts it out."""
+    tex = np.full((2, 2, 4), 255, np.uint8)
+    tex[..., 3] = 51
+    mats = [{"name": f"m{c}", "base_color_factor": [1, 1, 1, 1], "alpha_mode": "MASK", "alpha_cutoff": c,
+             "double_sided": True, "base_color_texture": "textures/0"} for c in (0.2, 1.0)]
+    path = tmp_path / "two.lodpack"
+    make_pack(path, [(QUAD, QUAD_TRIS, QUAD_UV)], errors=[0.0], materials=mats, textures={"textures/0": tex})
+    from instlod.runtime.pack import load_pack, write_pack  # noqa: PLC0415 (regroup: one triangle each)
+
+    p = load_pack(path)
+    m = {k: v for k, v in p.manifest.items() if k not in ("format", "version", "blobs")}
+    m["levels"][0]["groups"] = [{"material": 0, "first": 0, "count": 1}, {"material": 1, "first": 1, "count": 1}]
+    write_pack(path, m, {name: np.array(p.blob(name)) for name in p.manifest["blobs"]})
+    sc = scene_with(tmp_path, (load_pack(path), 0.0))
+    h = sc.trace(*rays_through([[0.5, 0.4], [-0.5, 1.6], [0.9, 0.1], [-0.9, 1.9]]))
+    assert h.instance.tolist() == [1, 0, 1, 0]
+    assert h.triangle[[0, 2]].tolist() == [0, 0]
 
 
 def test_mask_multiplies_the_factor_alpha_into_the_texel_alpha(tmp_path):

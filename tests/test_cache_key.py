@@ -50,7 +50,7 @@ def obj_asset(folder: Path) -> Path:
     (folder / "tex").mkdir(exist_ok=True)
     (folder / "a.obj").write_text("mtllib a.mtl b.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl m\nf 1 2 3\n")
     (folder / "a.mtl").write_text("newmtl m\nKd 1 1 1\nmap_Kd tex/kd.png\nmap_d -clamp on tex/d.png\n")
-    (folder / "b.mtl").write_text("newmtl n\nbump tex/bump.png\n")
+    (folder / "b.mtl").write_text("newmtl n\nNs 10\nbump tex/bump.png\n")
     for name, rgb in (("kd", (255, 0, 0)), ("d", (0, 0, 0)), ("bump", (9, 9, 9))):
         (folder / "tex" / f"{name}.png").write_bytes(png(rgb))
     (folder / "notes.txt").write_text("not used")
@@ -135,6 +135,18 @@ def test_the_key_lists_the_source_and_every_dependency_with_its_hash(tmp_path, m
     assert k.nbytes == sum((tmp_path / name).stat().st_size for name in files)
 
 
+def same_size_edit(data: bytes, text: bool) -> bytes:
+    """Other bytes of the same length: the last digit of a text file moved on by one, else the last
+    byte flipped (a key made of sizes or times, not contents, would not change)."""
+    b = bytearray(data)
+    if text:
+        i = max(i for i, c in enumerate(b) if chr(c).isdigit())
+        b[i] = ord(str((int(chr(b[i])) + 1) % 10))
+    else:
+        b[-1] ^= 0xFF
+    return bytes(b)
+
+
 @pytest.mark.parametrize("make, files", [(obj_asset, OBJ_FILES), (gltf_asset, GLTF_FILES)], ids=["obj", "gltf"])
 def test_changing_any_one_file_changes_the_key_and_unrelated_files_do_not(tmp_path, make, files):
     src = make(tmp_path)
@@ -143,12 +155,14 @@ def test_changing_any_one_file_changes_the_key_and_unrelated_files_do_not(tmp_pa
     for name in files:
         path = tmp_path / name
         before = path.read_bytes()
-        path.write_bytes(before + b"\n" if path.suffix in (".obj", ".mtl", ".gltf") else before + b"\0")
-        k = key(src)
-        assert k.key not in seen, name
-        seen.add(k.key)
-        cache.write_record(tmp_path, "a.lodpack", k0, {"size": 0}, source=src.name, levels=[])
-        assert cache.check_hit(tmp_path, "a.lodpack", k)[1] == f"{name} changed"
+        text = path.suffix in (".obj", ".mtl", ".gltf")
+        for after in (before + (b"\n" if text else b"\0"), same_size_edit(before, text)):
+            path.write_bytes(after)
+            k = key(src)
+            assert k.key not in seen, name
+            seen.add(k.key)
+            cache.write_record(tmp_path, "a.lodpack", k0, {"size": 0}, source=src.name, levels=[])
+            assert cache.check_hit(tmp_path, "a.lodpack", k)[1] == f"{name} changed"
         path.write_bytes(before)
         assert key(src).key == k0.key
     (tmp_path / "notes.txt").write_text("edited")
@@ -166,6 +180,17 @@ def test_a_missing_dependency_is_keyed_as_missing_and_creating_it_changes_the_ke
     # An empty file is not a missing one.
     (tmp_path / "tex" / "d.png").write_bytes(b"")
     assert key(src).key != k.key and dict(key(src).files)["tex/d.png"] == hashlib.sha256(b"").hexdigest()
+
+
+def test_a_change_past_the_first_mebibyte_of_a_large_buffer_changes_the_key(tmp_path):
+    src = gltf_asset(tmp_path)
+    big = bytearray(b"\7" * (3 << 20 | 12345))
+    (tmp_path / "geo.bin").write_bytes(bytes(big))
+    k = key(src)
+    big[-1] ^= 1
+    (tmp_path / "geo.bin").write_bytes(bytes(big))
+    k2 = key(src)
+    assert k2.key != k.key and dict(k2.files)["geo.bin"] == hashlib.sha256(bytes(big)).hexdigest()
 
 
 def test_renaming_a_dependency_changes_the_key_even_with_the_same_bytes(tmp_path):
@@ -190,6 +215,13 @@ def test_two_sources_with_the_same_bytes_under_other_names_have_different_keys(t
 # ----------------------------------------------------------------------------------------------
 # Versions, and the documented formula
 # ----------------------------------------------------------------------------------------------
+
+def test_the_toolchain_names_every_library_whose_output_lands_in_a_pack():
+    # numpy (arrays, zlib via Python), pymeshlab (decimation, distances), trimesh (parsing), xatlas
+    # (re-unwrap), OpenImageIO and pillow (textures), pyrender and PyOpenGL (the imposter atlas).
+    assert set(cache.TOOLCHAIN) >= {"numpy", "pymeshlab", "trimesh", "xatlas", "openimageio", "pyrender-maintained",
+                                    "PyOpenGL", "pillow"}
+
 
 @pytest.mark.parametrize("library", cache.TOOLCHAIN)
 def test_each_toolchain_library_enters_the_key(tmp_path, library):

@@ -288,6 +288,16 @@ def test_non_monotone_stored_errors_give_the_coarsest_allowed_level(errors):
             assert level not in got
 
 
+def test_a_level_measured_at_zero_error_is_allowed_everywhere_even_inside_the_sphere():
+    """An error of 0 projects to 0 pixels from any distance, the camera inside the bounding sphere
+    included (where every other level's error is unbounded)."""
+    errors = [0.0, 0.0, 0.5]
+    assert select([0.1, 0.5, RADIUS, RADIUS + 1.0], errors, imposter_px=0) == [1, 1, 1, 1]
+    assert select(RADIUS + 0.5 * K * 1.001, errors, imposter_px=0) == [2]
+    assert select([0.5, 3.0], errors, imposter_px=0, current=0) == [1, 1]
+    assert select([0.5, 3.0], [0.0, 0.125, 0.0], imposter_px=0) == [2, 2]
+
+
 def test_non_monotone_errors_at_their_exact_boundaries():
     errors = [0.0, 0.5, 0.125, 2.0]
     b2 = RADIUS + 0.125 * K  # LOD2 (and with it everything finer) from here
@@ -378,3 +388,55 @@ def test_scene_selection_uses_the_cameras_height_and_fov_and_world_distances(tmp
     want = [expected_error_mode(d, errors, imposter_px=4.0, radius=r, k=k) for d in dist]
     assert got == want
     assert set(got) == {0, 1, 2, 3, 4}
+
+
+def test_scene_selection_measures_from_each_instances_world_bounding_sphere_centre(tmp_path):
+    """A pack whose geometry sits 3 units from its origin (object +X), instances turned and scaled:
+    the distance that counts is to ``p + s R U c`` (the world sphere centre), not to ``p``."""
+    from packs import box_mesh, make_pack  # noqa: PLC0415
+
+    levels = [box_mesh((2.5 - 0.5 * f, 0.0, -0.5 * f), (3.5 + 0.5 * f, 1.0, 0.5 * f)) for f in (1.0, 0.99, 0.98)]
+    pack = make_pack(tmp_path / "off.lodpack", levels, errors=[0.0, 0.1, 0.5])
+    c_obj = pack.center
+    assert c_obj[0] == pytest.approx(3.0)
+    n = 40
+    yaw = np.linspace(0.0, 330.0, n)
+    scale = np.linspace(2.5, 0.5, n)
+    positions = np.column_stack([np.zeros(n), np.geomspace(1.0, 60.0, n), np.zeros(n)])
+    cam = Camera.look_at([0.0, -1.0, 0.5], [0.0, 50.0, 0.5], width=64, height=48, fov_y_deg=50.0)
+    sc = Scene()
+    sc.add_group(pack, positions, yaw_deg=yaw, scale=scale)
+    got = sc.select(cam, LodSettings(error_px=1.0, imposter_px=0.0))[0].tolist()
+    # +Z up: object (x, y, z) -> world (x, -z, y), then the yaw about +Z.
+    world_c = np.array([c_obj[0], -c_obj[2], c_obj[1]])
+    a = np.radians(yaw)
+    rotated = np.column_stack([np.cos(a) * world_c[0] - np.sin(a) * world_c[1],
+                               np.sin(a) * world_c[0] + np.cos(a) * world_c[1], np.full(n, world_c[2])])
+    centres = positions + scale[:, None] * rotated
+    k = k_of(48, 50.0)
+    dist = np.linalg.norm(centres - cam.position, axis=1)
+    errors = [0.0, 0.1, 0.5]
+    want = [expected_error_mode(d / s, errors, radius=pack.radius, k=k) for d, s in zip(dist, scale)]
+    assert got == want
+    at_origin = [expected_error_mode(d / s, errors, radius=pack.radius, k=k)
+                 for d, s in zip(np.linalg.norm(positions - cam.position, axis=1), scale)]
+    assert got != at_origin and set(got) == {0, 1, 2}
+
+
+@pytest.mark.parametrize("h", [0.0, 0.1, 0.25])
+def test_hysteresis_levels_is_one_schmitt_trigger_per_boundary(h):
+    """lod.hysteresis_levels against the reference: clip(current, raw(x / (1 + h)), raw(x / (1 - h)))
+    with raw the count of boundaries at or below x; 'none' (outside 0..K) takes raw(x)."""
+    from instlod.runtime.lod import hysteresis_levels  # noqa: PLC0415
+
+    b = np.array([10.0, 20.0, 20.0, 40.0])
+    rng = np.random.default_rng(4)
+    x = rng.uniform(0.0, 60.0, 3000)
+    cur = rng.integers(-2, 7, 3000)
+    raw = lambda v: int((b <= v).sum())  # noqa: E731
+    want = [min(max(c, raw(v / (1 + h))), raw(v / (1 - h))) if 0 <= c <= b.size else raw(v) for v, c in zip(x, cur)]
+    got = hysteresis_levels(x, b, cur, h).tolist()
+    edges = np.concatenate([b * (1 - h), b, b * (1 + h)])
+    near = np.abs(x[:, None] - edges[None]).min(axis=1) < 1e-9
+    assert [g for g, n in zip(got, near) if not n] == [w for w, n in zip(want, near) if not n]
+    assert hysteresis_levels(x, b, None, h).tolist() == [raw(v) for v in x]

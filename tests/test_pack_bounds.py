@@ -255,6 +255,63 @@ def test_a_blob_ending_exactly_at_the_end_of_the_file_is_read_one_byte_short_is_
     refused(short, "lies beyond the end of the file", "open")
 
 
+def test_a_pack_truncated_after_it_was_opened_is_refused_when_its_blob_is_read(tmp_path):
+    """Opening checks the blob table against the file's size then; a file cut short afterwards (a
+    renderer holding a pack that a bake replaces in place) is refused on first use, even by one byte."""
+    path = write(tmp_path, "p.lodpack", *quad_manifest())
+    data = path.read_bytes()
+    for cut in (1, 40):
+        path.write_bytes(data)
+        pack = load_pack(path)
+        meta = pack.manifest["blobs"]["levels/0/uvs"]  # the last blob of the file
+        end = len(data) - (-meta["nbytes"]) % ALIGN
+        path.write_bytes(data[:end - cut])
+        with pytest.raises(PackFormatError, match=rf"{re.escape(str(path))}: blob 'levels/0/uvs' is truncated"):
+            pack.levels[0].uvs
+
+
+def test_a_bounding_sphere_of_radius_zero_is_read_and_a_negative_one_refused(tmp_path):
+    def radius(r):
+        def edit(m, arrays):
+            m["bounds"]["radius"] = r
+        return edit
+
+    assert load_pack(write(tmp_path, "r0.lodpack", *quad_manifest(extra=radius(0.0)))).radius == 0.0
+    refused(write(tmp_path, "rneg.lodpack", *quad_manifest(extra=radius(-1e-300))),
+            "bounds.radius must be a finite number >= 0", "open")
+
+
+def _with_blob_table_edit(path: Path, name: str, **fields) -> Path:
+    """The pack at ``path`` with blob ``name``'s table entry changed (manifest re-checksummed)."""
+    import hashlib  # noqa: PLC0415
+    import json  # noqa: PLC0415
+
+    data = path.read_bytes()
+    mlen = HEADER.unpack_from(data)[4]
+    m = json.loads(data[HEADER.size:HEADER.size + mlen])
+    region = data[HEADER.size + mlen + (-(HEADER.size + mlen)) % ALIGN:]
+    m["blobs"][name].update(fields)
+    mbytes = json.dumps(m, sort_keys=True, separators=(",", ":")).encode()
+    head = HEADER.pack(b"LODPACK\x00", 1, 1, 0, len(mbytes), hashlib.sha256(mbytes).digest()) + mbytes
+    out = path.with_name(f"{path.stem}-{name.replace('/', '_')}-edit.lodpack")
+    out.write_bytes(head + b"\x00" * ((-len(head)) % ALIGN) + region)
+    return out
+
+
+def test_blob_offsets_and_sizes_may_be_zero_but_not_negative(tmp_path):
+    def empty(m, arrays):
+        arrays["extra/empty"] = np.zeros((0, 3), np.float32)  # 0 bytes, at offset 0 (first by name)
+
+    path = write(tmp_path, "p.lodpack", *quad_manifest(extra=empty))
+    pack = load_pack(path)
+    assert pack.manifest["blobs"]["extra/empty"]["offset"] == 0
+    assert pack.manifest["blobs"]["extra/empty"]["nbytes"] == 0 and pack.blob("extra/empty").shape == (0, 3)
+    use(pack)
+    for key in ("offset", "nbytes", "raw_nbytes"):
+        bad = _with_blob_table_edit(path, "extra/empty", **{key: -1})
+        refused(bad, rf"blob 'extra/empty': {key} must be a non-negative integer, not -1", "open")
+
+
 def test_blob_shapes_of_up_to_4_dimensions_are_accepted(tmp_path):
     def extra_blob(ndim):
         def edit(m, arrays):
@@ -320,6 +377,30 @@ def test_view_indices_run_from_0_to_the_last_view(tmp_path):
             imp.tile_origin(bad)
         with pytest.raises(IndexError, match=rf"view index {bad} out of range \[0, 16\)"):
             imp.basis(bad)
+
+
+def grid_imposter_pack(tmp_path, name, n_elev, n_azim, tile=2):
+    """An imposter of ``n_elev`` x ``n_azim`` views (tiles of ``tile`` texels, all opaque)."""
+    entry, _ = imposter_entry((0.0, 1.0, 0.0), 1.5, np.full((tile, tile), 255, np.uint8))
+    elev = np.linspace(-80.0, 80.0, n_elev).tolist()
+    azim = (np.arange(n_azim) * 360.0 / n_azim).tolist()
+    entry.update(elevations_deg=elev, azimuths_deg=azim, alpha_bounds=[[0, 0, tile, tile]] * (n_elev * n_azim))
+    rows, cols = n_elev * tile, n_azim * tile
+    arrays = {"imposter/albedo": np.full((rows, cols, 4), 255, np.uint8),
+              "imposter/normal": np.full((rows, cols, 3), 128, np.uint8),
+              "imposter/depth": np.zeros((rows, cols), np.float32)}
+    return make_pack(tmp_path / name, [(QUAD, QUAD_TRIS)], errors=[0.0], imposter=(entry, arrays))
+
+
+def test_up_to_16_elevations_and_64_azimuths_are_read(tmp_path):
+    imp = grid_imposter_pack(tmp_path, "max.lodpack", 16, 64).imposter
+    assert imp.n_views == 1024 and imp.albedo.shape == (1024, 2, 2, 4)
+    assert imp.tile_origin(1023) == (30, 126)
+    for n_elev, n_azim in ((17, 8), (2, 65), (0, 8), (2, 0)):
+        pack = grid_imposter_pack(tmp_path, f"bad{n_elev}x{n_azim}.lodpack", n_elev, n_azim)
+        with pytest.raises(PackFormatError, match=rf"imposter: needs 1-16 elevations and 1-64 azimuths, found "
+                                                  rf"{n_elev} and {n_azim}"):
+            pack.imposter
 
 
 def test_elevations_below_89_degrees_are_read_and_89_is_refused(tmp_path):
