@@ -136,6 +136,8 @@ MUTANTS = [
       "e = np.asarray(errors, dtype=np.float64)[:-1] / float(error_px)", "off by one: each level gets the finer one's error"),
     M("S30", "selection", LOD, "known = (cur >= 0) & (cur <= b.size)", "known = (cur >= 0) & (cur < b.size)",
       "hysteresis_levels: the last level without hysteresis"),
+    M("S31", "selection", LOD, "        raw = count_at_or_above(d, b)\n", "        raw = count_at_or_above(x, b)\n",
+      "distance mode divided by the scale"),
 
     # --- the pack reader (runtime/pack.py, runtime/imposter.py) -----------------------------------
     M("P1", "pack", PACK, 'and 0 <= g["material"] < len(mats),', 'and 0 <= g["material"] <= len(mats),',
@@ -187,6 +189,8 @@ MUTANTS = [
     M("P25", "pack", PACK, "if d.unconsumed_tail or not d.eof:", "if False:", "a zlib blob longer than declared"),
     M("P31", "pack", PACK, "if type(v) is not int or v < 0:", "if type(v) is not int or v < -1:",
       "off by one: offset or size -1"),
+    M("P32", "pack", PACK, "if mlen > MAX_MANIFEST_BYTES or HEADER.size + mlen > size:", "if HEADER.size + mlen > size:",
+      "no manifest size limit"),
     M("P26", "pack", PACK, 'b["radius"] >= 0, "bounds.radius', 'b["radius"] > 0, "bounds.radius',
       "< vs <=: radius 0 refused"),
     M("P27", "pack", PACK, 'need(mat["alpha_mode"] in ("OPAQUE", "MASK", "BLEND"),',
@@ -282,6 +286,8 @@ MUTANTS = [
       "every triangle takes material 0's cutoff"),
     M("A21", "alpha", "runtime/hashes.py", "            h = h ^ (h >> np.uint64(31))\n",
       "            h = h ^ (h >> np.uint64(30))\n", "the coverage hash changed (tracers disagree)"),
+    M("A22", "alpha", MAT, "x = np.where(first, x0 + (x1 - x0) * (u + v), x0 + (x1 - x0) * u)",
+      "x = np.where(first, x1 - (x1 - x0) * (u + v), x1 - (x1 - x0) * u)", "card texels mirrored"),
 
     # --- the cache key (bake/cache.py, BakeSettings.to_json) --------------------------------------
     M("K1", "cache", CACHE, '"toolchain": libs, "settings": sj,', '"toolchain": libs,', "settings left out"),
@@ -309,6 +315,11 @@ MUTANTS = [
     M("K23", "cache", CACHE, "    return sorted(out.items())\n", "    return list(out.items())\n", "files not sorted"),
     M("K24", "cache", CACHE, "        for chunk in iter(lambda: f.read(1 << 20), b\"\"):\n            h.update(chunk)\n",
       "        h.update(f.read(1 << 20))\n", "only the first MiB of a file hashed"),
+    M("K25", "cache", CACHE, 'if file_sha256(pack) != ident.get("sha256"):', "if False:",
+      "hit test: a new file of the same size is a hit"),
+    M("K26", "cache", CACHE, "        load_pack(pack)\n", "        pass\n", "hit test: a pack the reader refuses is a hit"),
+    M("K27", "cache", CACHE, 'if st.st_size != ident.get("size"):', 'if st.st_size < ident.get("size"):',
+      "hit test: a grown pack is a hit"),
     *[M(f"K{31 + i}", "cache", PIPE, '        d["ratios"] = list(self.ratios)\n        return d',
         f'        d["ratios"] = list(self.ratios)\n        d.pop("{name}")\n        return d', f"setting {name} left out")
       for i, name in enumerate(["imposter_tile_px", "hull", "reunwrap", "baked_texture_px", "hausdorff_samples",
@@ -357,6 +368,10 @@ MUTANTS = [
       "per-pixel offsets: x from y"),
     M("C22", "camera", CAM, "planes.append(np.concatenate([f, [0.0]]))", "planes.append(np.concatenate([-f, [0.0]]))",
       "near plane facing backwards"),
+    M("C24", "camera", CAM, 'object.__setattr__(self, "up", u / np.linalg.norm(u))', 'object.__setattr__(self, "up", u)',
+      "up not unit"),
+    M("C25", "camera", CAM, "def look_at(cls, position, target, up=(0.0, 0.0, 1.0), **kwargs)",
+      "def look_at(cls, position, target, up=(0.0, 1.0, 0.0), **kwargs)", "look_at's default up +Y"),
     M("C23", "camera", CAM, "n = f * tan + sgn * side", "n = f * tan - sgn * side", "left and right planes swapped"),
 ]
 

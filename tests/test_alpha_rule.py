@@ -364,3 +364,30 @@ def test_rendered_blend_coverage_is_its_alpha(tmp_path):
     n = 16 * 16 * 16
     assert abs(float(r.coverage.mean()) - a) <= binomial_tolerance(a, n)
     assert (r.coverage > 0).mean() > 0.9 and (r.coverage < 1).mean() > 0.9
+
+
+def test_an_imposter_card_shows_its_texels_the_right_way_round(tmp_path):
+    """Views opaque in an L in their top-left corner (as each view's camera sees it: column 0 on the
+    left, row 0 at the top): traced from a camera in front of the card, the L is on the rays' left and
+    up, the texel inside the L's box but outside the L lets rays through to the wall, and so do the
+    other quadrants.  A mirrored or flipped lookup (the card is trimmed to the L's box) swaps texels."""
+    t = 12
+    alpha = np.zeros((t, t), np.uint8)
+    alpha[:6, :2] = 255   # the L's upright
+    alpha[:2, :6] = 255   # its top bar
+    pack = make_pack(tmp_path / "corner.lodpack", [box_mesh()], errors=[0.0],
+                     imposter=imposter_entry((0.0, 0.5, 0.0), 0.9, alpha))
+    sc = scene_with(tmp_path, (pack, 0.0))
+    cam = Camera.look_at([0.0, -20.0, 0.5], [0.0, 0.0, 0.5], width=16, height=16)
+    sc.update(cam, LodSettings(mode="full"))
+    sc.set_levels([np.array([0], np.int16), np.array([1], np.int16)])  # the wall at LOD0, the card
+
+    def world(col, row):  # a texel centre on the card: x along the camera's right, z up (centre z 0.5)
+        return [0.9 * (2 * (col + 0.5) / t - 1), 0.5 + 0.9 * (1 - 2 * (row + 0.5) / t)]
+
+    cells = [(0, 0), (4, 4), (0, 4), (4, 0), (1, 1), (4, 1), (1, 4), (9, 2), (2, 8), (9, 8)]
+    h = sc.trace(*rays_through([world(c, r) for c, r in cells]))
+    want = [1 if alpha[r, c] else 0 for c, r in cells]
+    assert want == [1, 0, 1, 1, 1, 1, 1, 0, 0, 0]
+    assert h.instance.tolist() == want
+    assert h.level[0] == 1  # the imposter of a one-level pack

@@ -248,3 +248,68 @@ def test_the_key_is_the_documented_hash(tmp_path):
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
     assert k.key == hashlib.sha256(text.encode()).hexdigest()
     assert (k.instlod, k.settings, k.toolchain, [list(f) for f in k.files]) == ("7.7.7", s.to_json(), LIBS, files)
+
+
+# ----------------------------------------------------------------------------------------------
+# The hit test: the record's key and the pack it describes
+# ----------------------------------------------------------------------------------------------
+
+def installed(tmp_path, src):
+    """A pack at ``tmp_path/out/a.lodpack`` with the record of ``src``'s key (as a batch leaves them)."""
+    import os  # noqa: PLC0415
+
+    from packs import box_pack  # noqa: PLC0415
+
+    out = tmp_path / "out"
+    out.mkdir()
+    box_pack(out / "a.lodpack", n_levels=1)
+    k = key(src)
+    st = os.stat(out / "a.lodpack")
+    cache.write_record(out, "a.lodpack", k, cache.pack_identity(st, cache.file_sha256(out / "a.lodpack")),
+                       source=src.name, levels=[])
+    return out, k
+
+
+def test_a_hit_needs_the_same_key_and_the_pack_the_record_describes(tmp_path):
+    import os  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+
+    src = obj_asset(tmp_path / "src")
+    out, k = installed(tmp_path, src)
+    assert cache.check_hit(out, "a.lodpack", k) == (True, "", cache.read_record(out, "a.lodpack"))
+    pack = out / "a.lodpack"
+    data = pack.read_bytes()
+    # The same bytes as a new file (a restored or copied folder): still a hit, by content.
+    pack.unlink()
+    pack.write_bytes(data)
+    os.utime(pack, ns=(1, 1))
+    assert cache.check_hit(out, "a.lodpack", k)[:2] == (True, "")
+    # Other bytes of the same size, as a new file: a miss.
+    other = bytearray(data)
+    other[-1] ^= 0xFF
+    pack.unlink()
+    pack.write_bytes(bytes(other))
+    assert cache.check_hit(out, "a.lodpack", k)[:2] == (False, "pack changed since it was baked")
+    # Other sizes, larger or smaller, even with the inode and mtime kept: a miss.
+    for changed in (data + b"\0", data[:-1]):
+        pack.write_bytes(data)
+        st = os.stat(pack)
+        cache.write_record(out, "a.lodpack", k, cache.pack_identity(st, cache.file_sha256(pack)), source="a.obj",
+                           levels=[])
+        with open(pack, "r+b") as f:
+            f.truncate(len(changed))
+            f.seek(0)
+            f.write(changed)
+        os.utime(pack, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert cache.check_hit(out, "a.lodpack", k)[:2] == (False, "pack changed since it was baked")
+    # Recorded as it is now, but not a pack the reader opens: a miss.
+    pack.write_bytes(b"LODPACK\0" + b"\0" * 100)
+    cache.write_record(out, "a.lodpack", k, cache.pack_identity(os.stat(pack), cache.file_sha256(pack)),
+                       source="a.obj", levels=[])
+    hit, reason, _ = cache.check_hit(out, "a.lodpack", k)
+    assert not hit and reason.startswith("pack does not open (")
+    # No pack, no record.
+    pack.unlink()
+    assert cache.check_hit(out, "a.lodpack", k)[:2] == (False, "pack is missing")
+    shutil.rmtree(out / cache.CACHE_DIR)
+    assert cache.check_hit(out, "a.lodpack", k)[:2] == (False, "not baked before")

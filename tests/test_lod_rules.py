@@ -206,6 +206,17 @@ def test_leaving_the_imposter_in_distance_mode_respects_the_mesh_bands():
         assert expected_distance_mode(d, thresholds, 4, imposter_px=ipx, h=h, current=cur) == want
 
 
+@pytest.mark.parametrize("scale", [0.25, 1.0, 3.0])
+def test_distance_mode_compares_the_world_distance_whatever_the_scale(scale):
+    """rtxpy's thresholds are world distances: a scaled instance switches at the same distances (its
+    imposter, a projected size, still depends on the scale)."""
+    thresholds = (100.0, 200.0, 400.0)
+    d = np.array([99.0, 101.0, 199.0, 201.0, 399.0, 401.0])
+    got = select(d / scale, ERRORS, scale=scale, mode="distance", distances=thresholds, imposter_px=0)
+    assert got == [0, 1, 1, 2, 2, 3]
+    assert got == [expected_distance_mode(x, thresholds, 4, scale=scale) for x in d]
+
+
 def test_the_imposter_switch_below_a_mesh_threshold_skips_the_coarse_levels_both_ways():
     """The imposter from q = 500 (LOD3's boundary is at q = 1001): LOD3 never shows; coming back an
     instance gets the level its band allows (LOD2 down to n = 225, then LOD1)."""

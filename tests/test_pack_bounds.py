@@ -312,6 +312,25 @@ def test_blob_offsets_and_sizes_may_be_zero_but_not_negative(tmp_path):
         refused(bad, rf"blob 'extra/empty': {key} must be a non-negative integer, not -1", "open")
 
 
+def test_a_manifest_of_16_mib_is_read_and_one_byte_more_refused(tmp_path):
+    from instlod.runtime.pack import MAX_MANIFEST_BYTES  # noqa: PLC0415
+
+    assert MAX_MANIFEST_BYTES == 16 << 20
+
+    def padded(n):
+        def edit(m, arrays):
+            m["comment"] = "x" * n
+        return edit
+
+    path = write(tmp_path, "p.lodpack", *quad_manifest(extra=padded(0)))
+    base = HEADER.unpack_from(path.read_bytes())[4]
+    exact = write(tmp_path, "exact.lodpack", *quad_manifest(extra=padded(MAX_MANIFEST_BYTES - base)))
+    assert HEADER.unpack_from(exact.read_bytes()[:HEADER.size])[4] == MAX_MANIFEST_BYTES
+    assert len(load_pack(exact).manifest["comment"]) == MAX_MANIFEST_BYTES - base
+    over = write(tmp_path, "over.lodpack", *quad_manifest(extra=padded(MAX_MANIFEST_BYTES - base + 1)))
+    refused(over, rf"manifest length {MAX_MANIFEST_BYTES + 1} does not fit", "open")
+
+
 def test_blob_shapes_of_up_to_4_dimensions_are_accepted(tmp_path):
     def extra_blob(ndim):
         def edit(m, arrays):
