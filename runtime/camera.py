@@ -142,15 +142,16 @@ class Camera:
             ox = col[:, None] + off[:, :, 0]
             oy = row[:, None] + off[:, :, 1]
         t = math.tan(math.radians(self.fov_y_deg) / 2.0) if not self.orthographic else self.half_height
-        x = ((2.0 * ox / w - 1.0) * self.aspect * t).reshape(-1)
-        y = ((1.0 - 2.0 * oy / h) * t).reshape(-1)
+        # Reciprocals, not divisions: the compiled tracer makes the same rays with the same operations.
+        x = ((ox * (2.0 / w) - 1.0) * self.aspect * t).reshape(-1)
+        y = ((1.0 - oy * (2.0 / h)) * t).reshape(-1)
         r, u, f = self.right, self.up, self.forward
         if self.orthographic:
             origins = self.position + x[:, None] * r + y[:, None] * u
             directions = np.broadcast_to(f, origins.shape).copy()
         else:
             directions = f + x[:, None] * r + y[:, None] * u
-            directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+            directions *= 1.0 / np.linalg.norm(directions, axis=1, keepdims=True)
             origins = np.broadcast_to(self.position, directions.shape).copy()
         return origins, directions
 

@@ -18,6 +18,7 @@ import ctypes
 import glob
 import math
 import os
+import sys
 import threading
 import time
 from importlib import machinery
@@ -221,6 +222,25 @@ class _RWLock:
         return _W()
 
 
+class _BufferPool:
+    """Arrays handed out again once their last user dropped them (``sys.getrefcount``: only the pool
+    and the call hold one).  Thread-safe: an array taken is held by its taker, so never handed twice."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def take(self, name: str, shape: tuple, dtype) -> np.ndarray:
+        with self._lock:
+            a = self._arrays.get(name)
+            # 3 = the dict, ``a`` and getrefcount's argument: nobody else holds it (nor a view of it).
+            if a is not None and a.shape == shape and a.dtype == dtype and sys.getrefcount(a) <= 3:
+                return a
+            a = np.empty(shape, dtype)
+            self._arrays[name] = a
+            return a
+
+
 # ----------------------------------------------------------------------------------------------
 # The scene held by the compiled tracer
 # ----------------------------------------------------------------------------------------------
@@ -241,6 +261,16 @@ class NativeScene:
             raise NativeError(f"cannot create a scene: {self.lib.inl_last_error().decode(errors='replace')}")
         self.handle = h
         self.lock = _RWLock()
+        self._pool = _BufferPool()
+
+    def _outputs(self, n: int, attributes: bool) -> RawHits:
+        """Output arrays of a trace of ``n`` rays (those of an earlier call nobody holds any more are
+        reused: fresh arrays of a few MB cost a page fault per 4 KiB, a sizeable part of a frame)."""
+        take = self._pool.take
+        return RawHits(take("t", (n,), np.float64), take("terrain", (n,), np.bool_), take("group", (n,), np.int32),
+                       take("inst", (n,), np.int64), take("level", (n,), np.int16), take("tri", (n,), np.int64),
+                       np.empty(n, np.float32), np.empty(n, np.float32), np.empty((n, 3), np.float32),
+                       np.ones(n, bool) if attributes else np.empty(0, bool), take("view", (n,), np.int16))
 
     def __del__(self):
         h = getattr(self, "handle", None)
@@ -341,14 +371,11 @@ class NativeScene:
         ValueError naming it, nothing traced.  Without ``attributes`` the hits' ``u``, ``v`` and ``ng``
         are not filled."""
         n = o.shape[0]
-        raw = RawHits(np.empty(n), np.empty(n, bool), np.empty(n, np.int32), np.empty(n, np.int64),
-                      np.empty(n, np.int16), np.empty(n, np.int64), np.empty(n, np.float32),
-                      np.empty(n, np.float32), np.empty((n, 3), np.float32), np.ones(n, bool),
-                      np.empty(n, np.int16))
+        raw = self._outputs(n, attributes)
         if n == 0:
             return raw
         oo, dd, tm, sd = _c(o, np.float64), _c(d, np.float64), _c(tmax, np.float64), _c(seeds, np.uint64)
-        terrain = np.empty(n, np.uint8)
+        terrain = raw.terrain  # bool: one byte, 0 or 1, written as uint8
         bad = ctypes.c_int64(-1)
         with self.lock.read():
             st = self.lib.inl_trace(self.handle, n, _ptr(oo, ctypes.c_double), _ptr(dd, ctypes.c_double),
@@ -360,8 +387,8 @@ class NativeScene:
                                     _ptr(raw.view, ctypes.c_int16), _ptr(terrain, ctypes.c_uint8))
         _raise_bad(st, bad)
         _check(self.lib, st, "trace")
-        raw.terrain = terrain.astype(bool)
-        raw.ng_object = ~raw.terrain
+        if attributes:
+            raw.ng_object = ~raw.terrain
         return raw
 
     def trace_camera(self, camera, pixels: np.ndarray, samples: int, jitter_seed: int | None, sample_seeds,
@@ -377,16 +404,13 @@ class NativeScene:
         cam = np.concatenate([camera.position, camera.forward, camera.right, camera.up,
                               [math.tan(math.radians(camera.fov_y_deg) / 2.0) if not camera.orthographic
                                else camera.half_height, camera.aspect]]).astype(np.float64)
-        raw = RawHits(np.empty(n), np.empty(n, bool), np.empty(n, np.int32), np.empty(n, np.int64),
-                      np.empty(n, np.int16), np.empty(n, np.int64), np.empty(n, np.float32),
-                      np.empty(n, np.float32), np.empty((n, 3), np.float32), np.ones(n, bool),
-                      np.empty(n, np.int16))
+        raw = self._outputs(n, attributes)
         o = np.empty((n, 3)) if attributes else None
         d = np.empty((n, 3)) if attributes else None
         if n == 0:
             return raw, o, d
-        seeds = np.empty(n, np.uint64)
-        terrain = np.empty(n, np.uint8)
+        seeds = self._pool.take("seeds", (n,), np.uint64)
+        terrain = raw.terrain
         ss = None if sample_seeds is None else _c(np.asarray(sample_seeds).astype(np.uint64), np.uint64)
         with self.lock.read():
             st = self.lib.inl_trace_camera(
@@ -399,8 +423,8 @@ class NativeScene:
                 _fptr(raw.v, attributes), _fptr(raw.ng, attributes), _ptr(raw.view, ctypes.c_int16),
                 _ptr(terrain, ctypes.c_uint8))
         _check(self.lib, st, "trace a camera")
-        raw.terrain = terrain.astype(bool)
-        raw.ng_object = ~raw.terrain
+        if attributes:
+            raw.ng_object = ~raw.terrain
         return raw, o, d
 
     def occluded(self, o, d, tmax, seeds, threads: int, checked: bool = False) -> np.ndarray:

@@ -126,10 +126,18 @@ struct Level {
 struct Imposter {
   int tile = 0, n_views = 0;
   std::vector<float> views, right, up;  // (V, 3) each
+  std::vector<float> vx, vy, vz;        // the views again, by component (V padded to 4: dot products 4 at a time)
   float center[3] = {0, 0, 0};
   float half = 1.0f, inv_half = 1.0f;
   std::vector<uint8_t> alpha;           // (V, T, T)
 };
+
+// float(b) / 255 for every byte (float32, as runtime/materials.py divides): a table, not a division.
+struct ByteAlpha {
+  float v[256];
+  ByteAlpha() { for (int b = 0; b < 256; ++b) v[b] = static_cast<float>(b) / 255.0f; }
+};
+const ByteAlpha BYTE_ALPHA;
 
 struct Scene;
 
@@ -204,7 +212,7 @@ inline float material_alpha(const Pack* p, const Material& m, float u, float v) 
     if (row > t.h - 1) row = t.h - 1;
     if (col < 0) col = 0;
     if (row < 0) row = 0;
-    a = a * (static_cast<float>(t.alpha[static_cast<size_t>(row) * t.w + col]) / 255.0f);
+    a = a * BYTE_ALPHA.v[t.alpha[static_cast<size_t>(row) * t.w + col]];
   }
   return a;
 }
@@ -253,6 +261,33 @@ struct CardHit {
   int view;
 };
 
+// The baked view nearest the unit direction w: the first of the largest dot products (numpy's argmax, as
+// runtime/imposter.py nearest_view), four views at a time (SSE) without a branch per view.
+inline int nearest_view(const Imposter& im, float wx, float wy, float wz) {
+  const int groups = static_cast<int>(im.vx.size()) / 4;
+  const __m128 x = _mm_set1_ps(wx), y = _mm_set1_ps(wy), z = _mm_set1_ps(wz);
+  __m128 best = _mm_set1_ps(-std::numeric_limits<float>::infinity());
+  __m128 dots[16];
+  for (int gi = 0; gi < groups; ++gi) {
+    __m128 d = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_loadu_ps(&im.vx[4 * gi]), x),
+                                     _mm_mul_ps(_mm_loadu_ps(&im.vy[4 * gi]), y)),
+                          _mm_mul_ps(_mm_loadu_ps(&im.vz[4 * gi]), z));
+    dots[gi] = d;
+    best = _mm_max_ps(best, d);
+  }
+  // The largest value in all lanes, then the first group and lane that hold it.
+  best = _mm_max_ps(best, _mm_shuffle_ps(best, best, _MM_SHUFFLE(2, 3, 0, 1)));
+  best = _mm_max_ps(best, _mm_shuffle_ps(best, best, _MM_SHUFFLE(1, 0, 3, 2)));
+  for (int gi = 0; gi < groups; ++gi) {
+    int m = _mm_movemask_ps(_mm_cmpeq_ps(dots[gi], best));
+    if (m) {
+      int k = 4 * gi + __builtin_ctz(static_cast<unsigned>(m));
+      return k < im.n_views ? k : 0;
+    }
+  }
+  return 0;
+}
+
 // Object-space ray (o, d) against pack p's imposter card: the upright card through the imposter centre
 // facing the ray (normal: the horizontal part of -d, or -d itself within 0.05 of vertical), textured by
 // the baked view nearest to -d; alpha by the rule (seed, instance, CARD_KEY).  Same geometry as the
@@ -276,13 +311,7 @@ inline bool card_intersect(const Pack* p, float ox, float oy, float oz, float dx
   if (!(denom < 0.0f)) return false;
   float t = ((im.center[0] - ox) * nx + (im.center[1] - oy) * ny + (im.center[2] - oz) * nz) / denom;
   if (!(t > tnear && t < tfar)) return false;
-  int best = 0;
-  float bd = -std::numeric_limits<float>::infinity();
-  for (int k = 0; k < im.n_views; ++k) {
-    const float* v = &im.views[3 * k];
-    float dot = v[0] * wx + v[1] * wy + v[2] * wz;
-    if (dot > bd) { bd = dot; best = k; }
-  }
+  const int best = nearest_view(im, wx, wy, wz);
   float qx = ox + t * dx - im.center[0], qy = oy + t * dy - im.center[1], qz = oz + t * dz - im.center[2];
   const float* r = &im.right[3 * best];
   const float* u = &im.up[3 * best];
@@ -292,7 +321,7 @@ inline bool card_intersect(const Pack* p, float ox, float oy, float oz, float dx
   float fc = std::floor((x + 1.0f) * T / 2.0f), fr = std::floor((1.0f - y) * T / 2.0f);
   if (!(fc >= 0.0f && fc < T && fr >= 0.0f && fr < T)) return false;
   size_t col = static_cast<size_t>(fc), row = static_cast<size_t>(fr);
-  float a = static_cast<float>(im.alpha[(static_cast<size_t>(best) * im.tile + row) * im.tile + col]) / 255.0f;
+  float a = BYTE_ALPHA.v[im.alpha[(static_cast<size_t>(best) * im.tile + row) * im.tile + col]];
   if (!(hash_uniform3(seed, static_cast<uint64_t>(instance), CARD_KEY) < static_cast<double>(a))) return false;
   *out = CardHit{t, nx, ny, nz, x, y, best};
   return true;
@@ -489,7 +518,7 @@ struct Prepared {
   double shift;
 };
 
-inline Prepared prepare(const Scene* s, const double* o_world, const double* d, double tmax) {
+__attribute__((always_inline)) inline Prepared prepare(const Scene* s, const double* o_world, const double* d, double tmax) {
   // (o_world: (3,) world origin, d: (3,) unit direction.)
   Prepared p;
   p.live = false;
@@ -535,6 +564,7 @@ struct CameraRays {
   int ortho;
   double t;       // tan(fov_y / 2), or the half height (orthographic)
   double aspect;  // width / height
+  double sx, sy;  // 2 / width, 2 / height
   const int64_t* pixels;  // (P,) flat pixel indices
   int samples;            // S rays per pixel (pixel-major)
   int jitter;             // 0: the pixel centre (S == 1); 1: stratified, jittered
@@ -558,7 +588,7 @@ struct Batch {
 };
 
 // Ray j of a batch: origin (world), unit direction, tmax; camera rays also get their seed written.
-inline void get_ray(const Batch& b, size_t j, double o[3], double d[3], double* tmax) {
+__attribute__((always_inline)) inline void get_ray(const Batch& b, size_t j, double o[3], double d[3], double* tmax) {
   if (!b.cam) {
     for (int k = 0; k < 3; ++k) { o[k] = b.o[3 * j + k]; d[k] = b.d[3 * j + k]; }
     *tmax = b.tmax[j];
@@ -580,16 +610,19 @@ inline void get_ray(const Batch& b, size_t j, double o[3], double d[3], double* 
     return;
   }
   const CameraRays& c = *b.cam;
-  const size_t S = static_cast<size_t>(c.samples);
-  const int64_t px = c.pixels[j / S];
-  const uint64_t k = static_cast<uint64_t>(j % S);
-  const double col = static_cast<double>(px % c.width), row = static_cast<double>(px / c.width);
+  const uint32_t S = static_cast<uint32_t>(c.samples);
+  const uint32_t jj = static_cast<uint32_t>(j);  // < 2^32 rays a call (checked)
+  const uint32_t pi = S == 1 ? jj : jj / S;
+  const uint32_t k = S == 1 ? 0u : jj - pi * S;
+  const uint32_t px = static_cast<uint32_t>(c.pixels[pi]);  // < 2^30 pixels (32768^2)
+  const uint32_t ir = px / static_cast<uint32_t>(c.width);
+  const double col = static_cast<double>(px - ir * static_cast<uint32_t>(c.width)), row = static_cast<double>(ir);
   double ox = 0.5, oy = 0.5;
   if (c.jitter && S > 1) {
     const double gx = std::ceil(std::sqrt(static_cast<double>(S)));
     const double gy = std::ceil(static_cast<double>(S) / gx);
-    const uint64_t igx = static_cast<uint64_t>(gx);
-    const uint64_t p = static_cast<uint64_t>(px);
+    const uint32_t igx = static_cast<uint32_t>(gx);
+    const uint64_t p = px;
     double jx, jy;
     if (c.jitter_seed == 0) {
       jx = hash_uniform3(p, k, 0xA11);
@@ -601,18 +634,23 @@ inline void get_ray(const Batch& b, size_t j, double o[3], double d[3], double* 
     ox = (static_cast<double>(k % igx) + jx) / gx;
     oy = (static_cast<double>(k / igx) + jy) / gy;
   }
-  const double x = (2.0 * (col + ox) / c.width - 1.0) * c.aspect * c.t;
-  const double y = (1.0 - 2.0 * (row + oy) / c.height) * c.t;
+  // Camera.rays' operations, in its order (reciprocals, not divisions, in both).
+  const double x = ((col + ox) * c.sx - 1.0) * c.aspect * c.t;
+  const double y = (1.0 - (row + oy) * c.sy) * c.t;
   if (c.ortho) {
     for (int a = 0; a < 3; ++a) { o[a] = c.pos[a] + x * c.right[a] + y * c.up[a]; d[a] = c.fwd[a]; }
   } else {
-    for (int a = 0; a < 3; ++a) { d[a] = c.fwd[a] + x * c.right[a] + y * c.up[a]; o[a] = c.pos[a]; }
-    const double n = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
-    for (int a = 0; a < 3; ++a) d[a] /= n;
+    const double d0 = c.fwd[0] + x * c.right[0] + y * c.up[0];
+    const double d1 = c.fwd[1] + x * c.right[1] + y * c.up[1];
+    const double d2 = c.fwd[2] + x * c.right[2] + y * c.up[2];
+    const double inv = 1.0 / std::sqrt(d0 * d0 + d1 * d1 + d2 * d2);
+    d[0] = d0 * inv; d[1] = d1 * inv; d[2] = d2 * inv;
+    o[0] = c.pos[0]; o[1] = c.pos[1]; o[2] = c.pos[2];
   }
   *tmax = c.tmax;
   b.seeds[j] = c.sample_seeds ? static_cast<uint64_t>(px) * 1000003ull + c.sample_seeds[k]
                               : static_cast<uint64_t>(px) * S + k;
+  (void)j;
 }
 
 inline void miss(const Out& o, size_t j) {
@@ -912,7 +950,16 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
   Imposter& im = p->imp;
   im.tile = tile;
   im.n_views = n_views;
+  if (n_views > 64) return fail("more than 64 imposter views");  // nearest_view holds 16 groups of 4
   im.views.assign(views, views + 3 * n_views);
+  size_t padded = (static_cast<size_t>(n_views) + 3) / 4 * 4;
+  im.vx.assign(padded, 0.0f);
+  im.vy.assign(padded, 0.0f);
+  im.vz.assign(padded, 0.0f);
+  for (size_t k = 0; k < padded; ++k) {  // padding repeats view 0: it never beats the first copy
+    size_t q = k < static_cast<size_t>(n_views) ? k : 0;
+    im.vx[k] = views[3 * q]; im.vy[k] = views[3 * q + 1]; im.vz[k] = views[3 * q + 2];
+  }
   im.right.assign(right, right + 3 * n_views);
   im.up.assign(up, up + 3 * n_views);
   for (int k = 0; k < 3; ++k) im.center[k] = center[k];
@@ -943,6 +990,9 @@ INL_EXPORT int inl_level_build(void* scene, int pack, int level, const float* po
     if (p->mats[face_mat[t]].test) L->alpha = true;
   }
   L->scene = new_scene(s->dev);
+  // Built once per use and traced by every instance at the level: the best BVH pays (measured: 2,000
+  // masts traced ~8 % faster; the 49,728-triangle tower builds in ~50 ms instead of ~14).
+  s->dev->api.rtcSetSceneBuildQuality(L->scene, RTC_BUILD_QUALITY_HIGH);
   if (nt > 0 && nv > 0) {
     RTCGeometry g = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_TRIANGLE);
     void* vb = A.rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, nv);
@@ -1131,12 +1181,15 @@ INL_EXPORT int inl_trace_camera(void* scene, const double* cam_f64, int width, i
   if (samples < 1 || width < 1 || height < 1) return fail("bad camera or samples");
   size_t n = n_pixels * static_cast<size_t>(samples);
   if (n > 0xFFFFFFFFull) return fail("more than 2^32 rays in one call");
+  if (static_cast<uint64_t>(width) * height > (1ull << 30)) return fail("more than 2^30 pixels");
   CameraRays c;
   for (int k = 0; k < 3; ++k) {
     c.pos[k] = cam_f64[k]; c.fwd[k] = cam_f64[3 + k]; c.right[k] = cam_f64[6 + k]; c.up[k] = cam_f64[9 + k];
   }
   c.t = cam_f64[12];
   c.aspect = cam_f64[13];
+  c.sx = 2.0 / width;
+  c.sy = 2.0 / height;
   c.width = width; c.height = height; c.ortho = ortho;
   c.pixels = pixels; c.samples = samples; c.jitter = jitter; c.jitter_seed = jitter_seed;
   c.sample_seeds = sample_seeds; c.tmax = tmax;
