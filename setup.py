@@ -27,7 +27,7 @@ setup(
         sources=["runtime/native/tracer.cpp", "runtime/native/emb_loader.cpp"],
         depends=["runtime/native/embree4_min.h", "runtime/native/emb_api.h"],
         language="c++",
-        extra_compile_args=["-std=c++17", "-O2", "-ffp-contract=off", "-fvisibility=hidden", "-Wall",
+        extra_compile_args=["-std=c++17", "-O2", "-ffp-contract=off", "-fno-math-errno", "-fvisibility=hidden", "-Wall",
                             "-Wno-unused-parameter", "-Wno-missing-field-initializers"],
         extra_link_args=["-ldl", "-lpthread"],
         optional=True,
