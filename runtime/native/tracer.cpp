@@ -816,62 +816,10 @@ void occluded_range(const Batch& b, size_t begin, size_t end) {
   args.context = &ctx.base;
   alignas(64) RTCRay16 r;
   alignas(64) int valid[16];
-  // A perspective camera near the scene: one origin for every ray, no clipping (the fast path).
-  const CameraRays* cam = b.cam;
-  bool fast = false;
-  float cam_o[3] = {0, 0, 0};
-  if (cam && !cam->ortho && cam->jitter == 0 && cam->samples == 1 && cam->tmax > 0.0) {
-    double o[3] = {cam->pos[0] - s->origin[0], cam->pos[1] - s->origin[1], cam->pos[2] - s->origin[2]};
-    fast = o[0] >= s->near_lo[0] && o[0] <= s->near_hi[0] && o[1] >= s->near_lo[1] && o[1] <= s->near_hi[1] &&
-           o[2] >= s->near_lo[2] && o[2] <= s->near_hi[2];
-    for (int k = 0; k < 3; ++k) cam_o[k] = static_cast<float>(o[k]);
-  }
-  const float cam_tfar = (cam && cam->tmax > 3.0e38) ? std::numeric_limits<float>::infinity()
-                                                     : static_cast<float>(cam ? cam->tmax : 0.0);
   for (size_t base = begin; base < end; base += 16) {
     int any = 0;
     const unsigned m = static_cast<unsigned>(end - base < 16 ? end - base : 16);
-    if (fast) {  // pixel-centre rays, 16 at a time: directions in SoA (vectorised), one shared origin
-      double xs[16], ys[16], d0[16], d1[16], d2[16];
-      for (unsigned i = 0; i < 16; ++i) {
-        const uint32_t px = static_cast<uint32_t>(cam->pixels[base + (i < m ? i : 0)]);
-        const uint32_t ir = px / static_cast<uint32_t>(cam->width);
-        const double col = static_cast<double>(px - ir * static_cast<uint32_t>(cam->width));
-        xs[i] = ((col + 0.5) * cam->sx - 1.0) * cam->aspect * cam->t;
-        ys[i] = (1.0 - (static_cast<double>(ir) + 0.5) * cam->sy) * cam->t;
-      }
-      for (unsigned i = 0; i < 16; ++i) {
-        d0[i] = cam->fwd[0] + xs[i] * cam->right[0] + ys[i] * cam->up[0];
-        d1[i] = cam->fwd[1] + xs[i] * cam->right[1] + ys[i] * cam->up[1];
-        d2[i] = cam->fwd[2] + xs[i] * cam->right[2] + ys[i] * cam->up[2];
-      }
-      for (unsigned i = 0; i < 16; ++i) {
-        const double inv = 1.0 / std::sqrt(d0[i] * d0[i] + d1[i] * d1[i] + d2[i] * d2[i]);
-        d0[i] *= inv; d1[i] *= inv; d2[i] *= inv;
-      }
-      for (unsigned i = 0; i < 16; ++i) {
-        const size_t j = base + i;
-        valid[i] = i < m ? -1 : 0;
-        shift[i] = 0.0;
-        rh.ray.org_x[i] = cam_o[0]; rh.ray.org_y[i] = cam_o[1]; rh.ray.org_z[i] = cam_o[2];
-        rh.ray.dir_x[i] = static_cast<float>(d0[i]); rh.ray.dir_y[i] = static_cast<float>(d1[i]);
-        rh.ray.dir_z[i] = static_cast<float>(d2[i]);
-        rh.ray.tnear[i] = 0.0f; rh.ray.time[i] = 0.0f; rh.ray.tfar[i] = cam_tfar;
-        rh.ray.mask[i] = 0xFFFFFFFFu; rh.ray.id[i] = static_cast<unsigned>(j); rh.ray.flags[i] = 0;
-        rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
-        rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
-        if (i < m) {  // the seed as get_ray makes it (one sample: pixel, or pixel 1000003 + seeds[0])
-          const uint64_t pxi = static_cast<uint64_t>(cam->pixels[base + i]);
-          b.seeds[j] = cam->sample_seeds ? pxi * 1000003ull + cam->sample_seeds[0] : pxi;
-          if (b.out.ray_o) {
-            for (int k = 0; k < 3; ++k) b.out.ray_o[3 * j + k] = cam->pos[k];
-            b.out.ray_d[3 * j] = d0[i]; b.out.ray_d[3 * j + 1] = d1[i]; b.out.ray_d[3 * j + 2] = d2[i];
-          }
-        }
-      }
-      any = m > 0;
-    }
-    for (unsigned i = 0; i < 16 && !fast; ++i) {
+    for (unsigned i = 0; i < 16; ++i) {
       size_t j = base + i;
       Prepared p;
       p.live = false;
