@@ -87,7 +87,7 @@ def _declare(lib) -> None:
         "inl_level_build": (c.c_int, [P, c.c_int, c.c_int, F, c.c_size_t, U32, c.c_size_t, F, U16]),
         "inl_level_release": (c.c_int, [P, c.c_int, c.c_int]),
         "inl_group_new": (c.c_int, [P, c.c_int, c.c_size_t, F, c.c_int64]),
-        "inl_group_set_levels": (c.c_int, [P, c.c_int, I16, c.POINTER(c.c_int)]),
+        "inl_group_set_levels": (c.c_int, [P, c.c_int, I16, c.c_int, c.POINTER(c.c_int)]),
         "inl_terrain": (c.c_int, [P, F, c.c_size_t, U32, c.c_size_t]),
         "inl_commit": (c.c_int, [P]),
         "inl_trace": (c.c_int, [P, c.c_size_t, D, D, D, U64, c.c_int, c.c_int, I64, D, I32, I64, I16, I64, F, F,
@@ -346,11 +346,12 @@ class NativeScene:
             _check(self.lib, -1, "cannot create an instance group")
         return int(gid)
 
-    def set_levels(self, gid: int, levels: np.ndarray) -> bool:
-        """Write a group's levels; True if its instancing switched (the top level needs a commit)."""
+    def set_levels(self, gid: int, levels: np.ndarray, allow_direct: bool) -> bool:
+        """Write a group's levels; True if its instancing switched (the top level needs a commit).
+        ``allow_direct``: a static selection may instance a level directly when all share it."""
         lv = _c(levels, np.int16)
         changed = ctypes.c_int(0)
-        _check(self.lib, self.lib.inl_group_set_levels(self.handle, gid, _ptr(lv, ctypes.c_int16),
+        _check(self.lib, self.lib.inl_group_set_levels(self.handle, gid, _ptr(lv, ctypes.c_int16), int(allow_direct),
                                                        ctypes.byref(changed)), "set levels")
         return bool(changed.value)
 
@@ -491,6 +492,7 @@ class NativeArrangement:
         self.native: NativeScene | None = None
         self._pids: dict[int, int] = {}        # id(pack) -> native pack id
         self._imposters: set[int] = set()      # native pack ids with the imposter attached
+        self._static: dict[int, bool] = {}     # group index -> whether its last selection was static
         self._built: dict[tuple[int, int], int] = {}  # (pid, level) -> built
         self._gids: list[int] = []
         self._snapshot: NativeSnapshot | None = None
@@ -551,13 +553,17 @@ class NativeArrangement:
         changed_total, built = 0, 0
         first = self._snapshot is None
         top = first
+        # Static selections (LOD0 everywhere, or levels imposed) may instance a shared level directly;
+        # camera-driven ones stay on the proxies, so that no update ever rebuilds the top level.
+        static = camera is None or getattr(settings, "mode", None) == "full"
         with ns.lock.write():
             for gi, (g, lv) in enumerate(zip(s.groups, new_levels)):
                 lv = np.asarray(lv, dtype=np.int16)
                 diff = lv != g.level
                 n_changed = int(np.count_nonzero(diff))
-                if n_changed == 0 and not first:
+                if n_changed == 0 and not first and self._static.get(gi) == static:
                     continue
+                self._static[gi] = static
                 pid = self._pids[id(g.pack)]
                 counts = np.bincount(lv.astype(np.int64) + 1, minlength=g.n_levels + 2)[1:]
                 for level in np.flatnonzero(counts[:g.n_levels]):
@@ -568,7 +574,7 @@ class NativeArrangement:
                 if counts[g.n_levels] and pid not in self._imposters:
                     ns.attach_imposter(pid, g.pack.imposter)
                     self._imposters.add(pid)
-                top |= ns.set_levels(self._gids[gi], lv)
+                top |= ns.set_levels(self._gids[gi], lv, static)
                 g.level = lv.copy()
                 self._user_counts[gi] = counts[:g.n_levels + 1].astype(np.int64)
                 changed_total += n_changed

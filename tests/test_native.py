@@ -118,6 +118,27 @@ def test_a_level_change_writes_levels_and_rebuilds_nothing(tmp_path):
     assert h.distance[0] == pytest.approx(5.0 - 0.5 * 0.98, abs=1e-5)  # level 2: the box shrunk by 2 %
 
 
+def test_a_camera_path_never_rebuilds_the_top_level(tmp_path):
+    """Camera-driven selections stay on the proxies even when every instance of a group happens to
+    share one level (near: all LOD0; far: all LOD2; between: mixed), so no update after the
+    first re-commits the top level.  A static selection (mode "full") instances LOD0 directly."""
+    sc, _, _ = grid_scene(tmp_path, "native", levels=3)
+    settings = LodSettings(mode="distance", distances=(30.0, 60.0), imposter_px=0.0)
+    rebuilt, used = [], []
+    for dist in (5.0, 22.0, 45.0, 500.0, 22.0, 5.0):  # all LOD0, mixed, all LOD1, all LOD2, mixed, LOD0
+        cam = Camera.look_at([7.5, -dist, 3.0], [7.5, 7.5, 0.0], width=32, height=24)
+        rebuilt.append(sc.update(cam, settings)["top_rebuilt"])
+        used.append(sorted(set(sc.groups[0].level.tolist())))
+    assert used == [[0], [0, 1], [1], [2], [0, 1], [0]]
+    assert rebuilt == [True, False, False, False, False, False]
+    assert sc.set_levels([np.zeros(36, np.int16)])["top_rebuilt"]  # imposed levels: LOD0 instanced directly
+    back = sc.update(Camera.look_at([7.5, -45.0, 3.0], [7.5, 7.5, 0.0], width=32, height=24), settings)
+    assert back["top_rebuilt"] and back["changed_instances"] > 0  # back on the proxy, once
+    full = sc.update(Camera.look_at([7.5, -5.0, 3.0], [7.5, 7.5, 0.0], width=32, height=24),
+                     LodSettings(mode="full"))
+    assert full["top_rebuilt"]  # a static selection: LOD0 instanced directly
+
+
 @pytest.mark.parametrize("levels", ["uniform", "mixed"])
 def test_direct_and_proxy_instancing_give_the_same_hits(tmp_path, levels, monkeypatch):
     """The two regimes of a group (every instance at one level: Embree instances that level; mixed:

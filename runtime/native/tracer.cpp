@@ -1130,11 +1130,14 @@ INL_EXPORT int inl_group_new(void* scene, int pack, size_t n, const float* xfm, 
 }
 
 // Set every level of group ``group`` at once: ``levels`` (n,) int16 in -1 .. L (L = the imposter).
-// When every instance then has the same mesh level, the group's instance array instances that level's
-// scene directly (Embree's own instancing: no callback per instance a ray enters); otherwise the pack's
-// proxy, whose callback reads each instance's level.  Switching between the two re-commits the top
-// level (``*top_changed`` = 1); a level change within the proxy's regime rebuilds nothing.
-INL_EXPORT int inl_group_set_levels(void* scene, int group, const int16_t* levels, int* top_changed) {
+// With ``allow_direct`` (static selections: LOD0 everywhere, or levels imposed), when every instance
+// then has the same mesh level, the group's instance array instances that level's scene directly
+// (Embree's own instancing: no callback per instance a ray enters); otherwise the pack's proxy, whose
+// callback reads each instance's level.  Switching between the two re-commits the top level
+// (``*top_changed`` = 1); a level change within the proxy's regime rebuilds nothing, so camera-driven
+// selections never switch (they stay on the proxy).
+INL_EXPORT int inl_group_set_levels(void* scene, int group, const int16_t* levels, int allow_direct,
+                                    int* top_changed) {
   Scene* s = static_cast<Scene*>(scene);
   if (group < 0 || group >= static_cast<int>(s->groups.size())) return fail("no such group");
   Group* g = s->groups[group];
@@ -1152,7 +1155,7 @@ INL_EXPORT int inl_group_set_levels(void* scene, int group, const int16_t* level
   if (!g->ia) return 0;
   RTCScene want = p->proxy;
   const char* proxy_only = getenv("INSTLOD_NATIVE_PROXY_ONLY");  // diagnostics: the proxy always
-  if (uniform && levels[0] >= 0 && levels[0] < p->n_levels && !(proxy_only && proxy_only[0] == '1'))
+  if (allow_direct && uniform && levels[0] >= 0 && levels[0] < p->n_levels && !(proxy_only && proxy_only[0] == '1'))
     want = p->levels[levels[0]]->scene;
   if (want != g->instanced) {
     const EmbreeApi& A = s->dev->api;
