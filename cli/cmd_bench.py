@@ -71,7 +71,7 @@ def command(scene_file, budgets, imposters, hysteresis, width, height, samples, 
             step, yaw_deg, threads, arrangement, peers, isolate, out_dir, as_json, quiet, verbose):
     """Measure the accuracy/cost trade of LOD settings on SCENE_FILE along a short camera path."""
     from instlod.harness import report  # noqa: PLC0415
-    from instlod.runtime.errors import OutputError  # noqa: PLC0415
+    from instlod.runtime.errors import OutputError, os_reason  # noqa: PLC0415
 
     rep = options.reporter(quiet, verbose)
     if out_dir:
@@ -88,7 +88,7 @@ def command(scene_file, budgets, imposters, hysteresis, width, height, samples, 
         try:
             written, notes = report.write_outputs(rows, meta, out_dir)
         except OSError as err:
-            raise OutputError(f"{out_dir}: cannot write the report ({err.strerror or err})") from err
+            raise OutputError(f"{out_dir}: cannot write the report ({os_reason(err)})") from err
         for n in notes:
             rep.note(n)
         rep.info("wrote " + ", ".join(str(p) for p in written))

@@ -8,18 +8,21 @@ from instlod.cli import options
 
 @click.command("info", cls=options.Command)
 @click.argument("pack", type=click.Path(dir_okay=False, path_type=str))
+@options.limit
 @options.as_json
-def command(pack: str, as_json: bool):
+def command(pack: str, limits, as_json: bool):
     """Show a pack's format, bounds, levels (triangles, measured error) and imposter."""
+    from instlod.cli.progress import printable  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
-    info = load_pack(pack).info()
+    info = load_pack(pack, limits=limits).info()
     if as_json:
         options.emit_json(info)
         return
     b = info["bounds"]
-    click.echo(f"{info['path']}: {info['format']} {info['version']}, {info['file_bytes'] / 1e6:.2f} MB, "
-               f"from {info['source'].get('name', '?')} ({info['generator']})")
+    # Manifest strings are untrusted: printable() shows control characters as escapes.
+    click.echo(printable(f"{info['path']}: {info['format']} {info['version']}, {info['file_bytes'] / 1e6:.2f} MB, "
+                         f"from {info['source'].get('name', '?')} ({info['generator']})"))
     click.echo(f"bounds: centre ({', '.join(f'{x:.4g}' for x in b['center'])}), radius {b['radius']:.4g}; "
                f"up {info['up_axis']}; {len(info['materials'])} materials")
     click.echo(f"{'level':>5} {'triangles':>10} {'vertices':>10} {'error_max':>11} {'error_rms':>11} "

@@ -16,7 +16,7 @@ import click
 import numpy as np
 
 from instlod.cli import options
-from instlod.runtime.errors import OutputError
+from instlod.runtime.errors import OutputError, os_reason
 
 #: The preview's view: azimuth about +Y from +Z toward +X, elevation above the horizon, degrees.
 PREVIEW_AZIMUTH_DEG = 35.0
@@ -202,8 +202,9 @@ def compose_sheet(pack, level_images: list[np.ndarray], atlases: list[np.ndarray
               help="The contact sheet to write (PNG).")
 @click.option("--size", default=256, show_default=True, type=click.IntRange(32, 2048),
               help="Pixels on a side of each level's render.")
+@options.limit
 @options.verbosity
-def command(pack: str, output: str, size: int, quiet: bool, verbose: int):
+def command(pack: str, output: str, size: int, limits, quiet: bool, verbose: int):
     """Render a contact sheet of PACK: every level from one view with its triangle count, error and the
     on-screen size at which it takes over, and the imposter atlas."""
     import time  # noqa: PLC0415
@@ -215,7 +216,7 @@ def command(pack: str, output: str, size: int, quiet: bool, verbose: int):
     require_bake_extra("preview")
     out = Path(output)
     options.check_writable(out, "contact sheet")
-    p = load_pack(pack)
+    p = load_pack(pack, limits=limits)
     t = time.perf_counter()
     images = render_levels(p, size)
     rep.detail(f"rendered {len(images)} levels at {size} px in {time.perf_counter() - t:.2f} s")
@@ -230,6 +231,6 @@ def command(pack: str, output: str, size: int, quiet: bool, verbose: int):
             tmp.unlink()
         except OSError:
             pass
-        raise OutputError(f"{out}: cannot write the contact sheet ({err.strerror or err})") from err
+        raise OutputError(f"{out}: cannot write the contact sheet ({os_reason(err)})") from err
     click.echo(f"{out}: {sheet.width}x{sheet.height}, {len(p.levels)} levels"
                + ("" if p.imposter is None else f", imposter {p.imposter.n_views} views"))

@@ -89,14 +89,15 @@ def _write(path: Path, pixels, what: str) -> None:
               help="Write coverage.npy, instance.npy, depth.npy (and level.npy) into this folder.")
 @options.arrangement
 @options.threads
+@options.limit
 @options.as_json
 @options.verbosity
-def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, arrangement, threads, as_json,
+def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, arrangement, threads, limits, as_json,
             quiet, verbose):
     """Render SCENE_FILE (see docs/scene-file.md) to an image."""
     import numpy as np  # noqa: PLC0415
 
-    from instlod.runtime.errors import OutputError  # noqa: PLC0415
+    from instlod.runtime.errors import OutputError, os_reason  # noqa: PLC0415
     from instlod.runtime.render import render, sun_direction, to_srgb8  # noqa: PLC0415
     from instlod.runtime.scenefile import load_scene_file  # noqa: PLC0415
 
@@ -108,7 +109,7 @@ def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, ar
     if aov_dir:
         options.check_writable(aov_dir, "folder")
     t = time.perf_counter()
-    sf = load_scene_file(scene_file, arrangement=arrangement, threads=threads)
+    sf = load_scene_file(scene_file, arrangement=arrangement, threads=threads, limits=limits)
     rep.detail(f"scene file: {len(sf.scene.groups)} groups, {sf.scene.n_instances} instances "
                f"({time.perf_counter() - t:.2f} s)")
     opts = dict(sf.render)
@@ -136,7 +137,7 @@ def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, ar
             np.save(d / "depth.npy", res.depth.astype(np.float32))
             np.save(d / "level.npy", res.level.astype(np.int16))
         except OSError as err:
-            raise OutputError(f"{d}: cannot write the AOVs ({err.strerror or err})") from err
+            raise OutputError(f"{d}: cannot write the AOVs ({os_reason(err)})") from err
     figures = {"scene": str(sf.path), "output": str(out), "samples": n,
                "instances": s["instances"], "instances_per_level": s["instances_per_level"],
                "culled": s["culled"], "triangles": s["triangles"], "instanced_triangles": s["instanced_triangles"],

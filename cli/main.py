@@ -19,7 +19,11 @@ class InstlodGroup(click.Group):
         try:
             return super().invoke(ctx)
         except InstlodError as err:
-            click.echo(f"instlod: error: {err}", err=True)
+            from instlod.cli.progress import printable  # noqa: PLC0415
+
+            # One line, whatever the message quotes (a file name or a manifest string can hold
+            # newlines and terminal escape sequences).
+            click.echo(f"instlod: error: {printable(' '.join(str(err).split()))}", err=True)
             sys.exit(err.exit_code)
 
 

@@ -27,6 +27,22 @@ as_json = click.option("--json", "as_json", is_flag=True,
                        help="Print a machine-readable JSON document on stdout (schema in docs/cli.md).")
 
 
+def _limits(ctx, param, value):
+    from instlod.runtime import limits  # noqa: PLC0415
+
+    try:
+        return limits.parse(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err), ctx=ctx, param=param) from None
+
+
+limit = click.option(
+    "--limit", "limits", multiple=True, metavar="NAME=N", callback=_limits,
+    help="Raise (or lower) a limit on what an input may declare, e.g. --limit pixels=1e8 --limit "
+         "pack-bytes=4GiB. Names: pixels, triangles, source-bytes, blob-bytes, pack-bytes, instances, "
+         "terrain-samples (defaults: docs/pipeline.md).")
+
+
 def verbosity(fn):
     """``-q/--quiet`` and ``-v/--verbose`` folded into one ``verbosity``: -1 quiet, 0 normal, 1+ verbose."""
     fn = click.option("-v", "--verbose", "verbose", count=True, help="More progress detail (repeatable).")(fn)
@@ -59,38 +75,19 @@ def emit_json(doc: dict) -> None:
     import json  # noqa: PLC0415
 
     from instlod import __version__  # noqa: PLC0415
+    from instlod.runtime.pack import json_safe  # noqa: PLC0415
 
-    click.echo(json.dumps({"schema_version": SCHEMA_VERSION, "instlod": __version__, **doc}, indent=2,
-                          sort_keys=True))
+    # Valid JSON whatever a manifest held: non-finite numbers are null (and NaN is never written).
+    click.echo(json.dumps(json_safe({"schema_version": SCHEMA_VERSION, "instlod": __version__, **doc}), indent=2,
+                          sort_keys=True, allow_nan=False))
 
 
 def check_writable(path, what: str) -> None:
     """Raise :class:`~instlod.runtime.errors.OutputError` now, before any work, if ``path`` (a file
-    to write, or a folder to create) could not be written: its nearest existing ancestor is not a
-    folder in which a file can be created.  Leaves nothing behind."""
-    import os  # noqa: PLC0415
-    import tempfile  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
+    to write, or a folder to create) could not be written (:func:`instlod.runtime.pack.check_writable`)."""
+    from instlod.runtime.pack import check_writable as check  # noqa: PLC0415
 
-    from instlod.runtime.errors import OutputError  # noqa: PLC0415
-
-    p = Path(path)
-    if p.is_dir() and what != "folder":
-        raise OutputError(f"{p}: cannot write the {what} (it is a folder)")
-    parent = p if what == "folder" else p.parent
-    anc = parent if str(parent) else Path(".")
-    while not anc.exists():
-        if anc.parent == anc:
-            break
-        anc = anc.parent
-    if not anc.is_dir():
-        raise OutputError(f"{p}: cannot write the {what} ({anc} is not a folder)")
-    if not os.access(anc, os.W_OK | os.X_OK):
-        raise OutputError(f"{p}: cannot write the {what} ({anc} is not writable)")
-    try:  # access() says yes to root everywhere: try it (an unnamed file, gone when closed)
-        tempfile.TemporaryFile(dir=anc).close()
-    except OSError as err:
-        raise OutputError(f"{p}: cannot write the {what} ({anc} is not writable)") from err
+    check(path, what)
 
 
 class Command(click.Command):

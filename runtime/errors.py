@@ -47,3 +47,15 @@ class PackFormatError(InstlodError, ValueError):
 
 class PackNotFoundError(PackFormatError, FileNotFoundError):
     """A .lodpack file does not exist (also a :class:`FileNotFoundError`)."""
+
+
+def os_reason(err: OSError) -> str:
+    """The reason an :class:`OSError` gives, in the words a user acts on: ``the disk is full`` (no
+    space, or over quota), ``a read-only file system``, else the system's own words."""
+    import errno  # noqa: PLC0415
+
+    if err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "the disk is full"
+    if err.errno == errno.EROFS:
+        return "a read-only file system"
+    return err.strerror or str(err)

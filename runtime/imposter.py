@@ -26,6 +26,30 @@ from instlod.runtime.errors import PackFormatError
 UP = np.array([0.0, 1.0, 0.0])
 #: The version of the imposter entry this reader understands.
 IMPOSTER_VERSION = 1
+#: Largest tile (texels a side) the reader accepts; the bake writes at most 2048.  The atlases' bytes
+#: are bounded by the pack's blob limits too (``instlod.runtime.limits``).
+MAX_TILE = 8192
+
+
+def _numbers(v: Any) -> bool:
+    """A list of finite JSON numbers (not bools; huge integers are not finite as floats)."""
+    if not isinstance(v, list):
+        return False
+    for x in v:
+        if type(x) not in (int, float):
+            return False
+        try:
+            if not np.isfinite(float(x)):
+                return False
+        except OverflowError:
+            return False
+    return True
+
+
+def _short(v: Any) -> str:
+    """``repr(v)``, cut to 60 characters (a manifest value can be 4,000 digits long)."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def view_directions(elevations_deg, azimuths_deg) -> np.ndarray:
@@ -99,40 +123,44 @@ class Imposter:
         return PackFormatError(f"{self.path}: imposter: {problem}")
 
     def _parse_entry(self, e: Mapping[str, Any]) -> None:
+        """Check every field before converting it (JSON numbers can be 10**400, or 1e999 = inf)."""
         if not isinstance(e, Mapping):
             raise self._fail("manifest entry is not an object")
-        try:
-            version = e["version"]
-            if type(version) is not int or version > IMPOSTER_VERSION or version < 1:
-                raise self._fail(f"entry version {version!r} is not one this reader knows "
-                                 f"(<= {IMPOSTER_VERSION}); upgrade instlod")
-            tile = e["tile"]
-            if type(tile) is not int or not 1 <= tile <= 8192:
-                raise self._fail(f"tile must be an integer in [1, 8192], not {tile!r}")
-            elev = np.asarray(e["elevations_deg"], dtype=np.float64)
-            azim = np.asarray(e["azimuths_deg"], dtype=np.float64)
-            center = np.asarray(e["center"], dtype=np.float64)
-            half_extent = float(e["half_extent"])
-            bounds = np.asarray(e["alpha_bounds"], dtype=np.int64)
-            blobs = e["blobs"]
-            depth_ref = e.get("depth_reference", "center_plane")
-        except PackFormatError:
-            raise
-        except (KeyError, TypeError, ValueError) as err:
-            raise self._fail(f"malformed manifest entry ({type(err).__name__}: {err})") from err
-        if elev.ndim != 1 or azim.ndim != 1 or not (1 <= elev.size <= 16 and 1 <= azim.size <= 64):
-            raise self._fail(f"needs 1-16 elevations and 1-64 azimuths, found {elev.size} and {azim.size}")
-        if not (np.isfinite(elev).all() and np.isfinite(azim).all() and (np.abs(elev) < 89.0).all()):
+        missing = [k for k in ("version", "tile", "elevations_deg", "azimuths_deg", "center", "half_extent",
+                               "alpha_bounds", "blobs") if k not in e]
+        if missing:
+            raise self._fail(f"malformed manifest entry (KeyError: {missing[0]!r})")
+        version, tile = e["version"], e["tile"]
+        if type(version) is not int or version > IMPOSTER_VERSION or version < 1:
+            raise self._fail(f"entry version {_short(version)} is not one this reader knows "
+                             f"(<= {IMPOSTER_VERSION}); upgrade instlod")
+        if type(tile) is not int or not 1 <= tile <= MAX_TILE:
+            raise self._fail(f"tile must be an integer in [1, {MAX_TILE}], not {_short(tile)}")
+        ev, av = e["elevations_deg"], e["azimuths_deg"]
+        if not (_numbers(ev) and _numbers(av) and 1 <= len(ev) <= 16 and 1 <= len(av) <= 64):
+            raise self._fail(f"needs 1-16 elevations and 1-64 azimuths (finite numbers), found "
+                             f"{_short(ev)} and {_short(av)}")
+        elev = np.asarray(ev, dtype=np.float64)
+        azim = np.asarray(av, dtype=np.float64)
+        if not (np.abs(elev) < 89.0).all():
             raise self._fail(f"bad view angles {elev.tolist()} / {azim.tolist()} (|elevation| must be < 89)")
-        if center.shape != (3,) or not np.isfinite(center).all():
-            raise self._fail(f"center must be 3 finite numbers, not {e['center']!r}")
-        if not (np.isfinite(half_extent) and half_extent > 0):
-            raise self._fail(f"half_extent must be > 0, not {half_extent!r}")
+        if not (_numbers(e["center"]) and len(e["center"]) == 3):
+            raise self._fail(f"center must be 3 finite numbers, not {_short(e['center'])}")
+        center = np.asarray(e["center"], dtype=np.float64)
+        if not (_numbers([e["half_extent"]]) and e["half_extent"] > 0):
+            raise self._fail(f"half_extent must be a finite number > 0, not {_short(e['half_extent'])}")
+        half_extent = float(e["half_extent"])
         n_views = elev.size * azim.size
-        if bounds.shape != (n_views, 4) or (bounds < 0).any() or (bounds > tile).any():
+        ab = e["alpha_bounds"]
+        if not (isinstance(ab, list) and len(ab) == n_views
+                and all(isinstance(b, list) and len(b) == 4 and all(type(x) is int and 0 <= x <= tile for x in b)
+                        for b in ab)):
             raise self._fail(f"alpha_bounds must be {n_views} boxes within the {tile}-texel tile")
+        bounds = np.asarray(ab, dtype=np.int64).reshape(n_views, 4)
+        blobs = e["blobs"]
+        depth_ref = e.get("depth_reference", "center_plane")
         if depth_ref != "center_plane":
-            raise self._fail(f"unknown depth_reference {depth_ref!r}")
+            raise self._fail(f"unknown depth_reference {_short(depth_ref)}")
         if not isinstance(blobs, Mapping) or not all(isinstance(blobs.get(k), str)
                                                      for k in ("albedo", "normal", "depth")):
             raise self._fail("blobs must name albedo, normal and depth")

@@ -20,6 +20,7 @@ canonical JSON), so the same content gives byte-identical files.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import math
@@ -36,7 +37,9 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from instlod.runtime.errors import PackFormatError, PackNotFoundError
+from instlod.runtime import limits as _limits
+from instlod.runtime.errors import OutputError, PackFormatError, PackNotFoundError
+from instlod.runtime.limits import Limits
 
 FORMAT_NAME = "instlod-pack"
 #: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.
@@ -45,9 +48,9 @@ MAGIC = b"LODPACK\x00"
 HEADER = struct.Struct("<8sHHIQ32s")  # magic, major, minor, flags, manifest length, manifest sha256
 ALIGN = 64
 
-#: Limits that keep a hostile file from costing unbounded memory or time.
+#: Fixed limits that keep a hostile file from costing unbounded memory or time (the inflated size of
+#: blobs is bounded by ``Limits.blob_bytes`` and ``Limits.pack_bytes``: ``instlod.runtime.limits``).
 MAX_MANIFEST_BYTES = 16 << 20
-MAX_BLOB_BYTES = 4 << 30
 MAX_BLOBS = 100_000
 MAX_LEVELS = 64
 MAX_DIM = 1 << 31
@@ -70,6 +73,23 @@ def _finite(x: Any) -> bool:
 
 def _refuse_constant(name: str) -> None:
     raise ValueError(f"{name} is not a JSON number")
+
+
+def _count(x: Any, lo: int = 0, hi: int = MAX_DIM) -> bool:
+    """An integer (not a bool) in [lo, hi)."""
+    return type(x) is int and lo <= x < hi
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` (parsed JSON) with every non-finite float made None, so that it prints as valid JSON
+    (a manifest may hold ``1e999``, which parses as inf, in a key nothing checks)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [json_safe(v) for v in value]
+    return value
 
 
 # ----------------------------------------------------------------------------------------------
@@ -109,6 +129,37 @@ def atomic_write(path: Path, chunks) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def check_writable(path: str | os.PathLike, what: str = "pack") -> None:
+    """Raise :class:`OutputError` now, before any work, if ``path`` (a file to write, or with ``what``
+    "folder" a folder to create) could not be written: its nearest existing ancestor is not a folder
+    in which a file can be created (read-only, a file in the way, no permission).  Leaves nothing
+    behind."""
+    p = Path(path)
+    if p.is_dir() and what != "folder":
+        raise OutputError(f"{p}: cannot write the {what} (it is a folder)")
+    parent = p if what == "folder" else p.parent
+    anc = parent if str(parent) else Path(".")
+    while not anc.exists():
+        if anc.parent == anc:
+            break
+        anc = anc.parent
+    if not anc.is_dir():
+        raise OutputError(f"{p}: cannot write the {what} ({anc} is not a folder)")
+    if not os.access(anc, os.W_OK | os.X_OK):
+        try:
+            read_only = bool(os.statvfs(anc).f_flag & os.ST_RDONLY)
+        except (OSError, AttributeError):
+            read_only = False
+        raise OutputError(f"{p}: cannot write the {what} ({anc} is "
+                          f"{'on a read-only file system' if read_only else 'not writable'})")
+    try:  # access() says yes to root everywhere: try it (an unnamed file, gone when closed)
+        tempfile.TemporaryFile(dir=anc).close()
+    except OSError as err:
+        why = ("the disk is full" if err.errno in (errno.ENOSPC, errno.EDQUOT) else
+               f"{anc} is on a read-only file system" if err.errno == errno.EROFS else f"{anc} is not writable")
+        raise OutputError(f"{p}: cannot write the {what} ({why})") from err
 
 
 def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
@@ -222,7 +273,9 @@ class _BlobReader:
         return arr
 
 
-def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -> None:
+def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int, limits: Limits) -> None:
+    """Every blob entry well-formed, inside the file, and within ``limits`` once inflated (from the
+    declared sizes: nothing is read or inflated here)."""
     if not isinstance(blobs, dict):
         raise _fail(path, "manifest 'blobs' is not an object")
     if len(blobs) > MAX_BLOBS:
@@ -255,12 +308,17 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -
         if count * np.dtype(dtype).itemsize != raw_nbytes:
             raise _fail(path, f"blob {name!r}: shape {shape} and dtype {dtype} need "
                               f"{count * np.dtype(dtype).itemsize} bytes, manifest says {raw_nbytes}")
-        if raw_nbytes > MAX_BLOB_BYTES or nbytes > MAX_BLOB_BYTES:
-            raise _fail(path, f"blob {name!r}: {raw_nbytes} bytes exceeds the limit {MAX_BLOB_BYTES}")
+        if max(raw_nbytes, nbytes) > limits.blob_bytes:
+            raise _fail(path, f"blob {name!r} exceeds the limit of one blob: it inflates to "
+                              f"{_limits.over('blob-bytes', max(raw_nbytes, nbytes), limits.blob_bytes, 'bytes')}")
         if encoding == "raw" and nbytes != raw_nbytes:
             raise _fail(path, f"blob {name!r}: raw blob with nbytes != raw_nbytes")
         if data_start + offset + nbytes > file_size:
             raise _fail(path, f"blob {name!r} lies beyond the end of the file (truncated?)")
+    total = sum(m["raw_nbytes"] for m in blobs.values())
+    if total > limits.pack_bytes:
+        raise _fail(path, f"its blobs exceed the limit of one pack: they inflate to "
+                          f"{_limits.over('pack-bytes', total, limits.pack_bytes, 'bytes')}")
 
 
 def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
@@ -401,6 +459,8 @@ class Level:
                 if a.dtype != np.float32 or a.shape != (self.vertices, width):
                     raise _fail(path, f"level {self.index}: {key} must be ({self.vertices}, {width}) "
                                       f"float32, found {a.shape} {a.dtype}")
+                if not np.isfinite(a).all():  # texture lookups index with them
+                    raise _fail(path, f"level {self.index}: {key} are not all finite")
         self._checked = True
 
     @property
@@ -456,22 +516,20 @@ class Pack:
         self.bbox_min = np.asarray(b["min"], dtype=np.float64)
         self.bbox_max = np.asarray(b["max"], dtype=np.float64)
         self.up_axis: str = manifest.get("up_axis", "+Y")
-        self.source: dict = manifest.get("source", {})
+        self.source: dict = manifest.get("source") or {}
         self.materials = [Material(m["name"], tuple(float(x) for x in m["base_color_factor"]),
                                    m["alpha_mode"], float(m["alpha_cutoff"]), bool(m["double_sided"]),
                                    m.get("base_color_texture"), self._reader)
                           for m in manifest["materials"]]
         self.levels = [Level(self, e) for e in manifest["levels"]]
         self._imposter = None
+        if manifest.get("imposter") is not None:  # its entry is checked now, once; pixels on first use
+            from instlod.runtime.imposter import Imposter  # noqa: PLC0415 (optional part of the format)
+            self._imposter = Imposter(self, manifest["imposter"])
 
     @property
     def imposter(self):
         """The imposter atlas (see ``instlod.runtime.imposter``), or None if the pack has none."""
-        if self.manifest.get("imposter") is None:
-            return None
-        if self._imposter is None:
-            from instlod.runtime.imposter import Imposter  # noqa: PLC0415 (optional part of the format)
-            self._imposter = Imposter(self, self.manifest["imposter"])
         return self._imposter
 
     def blob(self, name: str) -> np.ndarray:
@@ -505,9 +563,10 @@ class Pack:
         return out
 
     def info(self) -> dict:
-        """The summary that ``instlod info --json`` prints."""
+        """The summary that ``instlod info --json`` prints: valid JSON whatever the manifest holds
+        (a non-finite number in a key nothing checks is None)."""
         imp = self.manifest.get("imposter")
-        return {
+        return json_safe({
             "path": str(self.path),
             "format": self.manifest["format"],
             "version": self.manifest["version"],
@@ -521,7 +580,7 @@ class Pack:
             "levels": self.level_summaries(),
             "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
             "file_bytes": self._reader.file_size,
-        }
+        })
 
     def __repr__(self) -> str:
         return f"Pack({str(self.path)!r}, levels={len(self.levels)}, version={self.manifest['version']})"
@@ -534,6 +593,12 @@ def _check_manifest(path: Path, m: dict) -> None:
             raise _fail(path, problem)
 
     blobs = m["blobs"]
+    for key in ("generator", "units"):
+        need(m.get(key) is None or isinstance(m[key], str), f"manifest {key!r} must be a string")
+    src = m.get("source")
+    need(src is None or (isinstance(src, dict) and all(isinstance(v, str) for v in src.values())),
+         "manifest 'source' must be an object of strings")
+    need(m.get("up_axis", "+Y") in ("+X", "+Y", "+Z", "-X", "-Y", "-Z"), "manifest 'up_axis' must be an axis such as '+Y'")
     b = m.get("bounds")
     need(isinstance(b, dict), "manifest has no 'bounds'")
     for key, n in (("center", 3), ("min", 3), ("max", 3)):
@@ -556,6 +621,11 @@ def _check_manifest(path: Path, m: dict) -> None:
         need(isinstance(mat["double_sided"], bool), f"material {i}: double_sided must be true or false")
         tex = mat.get("base_color_texture")
         need(tex is None or (isinstance(tex, str) and tex in blobs), f"material {i}: texture blob {tex!r} missing")
+        if tex is not None:  # from the blob table: an empty or misshapen texture is refused before use
+            t = blobs[tex]
+            need(t["dtype"] == "<u1" and len(t["shape"]) == 3 and t["shape"][2] == 4
+                 and t["shape"][0] >= 1 and t["shape"][1] >= 1,
+                 f"material {i}: texture must be (H, W, 4) uint8 with H, W >= 1, found {t['shape']} {t['dtype']}")
     levels = m.get("levels")
     need(isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS,
          f"manifest must list 1 to {MAX_LEVELS} levels")
@@ -566,6 +636,9 @@ def _check_manifest(path: Path, m: dict) -> None:
             need(type(e.get(key)) is int and 0 <= e[key] < MAX_DIM, f"level {i}: bad {key!r}")
         for key in ("error_max", "error_rms"):
             need(_finite(e.get(key)) and e[key] >= 0, f"level {i}: bad {key!r}")
+        need(_finite(e.get("area_ratio", 1.0)) and e.get("area_ratio", 1.0) >= 0, f"level {i}: bad 'area_ratio'")
+        need(e.get("ratio") is None or _finite(e["ratio"]), f"level {i}: bad 'ratio'")
+        need(e.get("uv_source", "none") in ("source", "decimated", "xatlas", "none"), f"level {i}: bad 'uv_source'")
         arrays = e.get("arrays")
         need(isinstance(arrays, dict) and "positions" in arrays and "indices" in arrays,
              f"level {i}: arrays must name positions and indices")
@@ -589,8 +662,14 @@ def _check_manifest(path: Path, m: dict) -> None:
     need(imp is None or isinstance(imp, dict), "manifest 'imposter' must be an object or null")
 
 
-def load_pack(path: str | os.PathLike) -> Pack:
+def load_pack(path: str | os.PathLike, *, limits: Limits | None = None) -> Pack:
     """Open a .lodpack: read and check its header and manifest; arrays are read when first used.
+
+    Everything later code relies on is checked here, once: the manifest's structure and numbers, the
+    blob table (and the sizes its blobs would inflate to, against ``limits``: default
+    :data:`instlod.runtime.limits.DEFAULT`), texture shapes, the imposter entry.  What needs the
+    arrays themselves (checksums, index ranges, finite positions, normals and UVs) is checked when a
+    level or texture is first used.
 
     Raises :class:`PackFormatError` (one line naming the file) for anything that is not a valid pack
     of a known major version; :class:`PackNotFoundError` (a ``PackFormatError`` that is also a
@@ -598,7 +677,7 @@ def load_pack(path: str | os.PathLike) -> Pack:
     """
     path = Path(path)
     manifest, data_start, size, version = _read_manifest(path)
-    _check_blob_table(path, manifest.get("blobs"), data_start, size)
+    _check_blob_table(path, manifest.get("blobs"), data_start, size, limits or _limits.DEFAULT)
     try:
         _check_manifest(path, manifest)
         return Pack(path, manifest, data_start, size, version)

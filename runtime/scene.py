@@ -28,6 +28,12 @@ ARRANGEMENTS = ("native", "combined", "flat", "instanced")
 
 #: Largest world coordinate or instance size accepted (float32 holds 3.4e38; products must not overflow).
 MAX_COORDINATE = 1e30
+#: Most instances one scene holds (a ValueError beyond, not a crash).  "native": the compiled tracer's
+#: instance arrays take 32-bit ids (memory comes first: ~450 bytes an instance, 2e7 measured at 8.9 GB
+#: and 86 s for the first frame on 2 cores).  "embreex_chunks": the embreex arrangements hold one embree
+#: scene per chunk of ``chunk_instances``, and embreex crashes (SIGSEGV in rtcNewGeometry) past ~1,000
+#: embree scenes alive in a process: at most 512 chunks, 1,048,576 instances in the default chunks of 2,048.
+MAX_INSTANCES = {"native": (1 << 31) - 1, "embreex_chunks": 512}
 #: float32 unit roundoff.
 _F32_EPS = 2.0 ** -23
 
@@ -180,6 +186,13 @@ class Scene:
         if self._final:
             raise RuntimeError("add groups before the first update/trace/render")
         g = InstanceGroup(pack, positions, **kwargs)
+        total = self.n_instances + g.n
+        cap = (MAX_INSTANCES["native"] if self.arrangement == "native" else
+               MAX_INSTANCES["embreex_chunks"] * self._backend.chunk_instances)
+        if total > cap:
+            raise ValueError(f"a scene holds at most {cap:,} instances with the {self.arrangement!r} arrangement, "
+                             f"not {total:,}" + ("" if self.arrangement == "native" else
+                                                 " (embreex fails past ~1,000 chunks: use the native tracer)"))
         g.first = sum(x.n for x in self.groups)
         self.groups.append(g)
         return g

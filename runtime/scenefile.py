@@ -2,23 +2,85 @@
 
 The format is documented in ``docs/scene-file.md``.  Paths are relative to the scene file.  Every
 problem is one :class:`~instlod.runtime.errors.InputError` line naming the file and the problem.
+
+Scene files are untrusted input: the file and its ``.npy`` arrays must be regular files (a FIFO would
+block), the JSON at most :data:`MAX_SCENE_BYTES`, numbers finite (``10**400`` is refused, not
+converted), and an ``.npy`` array's header must agree with the file's size and stay within the limits
+(``instlod.runtime.limits``: instances, terrain samples) before its data is read.  The instances of a
+scene are also checked against the memory they would need (:data:`BYTES_PER_INSTANCE`) and the memory
+available.
 """
 from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from instlod.runtime import limits as _limits
 from instlod.runtime.camera import Camera
 from instlod.runtime.errors import InputError, PackFormatError
+from instlod.runtime.limits import Limits
 from instlod.runtime.lod import LodSettings, parse_up, up_vector
 from instlod.runtime.pack import load_pack
 from instlod.runtime.scene import ARRANGEMENTS, Scene
 from instlod.runtime.terrain import Terrain
+
+#: Largest scene file read (JSON; instances in bulk belong in ``positions_file`` arrays).
+MAX_SCENE_BYTES = 64 << 20
+#: Largest world coordinate or length a scene file may give (the runtime traces in float32:
+#: ``instlod.runtime.scene.MAX_COORDINATE``).
+MAX_WORLD = 1e30
+#: Peak memory of a frame per instance, bytes, measured with the compiled tracer: 1e7 instances took
+#: 4.5 GB, 2e7 took 8.9 GB (``instlod render``, 320 x 180, most of them imposters).  A scene file whose
+#: instances would need more than the memory available is refused before anything is built.
+BYTES_PER_INSTANCE = 450
+
+
+def _short(v: Any, n: int = 60) -> str:
+    """``repr(v)`` cut to ``n`` characters (a JSON integer can have 4,000 digits)."""
+    text = repr(v)
+    return text if len(text) <= n else text[:n - 3] + "..."
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (``MemAvailable`` of ``/proc/meminfo``), or None
+    where that is not known."""
+    try:
+        with open("/proc/meminfo", "rb") as f:
+            for line in f.read(1 << 16).decode("ascii", "replace").splitlines():
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def _read_regular(path: Path, cap: int) -> bytes:
+    """The bytes of ``path`` if it is a regular file of at most ``cap`` bytes (never blocking)."""
+    st = os.stat(path)  # FileNotFoundError, OSError (a symbolic link loop) for the caller
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: is not a regular file")
+    if st.st_size > cap:
+        raise InputError(f"{path}: is {st.st_size:,} bytes, over the {cap:,} a scene file may have "
+                         f"(put instances in positions_file arrays)")
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        chunks, left = [], st.st_size
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
 
 _TOP_KEYS = {"up", "packs", "instances", "camera", "lod", "terrain", "arrangement", "render", "comment"}
 _GROUP_KEYS = {"pack", "positions", "positions_file", "yaw_deg", "yaw_deg_file", "scale", "scale_file",
@@ -42,9 +104,10 @@ class SceneFile:
 
 
 class _Reader:
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, limits: Limits):
         self.path = path
         self.base = path.parent
+        self.limits = limits
 
     def fail(self, problem: str) -> InputError:
         return InputError(f"{self.path}: {problem}")
@@ -58,38 +121,83 @@ class _Reader:
         return v
 
     def number(self, v: Any, where: str, *, lo=None, hi=None, lo_open=False, integer=False) -> float:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.fail(f"{where} must be a finite number, not {v!r}")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
+            raise self.fail(f"{where} must be a finite number, not {_short(v)}")
         if integer and (not isinstance(v, int)):
-            raise self.fail(f"{where} must be an integer, not {v!r}")
+            raise self.fail(f"{where} must be an integer, not {_short(v)}")
         if lo is not None and (v < lo or (lo_open and v == lo)):
-            raise self.fail(f"{where} must be {'>' if lo_open else '>='} {lo}, not {v!r}")
+            raise self.fail(f"{where} must be {'>' if lo_open else '>='} {lo}, not {_short(v)}")
         if hi is not None and v > hi:
-            raise self.fail(f"{where} must be <= {hi}, not {v!r}")
+            raise self.fail(f"{where} must be <= {hi}, not {_short(v)}")
         return v
 
-    def vec(self, v: Any, where: str, n: int = 3) -> np.ndarray:
+    def vec(self, v: Any, where: str, n: int = 3, *, world: bool = True) -> np.ndarray:
+        """``n`` finite numbers; ``world``: each within +-:data:`MAX_WORLD` (world coordinates)."""
         if not isinstance(v, list) or len(v) != n:
-            raise self.fail(f"{where} must be a list of {n} numbers, not {v!r}")
-        return np.array([self.number(x, where) for x in v], dtype=np.float64)
+            raise self.fail(f"{where} must be a list of {n} numbers, not {_short(v)}")
+        bound = MAX_WORLD if world else None
+        return np.array([self.number(x, where, lo=None if bound is None else -bound, hi=bound) for x in v],
+                        dtype=np.float64)
+
+    def world_array(self, a: np.ndarray, where: str) -> np.ndarray:
+        if not np.isfinite(a).all():
+            raise self.fail(f"{where}: values must be finite")
+        if a.size and np.abs(a).max() > MAX_WORLD:
+            raise self.fail(f"{where}: values must be within +-{MAX_WORLD:g} world units, not {np.abs(a).max():.3g}")
+        return a
 
     def resolve(self, rel: Any, where: str) -> Path:
-        if not isinstance(rel, str) or not rel:
-            raise self.fail(f"{where} must be a path string, not {rel!r}")
+        if not isinstance(rel, str) or not rel or "\x00" in rel:
+            raise self.fail(f"{where} must be a path string, not {_short(rel)}")
         p = Path(rel)
         return p if p.is_absolute() else self.base / p
 
-    def npy(self, rel: Any, where: str) -> np.ndarray:
+    def npy_shape(self, rel: Any, where: str) -> tuple[Path, tuple[int, ...], np.dtype, int]:
+        """(path, shape, dtype, data offset) of an ``.npy`` file from its header alone, after checking
+        that it is a regular file, of a numeric dtype, whose data is exactly as long as the header
+        says (a 1 KB file claiming 2 TiB is refused here, before anything is allocated)."""
         p = self.resolve(rel, where)
         try:
-            a = np.load(p, allow_pickle=False)
+            st = os.stat(p)
         except FileNotFoundError:
             raise self.fail(f"{where}: {p} does not exist") from None
+        except OSError as err:
+            raise self.fail(f"{where}: {p} cannot be read ({err.strerror or err})") from None
+        if not stat.S_ISREG(st.st_mode):
+            raise self.fail(f"{where}: {p} is not a regular file")
+        try:
+            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+            with os.fdopen(fd, "rb") as f:
+                version = np.lib.format.read_magic(f)
+                read = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+                if version not in read:
+                    raise ValueError(f"unsupported .npy format version {version}")
+                shape, _, dtype = read[version](f)
+                offset = f.tell()
+        except (OSError, ValueError, SyntaxError, TypeError) as err:
+            raise self.fail(f"{where}: {p} is not a readable .npy array ({str(err).strip()[:200]})") from None
+        if dtype.hasobject or dtype.kind not in "fiu" or dtype.subdtype is not None:
+            raise self.fail(f"{where}: {p} must hold a numeric array, not {dtype}")
+        count = 1
+        for d in shape:
+            count *= int(d)
+        if offset + count * dtype.itemsize != st.st_size:
+            raise self.fail(f"{where}: {p} is not a whole .npy array: its header says {tuple(shape)} {dtype} "
+                            f"({count * dtype.itemsize:,} bytes of data), the file holds {st.st_size - offset:,}")
+        return p, tuple(int(d) for d in shape), dtype, offset
+
+    def npy(self, rel: Any, where: str, *, max_elements: int | None = None) -> np.ndarray:
+        """The array of an ``.npy`` file (float64 copy), checked first by :meth:`npy_shape`; at most
+        ``max_elements`` values."""
+        p, shape, dtype, offset = self.npy_shape(rel, where)
+        count = math.prod(shape)
+        if max_elements is not None and count > max_elements:
+            raise self.fail(f"{where}: {p} holds {count:,} values, more than the {max_elements:,} expected")
+        try:
+            a = np.load(p, mmap_mode="r", allow_pickle=False) if count else np.load(p, allow_pickle=False)
+            return np.array(a, dtype=np.float64)
         except (OSError, ValueError) as err:
-            raise self.fail(f"{where}: {p} is not a readable .npy array ({err})") from err
-        if not isinstance(a, np.ndarray) or a.dtype.kind not in "fiu":
-            raise self.fail(f"{where}: {p} must hold a numeric array, not {getattr(a, 'dtype', type(a))}")
-        return a
+            raise self.fail(f"{where}: {p} is not a readable .npy array ({str(err).strip()[:200]})") from err
 
     def per_instance(self, group: dict, key: str, n: int, where: str, *, positive: bool = False):
         """A number for the whole group or (n,) numbers, from ``key`` or ``key_file``; None if absent."""
@@ -97,12 +205,15 @@ class _Reader:
         if key in group and fkey in group:
             raise self.fail(f"{where}: give {key!r} or {fkey!r}, not both")
         if fkey in group:
-            a = self.npy(group[fkey], f"{where}.{fkey}").astype(np.float64).reshape(-1)
-            if a.shape != (n,):
-                raise self.fail(f"{where}.{fkey}: {a.size} values for {n} instances")
+            _, shape, _, _ = self.npy_shape(group[fkey], f"{where}.{fkey}")
+            if math.prod(shape) != n:
+                raise self.fail(f"{where}.{fkey}: {math.prod(shape)} values for {n} instances")
+            a = self.npy(group[fkey], f"{where}.{fkey}").reshape(-1)
         elif key in group:
             v = group[key]
             if isinstance(v, list):
+                if len(v) != n:
+                    raise self.fail(f"{where}.{key}: {len(v)} values for {n} instances")
                 a = np.array([self.number(x, f"{where}.{key}") for x in v], dtype=np.float64)
                 if a.shape != (n,):
                     raise self.fail(f"{where}.{key}: {a.size} values for {n} instances")
@@ -117,21 +228,57 @@ class _Reader:
         return a
 
 
-def load_scene_file(path, *, arrangement: str | None = None, threads: int | None = None) -> SceneFile:
-    """Read a scene file: open its packs (manifests only), build the :class:`Scene` (not yet traced),
-    its :class:`Camera` and :class:`LodSettings`.  Raises :class:`InputError` for any problem."""
-    path = Path(path)
-    rd = _Reader(path)
+def _check_instance_count(rd: _Reader, groups: list[dict]) -> None:
+    """The instances of all groups, counted from the lists and the arrays' headers before any array is
+    read, within ``limits.instances`` and the memory available (:data:`BYTES_PER_INSTANCE` each)."""
+    total = 0
+    for i, g in enumerate(groups):
+        if isinstance(g.get("positions"), list):
+            total += len(g["positions"])
+        elif "positions_file" in g and "positions" not in g:
+            _, shape, _, _ = rd.npy_shape(g["positions_file"], f"instances[{i}].positions_file")
+            total += shape[0] if shape else 0
+    if total > rd.limits.instances:
+        raise rd.fail(f"instances: {_limits.over('instances', total, rd.limits.instances, 'instances')}")
+    need, avail = total * BYTES_PER_INSTANCE, available_memory()
+    if avail is not None and need > avail:
+        raise rd.fail(f"instances: {total:,} instances need about {need / 1e9:.1f} GB to render "
+                      f"(~{BYTES_PER_INSTANCE} bytes each), and {avail / 1e9:.1f} GB is available")
+
+
+def _finite(v: Any) -> bool:
+    """A JSON number that is finite as a float (a 400-digit integer is not: float() would overflow)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        return math.isfinite(v)
+    except OverflowError:
+        return False
+
+
+def load_scene_file(path, *, arrangement: str | None = None, threads: int | None = None,
+                    limits: Limits | None = None) -> SceneFile:
+    """Read a scene file: open its packs (manifests only), build the :class:`Scene` (not yet traced),
+    its :class:`Camera` and :class:`LodSettings`.  ``limits`` (default
+    :data:`instlod.runtime.limits.DEFAULT`) bound the instances and terrain samples, and the packs
+    (``load_pack``'s).  Raises :class:`InputError` for any problem."""
+    path = Path(path)
+    limits = limits or _limits.DEFAULT
+    rd = _Reader(path, limits)
+    try:
+        data = _read_regular(path, MAX_SCENE_BYTES)
     except FileNotFoundError:
         raise InputError(f"{path}: no such scene file") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: cannot read ({err})") from err
+    except OSError as err:
+        raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
     try:
-        doc = json.loads(text)
+        doc = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise rd.fail(f"not UTF-8 text ({err.reason} at byte {err.start})") from None
     except json.JSONDecodeError as err:
         raise rd.fail(f"not valid JSON (line {err.lineno}, column {err.colno}: {err.msg})") from err
+    except RecursionError:
+        raise rd.fail("not valid JSON (nested too deeply)") from None
+    except ValueError as err:  # a >4300-digit integer
+        raise rd.fail(f"not valid JSON ({str(err)[:200]})") from None
     doc = rd.obj(doc, "the scene", _TOP_KEYS)
 
     up = doc.get("up", "+Z")
@@ -140,8 +287,8 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     except ValueError as err:
         raise rd.fail(str(err)) from None
     arr = arrangement or doc.get("arrangement")
-    if arr is not None and arr not in ARRANGEMENTS:
-        raise rd.fail(f"arrangement must be one of {', '.join(ARRANGEMENTS)}, not {arr!r}")
+    if arr is not None and (not isinstance(arr, str) or arr not in ARRANGEMENTS):
+        raise rd.fail(f"arrangement must be one of {', '.join(ARRANGEMENTS)}, not {_short(arr)}")
 
     packs_doc = doc.get("packs")
     if not isinstance(packs_doc, dict) or not packs_doc:
@@ -152,21 +299,22 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         if not p.exists():
             raise rd.fail(f"packs.{name}: {p} does not exist")
         try:
-            packs[name] = load_pack(p)
+            packs[name] = load_pack(p, limits=limits)
         except PackFormatError as err:
             raise rd.fail(f"packs.{name}: {err}") from err
-
-    scene = Scene(up=up, arrangement=arr, threads=threads)
 
     groups = doc.get("instances")
     if not isinstance(groups, list) or not groups:
         raise rd.fail("'instances' must be a non-empty list of groups")
+    groups = [rd.obj(g, f"instances[{i}]", _GROUP_KEYS) for i, g in enumerate(groups)]
+    _check_instance_count(rd, groups)
+
+    scene = Scene(up=up, arrangement=arr, threads=threads)
     for i, g in enumerate(groups):
         where = f"instances[{i}]"
-        g = rd.obj(g, where, _GROUP_KEYS)
         pname = g.get("pack")
-        if pname not in packs:
-            raise rd.fail(f"{where}.pack: {pname!r} is not one of the packs ({', '.join(sorted(packs))})")
+        if not isinstance(pname, str) or pname not in packs:
+            raise rd.fail(f"{where}.pack: {_short(pname)} is not one of the packs ({', '.join(sorted(packs))})")
         if ("positions" in g) == ("positions_file" in g):
             raise rd.fail(f"{where}: give exactly one of 'positions' and 'positions_file'")
         if "positions" in g:
@@ -175,11 +323,11 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
                 raise rd.fail(f"{where}.positions must be a non-empty list of [x, y, z]")
             positions = np.array([rd.vec(p, f"{where}.positions[{k}]") for k, p in enumerate(pos)])
         else:
-            positions = rd.npy(g["positions_file"], f"{where}.positions_file").astype(np.float64)
-            if positions.ndim != 2 or positions.shape[1] != 3 or positions.shape[0] == 0:
-                raise rd.fail(f"{where}.positions_file must hold an (N, 3) array, not shape {positions.shape}")
-            if not np.isfinite(positions).all():
-                raise rd.fail(f"{where}.positions_file: positions must be finite")
+            _, shape, _, _ = rd.npy_shape(g["positions_file"], f"{where}.positions_file")
+            if len(shape) != 2 or shape[1] != 3 or shape[0] == 0:
+                raise rd.fail(f"{where}.positions_file must hold an (N, 3) array, not shape {shape}")
+            positions = rd.world_array(rd.npy(g["positions_file"], f"{where}.positions_file"),
+                                       f"{where}.positions_file")
         n = positions.shape[0]
         yaw = rd.per_instance(g, "yaw_deg", n, where)
         scale = rd.per_instance(g, "scale", n, where, positive=True)
@@ -188,12 +336,15 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
             raise rd.fail(f"{where}.on_terrain must be true or false")
         if on_terrain and "terrain" not in doc:
             raise rd.fail(f"{where}.on_terrain needs a 'terrain'")
-        offset = rd.number(g.get("terrain_offset", 0.0), f"{where}.terrain_offset")
+        offset = rd.number(g.get("terrain_offset", 0.0), f"{where}.terrain_offset", lo=-MAX_WORLD, hi=MAX_WORLD)
         name = g.get("name", pname)
         if not isinstance(name, str):
             raise rd.fail(f"{where}.name must be a string")
-        scene.add_group(packs[pname], positions, yaw_deg=yaw, scale=1.0 if scale is None else scale,
-                        on_terrain=on_terrain, terrain_offset=offset, name=name)
+        try:
+            scene.add_group(packs[pname], positions, yaw_deg=yaw, scale=1.0 if scale is None else scale,
+                            on_terrain=on_terrain, terrain_offset=offset, name=name)
+        except ValueError as err:  # positions or scale x pack size past float32, too many instances
+            raise rd.fail(f"{where}: {err}") from None
 
     if "terrain" in doc:
         t = rd.obj(doc["terrain"], "terrain", _TERRAIN_KEYS)
@@ -203,22 +354,32 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
             hv = t["heights"]
             if not isinstance(hv, list) or not all(isinstance(r, list) for r in hv):
                 raise rd.fail("terrain.heights must be a list of rows of numbers")
-            heights = np.array([[rd.number(x, "terrain.heights") for x in r] for r in hv], dtype=np.float64) \
+            samples = sum(len(r) for r in hv)
+            if samples > limits.terrain_samples:
+                raise rd.fail(f"terrain.heights: {_limits.over('terrain-samples', samples, limits.terrain_samples, 'samples')}")
+            heights = np.array([[rd.number(x, "terrain.heights", lo=-MAX_WORLD, hi=MAX_WORLD) for x in r]
+                                for r in hv], dtype=np.float64) \
                 if len({len(r) for r in hv}) == 1 else None
             if heights is None:
                 raise rd.fail("terrain.heights rows must all have the same length")
         else:
-            heights = rd.npy(t["heights_file"], "terrain.heights_file").astype(np.float64)
+            p, shape, _, _ = rd.npy_shape(t["heights_file"], "terrain.heights_file")
+            if len(shape) != 2:
+                raise rd.fail(f"terrain.heights_file must hold a (rows, cols) array, not shape {shape}")
+            if math.prod(shape) > limits.terrain_samples:
+                raise rd.fail(f"terrain.heights_file: {p} holds {shape[0]:,} x {shape[1]:,} = "
+                              f"{_limits.over('terrain-samples', math.prod(shape), limits.terrain_samples, 'samples')}")
+            heights = rd.world_array(rd.npy(t["heights_file"], "terrain.heights_file"), "terrain.heights_file")
         sp = t.get("spacing", 1.0)
         spacing = rd.vec(sp, "terrain.spacing", 2) if isinstance(sp, list) else rd.number(
-            sp, "terrain.spacing", lo=0, lo_open=True)
+            sp, "terrain.spacing", lo=0, lo_open=True, hi=MAX_WORLD)
         stride = t.get("stride", 1)
         rd.number(stride, "terrain.stride", lo=1, integer=True)
         try:
             terrain = Terrain(heights, origin=rd.vec(t.get("origin", [0.0, 0.0]), "terrain.origin", 2),
                               spacing=spacing, up=up, stride=int(stride),
                               **({"color": rd.vec(t["color"], "terrain.color")} if "color" in t else {}))
-        except ValueError as err:
+        except (ValueError, TypeError) as err:
             raise rd.fail(f"terrain: {err}") from None
         scene.set_terrain(terrain)
 
@@ -229,13 +390,13 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     width = rd.number(c.get("width", 640), "camera.width", lo=1, hi=1 << 15, integer=True)
     height = rd.number(c.get("height", 360), "camera.height", lo=1, hi=1 << 15, integer=True)
     projection = c.get("projection", "perspective")
-    if projection not in ("perspective", "orthographic"):
-        raise rd.fail(f"camera.projection must be 'perspective' or 'orthographic', not {projection!r}")
+    if not isinstance(projection, str) or projection not in ("perspective", "orthographic"):
+        raise rd.fail(f"camera.projection must be 'perspective' or 'orthographic', not {_short(projection)}")
     fov = rd.number(c.get("fov_y_deg", 60.0), "camera.fov_y_deg", lo=0, lo_open=True, hi=179.9)
-    half_height = rd.number(c.get("half_height", 1.0), "camera.half_height", lo=0, lo_open=True)
+    half_height = rd.number(c.get("half_height", 1.0), "camera.half_height", lo=0, lo_open=True, hi=MAX_WORLD)
     if projection == "orthographic" and "half_height" not in c:
         raise rd.fail("camera.half_height is needed for an orthographic camera")
-    cam_up = rd.vec(c["up"], "camera.up") if "up" in c else up_vector(up)
+    cam_up = rd.vec(c["up"], "camera.up", world=False) if "up" in c else up_vector(up)
     try:
         camera = Camera.look_at(rd.vec(c["position"], "camera.position"), rd.vec(c["look_at"], "camera.look_at"),
                                 cam_up, width=int(width), height=int(height), fov_y_deg=float(fov),
@@ -249,6 +410,8 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         if key in lod_doc:
             kw[key] = float(rd.number(lod_doc[key], f"lod.{key}"))
     if "mode" in lod_doc:
+        if not isinstance(lod_doc["mode"], str):
+            raise rd.fail(f"lod.mode must be 'error', 'distance' or 'full', not {_short(lod_doc['mode'])}")
         kw["mode"] = lod_doc["mode"]
     if "distances" in lod_doc:
         dv = lod_doc["distances"]
@@ -261,7 +424,7 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         kw["frustum_cull"] = lod_doc["frustum_cull"]
     try:
         lod = LodSettings(**kw)
-    except ValueError as err:
+    except (ValueError, TypeError) as err:
         raise rd.fail(f"lod: {err}") from None
 
     render = rd.obj(doc.get("render", {}), "render", _RENDER_KEYS)

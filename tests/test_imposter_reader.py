@@ -1,5 +1,6 @@
-"""The runtime's imposter reader (``instlod.runtime.imposter``): metadata without pixels, blobs checked
-for shape and values when read, newer entries refused, bad arguments refused."""
+"""The runtime's imposter reader (``instlod.runtime.imposter``): metadata without pixels, the entry and
+its blobs' shapes checked when the pack is opened (once), values when read, newer entries refused, bad
+arguments refused."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -22,23 +23,27 @@ def test_imposter_metadata_reads_no_pixels(marker_pack):
     assert pack.loaded_bytes > 0
 
 
-def _rewrite(src: Path, dst: Path, *, entry_change=None, blob_change=None):
+def _rewrite(src: Path, dst: Path, *, entry_change=None, blob_change=None) -> Path:
     p = load_pack(src)
     m = {k: v for k, v in p.manifest.items() if k not in ("format", "version", "blobs")}
     arrays = {name: np.array(p.blob(name)) for name in p.manifest["blobs"]}
     m["imposter"] = dict(m["imposter"], **(entry_change or {}))
     arrays.update(blob_change or {})
     write_pack(dst, m, arrays)
-    return load_pack(dst)
+    return dst
 
 
-def test_a_blob_of_the_wrong_shape_is_a_format_error(marker_pack, tmp_path):
+def test_a_blob_of_the_wrong_shape_is_a_format_error_when_the_pack_opens(marker_pack, tmp_path, monkeypatch):
     bad = _rewrite(marker_pack.path, tmp_path / "bad.lodpack",
                    blob_change={"imposter/normal": np.zeros((2 * T, 8 * T, 4), np.uint8)})
+    from instlod.runtime import pack as pack_module
+
+    reads = []
+    monkeypatch.setattr(pack_module._BlobReader, "_read", lambda self, name: reads.append(name))
     with pytest.raises(PackFormatError, match=r"bad\.lodpack: imposter: blob 'imposter/normal' must be "
                                               r"\(128, 512, 3\) uint8, found \(128, 512, 4\) uint8"):
-        bad.imposter
-    assert bad.loaded_bytes == 0  # refused from the blob table, before reading pixels
+        load_pack(bad)
+    assert reads == []  # refused from the blob table, before reading pixels
 
 
 def test_pixels_are_checked_again_when_read():
@@ -62,4 +67,4 @@ def test_pixels_are_checked_again_when_read():
 def test_a_newer_imposter_entry_is_refused(marker_pack, tmp_path):
     bad = _rewrite(marker_pack.path, tmp_path / "new.lodpack", entry_change={"version": 2})
     with pytest.raises(PackFormatError, match=r"new\.lodpack: imposter: entry version 2"):
-        bad.imposter
+        load_pack(bad)

@@ -260,6 +260,39 @@ def _not_utf8(base: bytes) -> bytes:
     return assemble(None, region, mbytes=canonical(m).replace(b"cube.obj", b"cube\xff\xfe.obj"))
 
 
+def _many_big_blobs(m: dict) -> None:
+    """Five extra blobs, each declared to inflate to 250 MiB (under the one-blob limit, 1.25 GiB in all):
+    the payloads are never read, the manifest alone is refused."""
+    for k in range(5):
+        m["blobs"][f"extra/{k}"] = dict(m["blobs"]["textures/0"], shape=[250 << 20], raw_nbytes=250 << 20)
+
+
+def _imposter(**fields) -> Callable[[dict], None]:
+    """An imposter entry of one 1-texel view (its blobs are the texture's, which the reader never gets
+    to: the defects are in the entry's fields), with ``fields`` replaced."""
+    def fn(m: dict) -> None:
+        entry = {"version": 1, "tile": 1, "elevations_deg": [10.0], "azimuths_deg": [0.0],
+                 "center": [0.25, 0.25, 0.25], "half_extent": 1.0, "alpha_bounds": [[0, 0, 1, 1]],
+                 "blobs": {"albedo": "textures/0", "normal": "textures/0", "depth": "textures/0"}}
+        entry.update(fields)
+        m["imposter"] = entry
+    return fn
+
+
+def _text_edit(old: bytes, new: bytes, edit: Callable[[dict], None] | None = None) -> Callable[[bytes], bytes]:
+    """A manifest text replacement (for values JSON cannot write, such as ``1e999``), re-checksummed;
+    ``edit`` first changes the parsed manifest."""
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        m = copy.deepcopy(m)
+        if edit is not None:
+            edit(m)
+        text = canonical(m)
+        assert old in text, old
+        return assemble(None, region, mbytes=text.replace(old, new, 1))
+    return build
+
+
 DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     # header
     "empty": ("open", "bad magic bytes", lambda b: b""),
@@ -350,8 +383,37 @@ DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
                             _blob("levels/0/indices", lambda a: a.reshape(-1).tobytes(), shape=[36])),
     "normals_wrong_shape": ("use", "normals must be (8, 3) float32",
                             _blob("levels/0/normals", lambda a: a[:4].tobytes(), shape=[4, 3], raw_nbytes=48)),
-    "texture_wrong_shape": ("use", "texture must be (H, W, 4) uint8",
+    "uvs_nan": ("use", "level 0: uvs are not all finite",
+                _blob("levels/0/uvs", lambda a: np.where(a > 0.5, np.nan, a).astype("<f4").tobytes())),
+    "normals_infinite": ("use", "level 0: normals are not all finite",
+                         _blob("levels/0/normals", lambda a: np.where(a > 0, np.inf, a).astype("<f4").tobytes())),
+    # checked at open since 0.2 (issue 14): what later code would choke on
+    "texture_wrong_shape": ("open", "texture must be (H, W, 4) uint8",
                             _blob("textures/0", lambda a: a.reshape(16, 4).tobytes(), shape=[16, 4])),
+    "texture_empty": ("open", "texture must be (H, W, 4) uint8 with H, W >= 1, found [0, 0, 4]",
+                      _blob("textures/0", lambda a: b"", shape=[0, 0, 4])),
+    "blob_over_blob_limit": ("open", "blob 'textures/0' exceeds the limit of one blob: it inflates to "
+                                     "314,572,800 bytes, over the limit of 268,435,456 (--limit blob-bytes=N raises it)",
+                             _edit(lambda m: m["blobs"]["textures/0"].update(shape=[8192, 9600, 4],
+                                                                              raw_nbytes=8192 * 9600 * 4))),
+    "pack_over_pack_limit": ("open", "its blobs exceed the limit of one pack: they inflate to",
+                             _edit(_many_big_blobs)),
+    "source_not_object": ("open", "manifest 'source' must be an object of strings", _edit(_set("source", [1, 2]))),
+    "generator_not_string": ("open", "manifest 'generator' must be a string", _edit(_set("generator", {"a": 1}))),
+    "up_axis_unknown": ("open", "manifest 'up_axis' must be an axis", _edit(_set("up_axis", "\x1b[2J"))),
+    "area_ratio_infinite": ("open", "level 1: bad 'area_ratio'", _text_edit(b'"ratio":0.33', b'"area_ratio":1e999,"ratio":0.33')),
+    "uv_source_unknown": ("open", "level 0: bad 'uv_source'", _edit(_set("levels.0.uv_source", 7))),
+    "imposter_tile_2_70": ("open", "imposter: tile must be an integer in [1, 8192], not 1180591620717411303424",
+                           _edit(_imposter(tile=2 ** 70))),
+    "imposter_half_extent_10_400": ("open", "imposter: half_extent must be a finite number > 0, not 1000000",
+                                    _edit(_imposter(half_extent=10 ** 400))),
+    "imposter_alpha_bounds_2_70": ("open", "imposter: alpha_bounds must be 1 boxes within the 1-texel tile",
+                                   _edit(_imposter(alpha_bounds=[[0, 0, 2 ** 70, 1]]))),
+    "imposter_center_infinite": ("open", "imposter: center must be 3 finite numbers",
+                                 _text_edit(b'"center":[0.25,0.25,0.25]', b'"center":[1e999,0,0]', _imposter())),
+    "imposter_elevations_10_400": ("open", "imposter: needs 1-16 elevations and 1-64 azimuths (finite numbers)",
+                                   _edit(_imposter(elevations_deg=[10 ** 400]))),
+    "imposter_not_object": ("open", "manifest 'imposter' must be an object or null", _edit(_set("imposter", [1]))),
 }
 
 
