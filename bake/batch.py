@@ -32,9 +32,13 @@ from typing import Any, Callable
 from instlod import __version__ as INSTLOD_VERSION
 from instlod.bake import cache
 from instlod.bake.install import STALE_TEMP_SECONDS, WorkDir, clean_stale, install_pack
-from instlod.bake.runners import DEFAULT_BAKE_FN, Task, one_line, run_dask, run_local
-from instlod.bake.load import SUPPORTED, source_problem
-from instlod.runtime.errors import InputError, InstlodError, OutputError, UsageError
+from instlod.bake.runners import (DEFAULT_BAKE_FN, DEFAULT_TIMEOUT_S, Task, default_max_memory, one_line,
+                                  run_dask, run_local)
+from instlod.bake.sources import SUPPORTED, source_problem
+from instlod.runtime import limits as _limits
+from instlod.runtime.errors import InputError, InstlodError, OutputError, UsageError, os_reason
+from instlod.runtime.limits import Limits
+from instlod.runtime.pack import check_writable
 
 #: Exit code of a batch in which some assets failed (see instlod.runtime.errors).
 EXIT_BATCH_FAILED = 6
@@ -98,7 +102,7 @@ def discover(inputs: list[Path], out_dir: Path) -> list[Asset]:
                 continue
             files = [(inp, inp.name)]
         for p, rel in files:
-            key = p.resolve()
+            key = Path(os.path.realpath(p))  # (a symbolic link loop: realpath stops, resolve() raises)
             if key not in seen:
                 seen.add(key)
                 pairs.append((p, str(p), rel))
@@ -269,7 +273,8 @@ def _default_echo(line: str) -> None:
 
 def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | None = None,
               force: bool = False, scheduler: str | None = None, progress: bool = True,
-              echo: Echo | None = None, timeout_s: float | None = None,
+              echo: Echo | None = None, timeout_s: float | None = DEFAULT_TIMEOUT_S,
+              max_memory: int | None = None, limits: Limits | None = None,
               stale_temp_seconds: float = STALE_TEMP_SECONDS, bake_fn: str = DEFAULT_BAKE_FN,
               verbose: bool = False) -> BatchResult:
     """Bake every source of ``inputs`` into ``out_dir``, skipping those whose pack is current and
@@ -286,7 +291,13 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     scheduler : a Dask scheduler address (``tcp://HOST:PORT``) to bake on a cluster instead.
     progress : show a progress bar (terminal) or a line per finished asset (``echo``).
     echo : where progress lines go [default: stderr].
-    timeout_s : stop a bake that takes longer than this many seconds (it fails); None = no limit.
+    timeout_s : stop a bake that takes longer than this many seconds (it fails alone) [default
+        :data:`~instlod.bake.runners.DEFAULT_TIMEOUT_S`, 3600]; None or 0: no limit.
+    max_memory : address space of each bake process, bytes (``RLIMIT_AS``; past it the bake fails alone)
+        [default :func:`~instlod.bake.runners.default_max_memory`: the machine's memory over the
+        bakes at once, at least 4 GiB]; 0: no limit.
+    limits : what a source may declare (:class:`~instlod.runtime.limits.Limits`; default
+        :data:`~instlod.runtime.limits.DEFAULT`), for the cache keys computed here and each bake.
     stale_temp_seconds : age after which a leftover ``*.lodpack.tmp-*`` in ``out_dir`` is removed.
     bake_fn : "module:function" run per asset (for tests); default the single-asset bake.
     verbose : progress lines also say why each asset was baked.
@@ -294,7 +305,12 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     Returns a :class:`BatchResult` (``exit_code`` 6 if any asset failed).  Raises :class:`UsageError`
     for unusable arguments (two inputs mapping to one pack, ``jobs`` < 1, an output that is a file),
     :class:`InputError` when the inputs hold no source, :class:`OutputError` when ``out_dir`` cannot
-    be created.  A failing asset never raises: it is a record with status "failed".
+    be created, or cannot be written while some asset needs baking (a read-only folder whose every
+    asset is cached is fine).  A failing asset never raises: it is a record with status "failed".
+
+    The cache keys are computed here, in this process, for every asset: files are only ``stat``-ed
+    and read when they are regular files, no further than their size and ``limits.source_bytes``
+    (:mod:`instlod.bake.sources`): a FIFO, a device or a symbolic link loop fails its asset alone.
 
     Bakes run in processes started by ``multiprocessing`` (forkserver or spawn), which import the
     calling script's main module: a script that calls this must guard its top level with
@@ -303,22 +319,29 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     t_start = time.perf_counter()
     out_dir = Path(out_dir)
     echo = echo or _default_echo
+    limits = limits or _limits.DEFAULT
     if jobs is not None and jobs < 1:
         raise UsageError(f"-j/--jobs must be at least 1, not {jobs}")
+    if timeout_s is not None and not timeout_s >= 0:
+        raise UsageError(f"--timeout must be a number of seconds >= 0, not {timeout_s}")
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"{out_dir}: the output of a batch must be a folder")
     assets = discover(list(inputs), out_dir)
     n_jobs = min(jobs or _default_jobs(), len(assets))
+    if max_memory is None:
+        max_memory = default_max_memory(n_jobs)
     created = not out_dir.exists()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"{out_dir}: cannot create the output folder ({err.strerror or err})") from err
+    if created:
+        check_writable(out_dir, "folder")
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise OutputError(f"{out_dir}: cannot create the output folder ({os_reason(err)})") from err
     removed = clean_stale(out_dir, older_than_s=stale_temp_seconds)
 
     records: list[AssetRecord | None] = [None] * len(assets)
     prog = _Progress(len(assets), progress, echo, verbose)
-    work = WorkDir(out_dir)
+    work = None
     try:
         tasks = []
         for i, a in enumerate(assets):
@@ -330,7 +353,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 prog.update(rec)
                 continue
             try:
-                key = cache.compute_key(a.src, settings)
+                key = cache.compute_key(a.src, settings, limits=limits)
             except Exception as err:  # a bad reference (InputError) or a loader bug: this asset only
                 rec.error = one_line(err if isinstance(err, InstlodError) else
                                       f"{a.display}: internal error reading its references "
@@ -340,7 +363,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 prog.update(rec)
                 continue
             rec.cache_key = key.key
-            hit, reason, cached = cache.check_hit(out_dir, a.rel_out, key)
+            hit, reason, cached = cache.check_hit(out_dir, a.rel_out, key, limits)
             if hit and not force:
                 rec.status, rec.cache_hit, rec.levels = "cached", True, cached.get("levels")
                 rec.warnings = list(cached.get("warnings") or [])
@@ -349,7 +372,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 records[i] = rec
                 prog.update(rec)
                 continue
-            failure = None if (hit or force) else cache.check_failure(out_dir, a.rel_out, key)
+            failure = None if (hit or force) else cache.check_failure(out_dir, a.rel_out, key, limits)
             if failure is not None:
                 rec.cache_hit, rec.error = True, failure.get("error")
                 rec.warnings = list(failure.get("warnings") or [])
@@ -358,20 +381,32 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 records[i] = rec
                 prog.update(rec)
                 continue
-            tasks.append(Task(i, a, key, "forced" if hit else reason, work.path / f"{i}.partial"))
+            tasks.append(Task(i, a, key, "forced" if hit else reason, Path(f"{i}.partial")))
 
         if tasks:
+            # Something to bake: now the folder must take files (a read-only one whose assets are all
+            # cached was fine so far).  Checked before any bake starts.
+            check_writable(out_dir, "folder")
+            try:
+                work = WorkDir(out_dir)
+            except OSError as err:
+                raise OutputError(f"{out_dir}: cannot write into the output folder ({os_reason(err)})") from err
+            for t in tasks:
+                t.partial = work.path / t.partial.name
             # Longest first (input size as the proxy): the batch ends sooner than in name order.
             tasks.sort(key=lambda t: (-t.key.nbytes, t.index))
-            runner = (run_dask(tasks, settings, scheduler=scheduler, bake_fn=bake_fn, timeout_s=timeout_s)
+            runner = (run_dask(tasks, settings, scheduler=scheduler, bake_fn=bake_fn, timeout_s=timeout_s,
+                               limits=limits, max_memory=max_memory or None)
                       if scheduler else
-                      run_local(tasks, settings, jobs=n_jobs, bake_fn=bake_fn, timeout_s=timeout_s))
+                      run_local(tasks, settings, jobs=n_jobs, bake_fn=bake_fn, timeout_s=timeout_s,
+                                limits=limits, max_memory=max_memory or None))
             for t, res in runner:
-                records[t.index] = rec = _finish(t, res, out_dir)
+                records[t.index] = rec = _finish(t, res, out_dir, limits)
                 prog.update(rec)
     finally:
         prog.close()
-        work.close()
+        if work is not None:
+            work.close()
     done = [r for r in records if r is not None]
     removed_output = False
     if created and not any(r.status in ("ok", "cached") for r in done):
@@ -394,31 +429,40 @@ def _remove_created_output(out_dir: Path) -> bool:
     return True
 
 
-def _local(text: str | None, a: Asset) -> str | None:
-    """The child was given the absolute path; name the file as the user did."""
-    return None if text is None else text.replace(str(a.src.resolve()), a.display)
+def _local(text: str | None, a: Asset, partial: Path | None = None, final: Path | None = None) -> str | None:
+    """The child was given the absolute path and a file in the work folder; name the source as the
+    user did, and the pack as the output it becomes."""
+    if text is None:
+        return None
+    text = text.replace(os.path.realpath(a.src), a.display)
+    return text if partial is None else text.replace(str(partial), str(final))
 
 
-def _finish(t: Task, res: dict, out_dir: Path) -> AssetRecord:
+def _finish(t: Task, res: dict, out_dir: Path, limits: Limits) -> AssetRecord:
     a = t.asset
     warnings = [_local(w, a) for w in res.get("warnings") or []]
     rec = AssetRecord(source=a.display, output=str(out_dir / a.rel_out), status="failed",
                       seconds=float(res.get("seconds") or 0.0), cache_key=t.key.key, reason=t.reason,
-                      error=_local(res.get("error"), a), traceback=res.get("traceback"), warnings=warnings,
+                      error=_local(res.get("error"), a, t.partial, out_dir / a.rel_out),
+                      traceback=res.get("traceback"), warnings=warnings,
                       stage_seconds=dict(res.get("stage_seconds") or {}))
     if res["status"] != "ok":
         if res.get("remember"):  # the bake itself refused the content: no need to try it again unchanged
-            cache.write_failure(out_dir, a.rel_out, t.key, source=a.display, error=rec.error, warnings=warnings)
+            try:
+                cache.write_failure(out_dir, a.rel_out, t.key, source=a.display, error=rec.error,
+                                    warnings=warnings, limits=limits)
+            except OSError:  # the disk filled up meanwhile: the failure is still reported, just not kept
+                pass
         return rec
     try:
-        identity, levels = install_pack(t.partial, out_dir / a.rel_out)
+        identity, levels = install_pack(t.partial, out_dir / a.rel_out, limits=limits)
         cache.write_record(out_dir, a.rel_out, t.key, identity, source=a.display, levels=levels,
                            warnings=warnings)
     except InstlodError as err:
         rec.error = one_line(f"{a.display}: the bake wrote a pack the reader refuses ({err})")
         return rec
     except OSError as err:  # disk full, permissions: this asset fails, the batch goes on
-        rec.error = one_line(f"{out_dir / a.rel_out}: cannot install the pack ({err.strerror or err})")
+        rec.error = one_line(f"{out_dir / a.rel_out}: cannot install the pack ({os_reason(err)})")
         return rec
     rec.status, rec.levels, rec.error = "ok", levels, None
     return rec

@@ -7,10 +7,11 @@ Key (a SHA-256 hex string) = hash of the canonical JSON of::
 
 ``toolchain`` holds the installed versions of the libraries whose output lands in a pack (pymeshlab's
 decimation, trimesh's parsing, ...): upgrading one re-bakes, as upgrading instlod does.  ``files`` is
-the source itself and every file it uses (:func:`instlod.bake.load.source_dependencies`:
-a .gltf's .bin and images, an .obj's .mtl and its maps), named relative to the source's folder (so moving
-the whole asset folder keeps the key), sorted.  A dependency that does not exist hashes as ``"missing"``
-(the bake then fails and reports it; creating the file later changes the key).
+the source itself and every file it uses (:func:`instlod.bake.sources.resolve`, the resolver the loader
+uses too: a .gltf's .bin and images, an .obj's .mtl files and their ``map_Kd`` images, a .ply's
+``TextureFile``), named relative to the source's folder (so moving the whole asset folder keeps the
+key), sorted.  A dependency that does not exist hashes as ``"missing"`` (the bake reports it; creating
+the file later changes the key).
 
 The record of a baked pack is a small JSON sidecar ``OUT/.instlod-cache/<pack path>.json``, written
 atomically *after* the pack.  A hit needs all of: the record's key equals the new key, the pack exists
@@ -34,8 +35,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from instlod.bake import sources
 from instlod.runtime import __version__ as INSTLOD_VERSION
-from instlod.runtime.errors import InputError, InstlodError
+from instlod.runtime import limits as _limits
+from instlod.runtime.errors import InstlodError
+from instlod.runtime.limits import Limits
 from instlod.runtime.pack import atomic_write, canonical_json, load_pack
 
 CACHE_FORMAT = 1
@@ -75,23 +79,29 @@ def settings_json(settings: Any) -> dict:
     return settings.to_json()
 
 
-def source_files(src: Path) -> list[tuple[str, Path]]:
-    """(relative name, path) of the source and every file it uses, sorted by name.
+def source_files(src: Path, limits: Limits = _limits.DEFAULT) -> list[tuple[str, Path]]:
+    """(relative name, path) of the source and every file it uses, sorted by name: exactly the files
+    the loader reads (:func:`instlod.bake.sources.resolve`, the one resolver of references).
 
-    Raises :class:`InputError` (from ``source_dependencies``) for a reference outside the source's folder.
+    Raises :class:`InputError` for a source that is no regular file of a supported type, a reference
+    outside the source's folder or one that is no regular file.
     """
-    from instlod.bake.load import source_dependencies  # noqa: PLC0415 (the loader's rules, in one place)
+    return _source_files(sources.resolve(src, limits))
 
-    folder = src.resolve().parent
+
+def _source_files(res) -> list[tuple[str, Path]]:
+    src = res.src
     out = {src.name: src}
-    for dep in source_dependencies(src):
-        dep = Path(dep)
-        try:
-            rel = dep.resolve().relative_to(folder).as_posix()
-        except ValueError:  # source_dependencies refuses these; be safe anyway
-            rel = dep.as_posix()
-        out[rel] = dep
+    for dep in res.files():
+        out[_relative(dep, src)] = dep
     return sorted(out.items())
+
+
+def _relative(dep: Path, src: Path) -> str:
+    try:
+        return dep.resolve().relative_to(src.resolve().parent).as_posix()
+    except (ValueError, OSError, RuntimeError):  # resolve() refuses these; be safe anyway
+        return dep.as_posix()
 
 
 @dataclass(frozen=True)
@@ -111,19 +121,25 @@ class CacheKey:
 
 
 def compute_key(src: Path, settings: Any, *, version: str = INSTLOD_VERSION,
-                libraries: dict | None = None) -> CacheKey:
+                libraries: dict | None = None, limits: Limits | None = None) -> CacheKey:
     """Hash the source, its dependencies, the settings, the instlod version and the toolchain's
-    versions (``libraries``, default :func:`toolchain`); see the module doc."""
+    versions (``libraries``, default :func:`toolchain`); see the module doc.
+
+    Untrusted files are only ``stat``-ed, opened without blocking when they are regular files, and
+    read no further than their size and ``limits.source_bytes`` together: a FIFO, ``/dev/zero`` or a
+    symbolic link loop named like a source is one :class:`InputError`, never a hang."""
+    src = Path(src)
+    res = sources.resolve(src, limits or _limits.DEFAULT)
+    budget = sources.Budget(src, limits or _limits.DEFAULT)
     files = []
     nbytes = 0
-    for rel, path in source_files(Path(src)):
-        try:
-            nbytes += path.stat().st_size
-            digest = file_sha256(path)
-        except FileNotFoundError:
-            digest = "missing"
-        except OSError as err:
-            raise InputError(f"{path}: cannot read ({err.strerror or err})") from err
+    for rel, path in _source_files(res):
+        if path != src and not os.path.exists(path):
+            files.append((rel, "missing"))
+            continue
+        what = "" if path == src else f"references {rel!r}, which"
+        digest = sources.hash_file(path, budget, owner=src, what=what)
+        nbytes += os.stat(path).st_size
         files.append((rel, digest))
     sj = settings_json(settings)
     libs = dict(toolchain() if libraries is None else libraries)
@@ -167,17 +183,18 @@ def failure_path(out_dir: Path, rel_out: str) -> Path:
 
 
 def write_failure(out_dir: Path, rel_out: str, key: CacheKey, *, source: str, error: str,
-                  warnings: list[str] = ()) -> None:
-    """Remember that the bake refused this content (bad input, or a bug in a stage), so that an
-    unchanged re-run reports the same failure without baking again (``--force`` retries).  Failures
-    of the process (a crash, a time-out, out of memory) are not remembered: they may not recur."""
+                  warnings: list[str] = (), limits: Limits | None = None) -> None:
+    """Remember that the bake refused this content (bad input, or a bug in a stage) under these
+    ``limits``, so that an unchanged re-run reports the same failure without baking again (``--force``
+    retries, and so does raising a limit).  Failures of the process (a crash, a time-out, out of
+    memory or disk) are not remembered: they may not recur."""
     rec = {"cache_format": CACHE_FORMAT, **key.record_fields(), "source": source, "error": error,
-           "warnings": list(warnings)}
+           "warnings": list(warnings), "limits": (limits or _limits.DEFAULT).to_json()}
     write_atomic(failure_path(out_dir, rel_out), canonical_json(rec) + b"\n")
 
 
-def check_failure(out_dir: Path, rel_out: str, key: CacheKey) -> dict | None:
-    """The failure record of this asset if it was made for exactly ``key`` (else None)."""
+def check_failure(out_dir: Path, rel_out: str, key: CacheKey, limits: Limits | None = None) -> dict | None:
+    """The failure record of this asset if it was made for exactly ``key`` and ``limits`` (else None)."""
     p = failure_path(out_dir, rel_out)
     try:
         if p.stat().st_size > 1 << 20:
@@ -186,7 +203,8 @@ def check_failure(out_dir: Path, rel_out: str, key: CacheKey) -> dict | None:
     except (OSError, ValueError, RecursionError):
         return None
     if (not isinstance(rec, dict) or rec.get("cache_format") != CACHE_FORMAT or rec.get("key") != key.key
-            or not isinstance(rec.get("error"), str)):
+            or not isinstance(rec.get("error"), str)
+            or rec.get("limits", _limits.DEFAULT.to_json()) != (limits or _limits.DEFAULT).to_json()):
         return None
     return rec
 
@@ -233,8 +251,10 @@ def _why_keys_differ(rec: dict, key: CacheKey) -> str:
     return "cache key changed"
 
 
-def check_hit(out_dir: Path, rel_out: str, key: CacheKey) -> tuple[bool, str, dict | None]:
-    """(hit, reason, record).  ``reason`` says why it is a miss ("" for a hit)."""
+def check_hit(out_dir: Path, rel_out: str, key: CacheKey, limits: Limits | None = None
+              ) -> tuple[bool, str, dict | None]:
+    """(hit, reason, record).  ``reason`` says why it is a miss ("" for a hit).  The pack must open
+    within ``limits`` (``load_pack``'s)."""
     rec = read_record(out_dir, rel_out)
     if rec is None:
         return False, "not baked before", None
@@ -256,7 +276,7 @@ def check_hit(out_dir: Path, rel_out: str, key: CacheKey) -> tuple[bool, str, di
         except OSError:
             return False, "pack is unreadable", rec
     try:
-        opened = load_pack(pack)
+        opened = load_pack(pack, limits=limits)
     except InstlodError as err:
         return False, f"pack does not open ({err})", rec
     rec["levels"] = opened.level_summaries()  # read back from the pack, as for a fresh bake

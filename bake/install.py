@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
 from instlod.bake import cache
+from instlod.runtime.errors import OutputError, os_reason
+from instlod.runtime.limits import Limits
 from instlod.runtime.pack import load_pack
 
 try:
@@ -45,13 +48,107 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def install_pack(partial: Path, final: Path) -> tuple[dict, list[dict]]:
-    """Check the freshly baked ``partial`` completely, then rename it to ``final``.
+class OutputLock:
+    """An exclusive lock on one output file, held while it is written: ``flock`` on ``.<name>.lock``
+    beside it (removed on release).  Two bakes into one pack would both report success while one
+    result is lost; with the lock the second says so at once (:class:`OutputError`, exit 3).
+
+    The lock file is removed by its holder; a waiter that locked a file removed meanwhile (its inode
+    is no longer the path's) tries again, so two holders never hold different files of one name.
+    """
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.lock_path = self.path.parent / f".{self.path.name}.lock"
+        self._fd: int | None = None
+
+    def acquire(self) -> "OutputLock":
+        if fcntl is None:  # pragma: no cover
+            return self
+        for _ in range(100):
+            try:
+                fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
+            except OSError as err:
+                raise OutputError(f"{self.path}: cannot write the pack ({os_reason(err)})") from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = _read_pid(fd)
+                os.close(fd)
+                raise OutputError(f"{self.path}: another instlod process{f' (pid {holder})' if holder else ''} "
+                                  f"is writing it; try again when it is done") from None
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                try:  # who holds it, for the message of the next one (a full disk may refuse even this)
+                    os.ftruncate(fd, 0)
+                    os.write(fd, f"{os.getpid()}\n".encode())
+                except OSError:
+                    pass
+                self._fd = fd
+                return self
+            os.close(fd)  # the holder removed it as we locked it: take the new one
+        raise OutputError(f"{self.path}: cannot lock it (its lock file keeps changing)")
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        try:
+            os.unlink(self.lock_path)
+        except OSError:
+            pass
+        os.close(self._fd)
+        self._fd = None
+
+    def __enter__(self) -> "OutputLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _read_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+        return int(text) if text.isdigit() else None
+    except OSError:
+        return None
+
+
+#: The temporary files of the pack writer (``tempfile.mkstemp``: the name, ``.tmp-`` and 8 characters).
+_TEMP_SUFFIX = re.compile(r"\.tmp-[a-z0-9_]{8}$")
+
+
+def remove_own_temps(path: Path) -> int:
+    """Remove ``<name>.tmp-XXXXXXXX`` files of ``path`` that a killed writer left (call it holding
+    :class:`OutputLock` on ``path``: no live instlod writer has one open then).  Returns how many."""
+    removed = 0
+    prefix = Path(path).name + ".tmp-"
+    try:
+        names = [n for n in os.listdir(Path(path).parent or ".") if n.startswith(prefix)]
+    except OSError:
+        return 0
+    for name in names:
+        if _TEMP_SUFFIX.search(name[len(Path(path).name):]) and len(name) == len(prefix) + 8:
+            try:
+                os.unlink(Path(path).parent / name)
+                removed += 1
+            except OSError:
+                pass
+    return removed
+
+
+def install_pack(partial: Path, final: Path, *, limits: Limits | None = None) -> tuple[dict, list[dict]]:
+    """Check the freshly baked ``partial`` completely (within ``limits``), then rename it to ``final``
+    (holding :class:`OutputLock` on it; a single bake writing ``final`` makes this an
+    :class:`OutputError`).
 
     Returns (identity for the cache record, levels).  Raises :class:`PackFormatError` if the bake
     produced something the reader refuses; ``final`` is then untouched.
     """
-    pack = load_pack(partial)
+    pack = load_pack(partial, limits=limits)
     for name in pack.manifest["blobs"]:
         pack.blob(name)
     for lv in pack.levels:
@@ -59,6 +156,12 @@ def install_pack(partial: Path, final: Path) -> tuple[dict, list[dict]]:
     levels = levels_of(pack)
     digest = cache.file_sha256(partial)
     final.parent.mkdir(parents=True, exist_ok=True)
+    with OutputLock(final):
+        remove_own_temps(final)
+        return _rename_into_place(partial, final, digest, levels)
+
+
+def _rename_into_place(partial: Path, final: Path, digest: str, levels: list[dict]) -> tuple[dict, list[dict]]:
     with open(partial, "rb") as f:
         os.chmod(partial, 0o644)
         try:
@@ -84,6 +187,15 @@ def _is_stale_temp(name: str) -> bool:
     return ".lodpack.tmp-" in name or ".json.tmp-" in name or ".partial.tmp-" in name
 
 
+def _remove_free_lock(lock_file: Path) -> bool:
+    """Remove a pack's ``.<name>.lock`` left behind if nobody holds it (taken, then released)."""
+    try:
+        OutputLock(lock_file.parent / lock_file.name[1:-len(".lock")]).acquire().release()
+    except OSError:
+        return False
+    return not lock_file.exists()
+
+
 def clean_stale(out_dir: Path, *, older_than_s: float = STALE_TEMP_SECONDS) -> int:
     """Remove what killed bakes left in ``out_dir``; returns how many files and folders went.
 
@@ -104,6 +216,9 @@ def clean_stale(out_dir: Path, *, older_than_s: float = STALE_TEMP_SECONDS) -> i
                     shutil.rmtree(rootp / d, ignore_errors=True)
                     removed += 1
         for name in files:
+            if name.startswith(".") and name.endswith(".lodpack.lock"):
+                removed += _remove_free_lock(rootp / name)
+                continue
             if _is_stale_temp(name):
                 p = rootp / name
                 try:

@@ -17,11 +17,14 @@ import numpy as np
 
 from instlod.bake.cache import file_sha256
 from instlod.bake.decimate import LevelError, Reference, decimate_group
+from instlod.bake.install import OutputLock, remove_own_temps
 from instlod.bake.load import Group, groups_to_level, load_groups
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.runtime import __version__
-from instlod.runtime.errors import InputError, OutputError, UsageError
-from instlod.runtime.pack import load_pack, write_pack
+from instlod.runtime import limits as _limits
+from instlod.runtime.errors import InputError, OutputError, UsageError, os_reason
+from instlod.runtime.limits import Limits
+from instlod.runtime.pack import check_writable, load_pack, write_pack
 
 #: A level must have at most this fraction of the previous level's triangles, or the chain stops:
 #: a mesh too small to reduce gets fewer levels, never copies.
@@ -411,16 +414,53 @@ def level_warnings(src: Path, levels: list[BuiltLevel]) -> list[str]:
 
 
 def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSettings(), *,
-              progress: Progress | None = None, step: Step | None = None) -> dict:
+              progress: Progress | None = None, step: Step | None = None, limits: Limits | None = None) -> dict:
     """Bake ``src`` into the pack ``out``.  Returns the JSON-able summary (see :class:`BakeResult`).
 
     ``progress`` is called at the end of each stage, ``step`` within the long ones (see
-    :data:`Progress`, :data:`Step`).
+    :data:`Progress`, :data:`Step`).  ``limits`` bound what the source may declare (default
+    :data:`instlod.runtime.limits.DEFAULT`; see :func:`instlod.bake.load.load_groups`).
+
+    ``out`` is checked first (a folder in which a file can be created) and locked while the bake runs
+    (``.<name>.lock`` beside it): a second bake into the same pack is refused at once rather than
+    losing one of the two results; temporary files a killed bake left for ``out`` are removed.
 
     Raises :class:`InputError` (one line naming the file) for bad input, :class:`OutputError` when
-    ``out`` cannot be written; nothing is written then.
+    ``out`` cannot be written or is being written by another bake; nothing is written then.
     """
     src, out = Path(src), Path(out)
+    limits = limits or _limits.DEFAULT
+    check_writable(out, "pack")
+    made = _make_folders(out.parent)
+    try:
+        with OutputLock(out):
+            remove_own_temps(out)
+            return _bake(src, out, settings, progress, step, limits)
+    except BaseException:
+        for folder in reversed(made):  # a failed bake leaves nothing behind, folders included
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        raise
+
+
+def _make_folders(folder: Path) -> list[Path]:
+    """Create ``folder`` and its missing parents; returns those created, outermost first."""
+    missing = []
+    while not folder.exists() and folder.parent != folder:
+        missing.append(folder)
+        folder = folder.parent
+    try:
+        for f in reversed(missing):
+            f.mkdir()
+    except OSError as err:
+        raise OutputError(f"{missing[0]}: cannot create the folder ({os_reason(err)})") from err
+    return list(reversed(missing))
+
+
+def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | None, step: Step | None,
+          limits: Limits) -> dict:
     seconds: dict[str, float] = {}
     say = progress or (lambda stage, s, detail: None)
     warnings: list[str] = []
@@ -428,7 +468,7 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     t = time.perf_counter()
     if step:
         step(f"load: read and clean {src.name}", 0, 1)
-    groups, materials, hygiene = load_groups(src, warnings)
+    groups, materials, hygiene = load_groups(src, warnings, limits=limits)
     lod0_tris = _triangles(groups)
     seconds["load"] = time.perf_counter() - t
     say("load", seconds["load"], f"{lod0_tris} triangles, {len(materials)} materials")
@@ -468,12 +508,12 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
         nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
                                    levels=levels, hygiene=hygiene, imposter=imposter)
     except OSError as err:
-        raise OutputError(f"{out}: cannot write the pack ({err.strerror or err})") from err
+        raise OutputError(f"{out}: cannot write the pack ({os_reason(err)})") from err
     seconds["write"] = time.perf_counter() - t
     say("write", seconds["write"], f"{out} ({nbytes / 1e6:.2f} MB)")
     seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "imposter", "write"))
 
-    result = BakeResult(source=str(src), output=str(out), levels=load_pack(out).level_summaries(),
+    result = BakeResult(source=str(src), output=str(out), levels=load_pack(out, limits=limits).level_summaries(),
                         imposter=imposter is not None, bytes=nbytes,
                         seconds={k: round(v, 4) for k, v in seconds.items()}, hygiene=hygiene,
                         warnings=warnings)

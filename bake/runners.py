@@ -9,6 +9,7 @@ asset, and the batch goes on.
 """
 from __future__ import annotations
 
+import errno
 import os
 import pickle
 import signal
@@ -25,6 +26,7 @@ from typing import Any, Callable, Iterator
 from instlod import __version__ as INSTLOD_VERSION
 from instlod.bake import cache
 from instlod.runtime.errors import InstlodError
+from instlod.runtime.limits import Limits
 
 #: The bake a worker runs, as "module:function" with bake_file's signature (a hook for tests).
 DEFAULT_BAKE_FN = "instlod.bake.pipeline:bake_file"
@@ -43,6 +45,17 @@ def one_line(text: str) -> str:
 # The bake of one asset (runs in a fresh process)
 # ----------------------------------------------------------------------------------------------
 
+def _takes_limits(fn: Callable) -> bool:
+    """``fn`` (a bake with ``bake_file``'s signature) takes ``limits=`` (test hooks may not)."""
+    import inspect  # noqa: PLC0415
+
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return "limits" in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+
+
 def _resolve(ref: str) -> Callable:
     import importlib  # noqa: PLC0415
 
@@ -50,20 +63,56 @@ def _resolve(ref: str) -> Callable:
     return getattr(importlib.import_module(module), attr)
 
 
-def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN) -> dict:
+#: A bake that runs longer than this many seconds is stopped and fails (``--timeout``; 0 or None: no limit).
+DEFAULT_TIMEOUT_S = 3600.0
+#: Floor of the default per-bake memory limit (``--max-memory``), bytes of address space.
+MIN_DEFAULT_MEMORY = 4 << 30
+
+
+def default_max_memory(jobs: int) -> int:
+    """The default address-space limit of one bake process: the machine's memory divided by the bakes
+    running at once, at least :data:`MIN_DEFAULT_MEMORY` (4 GiB), so that one exploding asset fails
+    alone instead of taking the machine (and the other bakes) down."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return MIN_DEFAULT_MEMORY
+    return max(MIN_DEFAULT_MEMORY, total // max(1, jobs))
+
+
+def _apply_memory_limit(max_memory: int | None) -> None:
+    """Cap this process's address space (``RLIMIT_AS``): past it allocations fail (a MemoryError in
+    numpy) instead of the machine swapping or the OOM killer choosing a victim."""
+    if not max_memory:
+        return
+    import resource  # noqa: PLC0415 (POSIX)
+
+    _, hard = resource.getrlimit(resource.RLIMIT_AS)
+    cap = max_memory if hard == resource.RLIM_INFINITY else min(max_memory, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+
+
+def _gib(n: int) -> str:
+    """``4 GiB``, ``1.5 GiB``, ``300 MiB``."""
+    return f"{n / (1 << 30):.3g} GiB" if n >= 1 << 30 else f"{n / (1 << 20):.0f} MiB"
+
+
+def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN, *,
+             limits: Limits | None = None, max_memory: int | None = None) -> dict:
     """Bake ``src`` into the file ``partial``; never raises for a bad asset.
 
     Returns {"status": "ok"|"failed", "seconds", "error", "traceback", "instlod", "toolchain",
     "warnings", "stage_seconds", "remember"}: ``warnings`` and ``stage_seconds`` from the bake's
     summary; ``remember`` is True for a failure the bake itself reported (bad input or a bug: it
-    recurs with the same content), False for running out of memory.
+    recurs with the same content), False for running out of memory or disk.
     """
     t0 = time.perf_counter()
     res: dict[str, Any] = {"status": "ok", "error": None, "traceback": None, "instlod": INSTLOD_VERSION,
                            "toolchain": cache.toolchain(), "warnings": [], "stage_seconds": {},
                            "remember": False}
     try:
-        summary = _resolve(bake_fn)(Path(src), Path(partial), settings)
+        fn = _resolve(bake_fn)
+        summary = fn(Path(src), Path(partial), settings, **({"limits": limits} if _takes_limits(fn) else {}))
         if isinstance(summary, dict):
             res["warnings"] = [one_line(w) for w in summary.get("warnings") or []]
             res["stage_seconds"] = {k: float(v) for k, v in (summary.get("seconds") or {}).items()}
@@ -71,7 +120,15 @@ def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE
         # An output that cannot be written (disk full) may not recur: tried again next time.
         res.update(status="failed", error=one_line(err), remember=not isinstance(err, OSError))
     except MemoryError:
-        res.update(status="failed", error=f"{src}: out of memory while baking")
+        cap = f" (more than the {_gib(max_memory)} a bake may use: --max-memory raises it)" if max_memory else ""
+        res.update(status="failed", error=f"{src}: out of memory while baking{cap}")
+    except OSError as err:
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):  # a temporary file of a stage: not the asset's fault
+            res.update(status="failed", error=one_line(f"{src}: the disk is full ({err.strerror}: "
+                                                        f"{getattr(err, 'filename', None) or 'while baking'})"))
+        else:
+            res.update(status="failed", error=one_line(f"{src}: internal error ({type(err).__name__}: {err})"),
+                       traceback=traceback.format_exc(), remember=True)
     except Exception as err:  # a bug in a stage, not bad input: keep the traceback for the report
         res.update(status="failed", error=one_line(f"{src}: internal error ({type(err).__name__}: {err})"),
                    traceback=traceback.format_exc(), remember=True)
@@ -80,9 +137,11 @@ def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE
 
 
 def _child_entry(conn, job: dict) -> None:
-    """Target of a local per-asset process: bake, send the result, exit."""
+    """Target of a local per-asset process: cap its memory, bake, send the result, exit."""
     try:
-        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"]))
+        _apply_memory_limit(job.get("max_memory"))
+        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"],
+                           limits=job.get("limits"), max_memory=job.get("max_memory")))
     finally:
         conn.close()
 
@@ -92,18 +151,23 @@ def _child_main(argv: list[str]) -> int:
     job_file, result_file = argv
     with open(job_file, "rb") as f:
         job = pickle.load(f)  # written by our own task, in a private temporary folder
-    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"])
+    _apply_memory_limit(job.get("max_memory"))
+    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"],
+                   limits=job.get("limits"), max_memory=job.get("max_memory"))
     cache.write_atomic(Path(result_file), pickle.dumps(res))
     return 0
 
 
-def _died(src: str, code: int | None) -> str:
+def _died(src: str, code: int | None, max_memory: int | None = None) -> str:
     if code is not None and code < 0:
         try:
             name = signal.Signals(-code).name
         except ValueError:
             name = "unknown signal"
-        return f"{src}: the bake process crashed (killed by signal {-code}, {name})"
+        hint = ""
+        if max_memory and -code == signal.SIGABRT:  # a C++ library aborts when an allocation fails
+            hint = f"; it may have run out of the {_gib(max_memory)} a bake may use (--max-memory raises it)"
+        return f"{src}: the bake process crashed (killed by signal {-code}, {name}){hint}"
     return f"{src}: the bake process exited with code {code} without a result"
 
 
@@ -134,8 +198,10 @@ def _mp_context():
 
 
 def run_local(tasks: list[Task], settings: Any, *, jobs: int, bake_fn: str,
-               timeout_s: float | None) -> Iterator[tuple[Task, dict]]:
-    """At most ``jobs`` per-asset processes at a time; a dead or timed-out child fails its asset."""
+               timeout_s: float | None, limits: Limits | None = None,
+               max_memory: int | None = None) -> Iterator[tuple[Task, dict]]:
+    """At most ``jobs`` per-asset processes at a time, each with an address space of at most
+    ``max_memory`` bytes; a dead or timed-out child fails its asset."""
     from multiprocessing.connection import wait  # noqa: PLC0415
 
     ctx = _mp_context()
@@ -146,8 +212,8 @@ def run_local(tasks: list[Task], settings: Any, *, jobs: int, bake_fn: str,
             while queue and len(running) < jobs:
                 t = queue.pop()
                 recv, send = ctx.Pipe(duplex=False)
-                job = {"src": str(t.asset.src.resolve()), "partial": str(t.partial), "settings": settings,
-                       "bake_fn": bake_fn}
+                job = {"src": os.path.realpath(t.asset.src), "partial": str(t.partial), "settings": settings,
+                       "bake_fn": bake_fn, "limits": limits, "max_memory": max_memory}
                 t.proc = ctx.Process(target=_child_entry, args=(send, job), daemon=True,
                                      name=f"instlod-bake-{t.index}")
                 t.started = time.perf_counter()
@@ -156,7 +222,7 @@ def run_local(tasks: list[Task], settings: Any, *, jobs: int, bake_fn: str,
                 t.conn = recv
                 running.append(t)
             wait_s = None
-            if timeout_s is not None:
+            if timeout_s:
                 wait_s = max(0.0, min(t.started + timeout_s for t in running) - time.perf_counter()) + 0.05
             ready = set(wait([t.conn for t in running] + [t.proc.sentinel for t in running], wait_s))
             now = time.perf_counter()
@@ -172,11 +238,11 @@ def run_local(tasks: list[Task], settings: Any, *, jobs: int, bake_fn: str,
                         t.proc.join(5)
                         if t.proc.exitcode is None:  # pipe closed but still alive: give it time
                             continue
-                        res = {"status": "failed", "error": _died(t.asset.display, t.proc.exitcode),
+                        res = {"status": "failed", "error": _died(t.asset.display, t.proc.exitcode, max_memory),
                                "seconds": now - t.started}
                     else:
                         t.proc.join(30)
-                elif timeout_s is not None and now - t.started > timeout_s:
+                elif timeout_s and now - t.started > timeout_s:
                     t.proc.kill()
                     t.proc.join(5)
                     res = {"status": "failed", "seconds": now - t.started,
@@ -217,7 +283,7 @@ def _dask_task(job: dict) -> dict:
         try:
             res = pickle.loads((tmp / "result.pickle").read_bytes())
         except FileNotFoundError:
-            err = _died(job["display"], proc.returncode)
+            err = _died(job["display"], proc.returncode, job.get("max_memory"))
             tail = one_line(proc.stderr.decode("utf-8", "replace")[-300:])
             return {"status": "failed", "seconds": time.perf_counter() - t0,
                     "error": err + (f" ({tail})" if tail and proc.returncode > 0 else "")}
@@ -240,7 +306,8 @@ def _version_mismatch(res: dict, key: cache.CacheKey) -> str:
 
 
 def run_dask(tasks: list[Task], settings: Any, *, scheduler: str, bake_fn: str,
-              timeout_s: float | None) -> Iterator[tuple[Task, dict]]:
+              timeout_s: float | None, limits: Limits | None = None,
+              max_memory: int | None = None) -> Iterator[tuple[Task, dict]]:
     """Submit one task per asset to the cluster; write what the workers return locally.
 
     Workers read the sources at the same absolute paths as this process (a shared or identical
@@ -258,8 +325,8 @@ def run_dask(tasks: list[Task], settings: Any, *, scheduler: str, bake_fn: str,
     futures = {}
     try:
         for t in tasks:
-            job = {"src": str(t.asset.src.resolve()), "display": t.asset.display, "settings": settings,
-                   "bake_fn": bake_fn, "timeout_s": timeout_s}
+            job = {"src": os.path.realpath(t.asset.src), "display": t.asset.display, "settings": settings,
+                   "bake_fn": bake_fn, "timeout_s": timeout_s or None, "limits": limits, "max_memory": max_memory}
             t.started = time.perf_counter()
             # A unique key: two clients baking the same content must not share a task (paths differ).
             fut = client.submit(_dask_task, job, key=f"instlod-bake-{t.key.key[:12]}-{uuid.uuid4().hex[:12]}",

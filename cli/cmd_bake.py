@@ -32,6 +32,18 @@ class Ratios(click.ParamType):
         return ratios
 
 
+def _memory(ctx, param, value):
+    """``--max-memory``: bytes (``8GiB``, ``512MiB``, ``4000000000``), or 0 for no limit."""
+    if value is None or str(value).strip() == "0":
+        return None if value is None else 0
+    from instlod.runtime.limits import parse_size  # noqa: PLC0415
+
+    try:
+        return parse_size(value)
+    except ValueError as err:
+        raise click.BadParameter(str(err), ctx=ctx, param=param) from None
+
+
 def _is_folder_output(output: str | None) -> bool:
     return output is not None and (output.endswith(("/", os.sep)) or Path(output).is_dir())
 
@@ -63,10 +75,16 @@ def _is_folder_output(output: str | None) -> bool:
 @click.option("--force", is_flag=True, help="Bake even when the content cache says the pack is current "
                                             "(or that the asset failed with the same content).")
 @click.option("--scheduler", default=None, help="Run the batch on a Dask cluster, e.g. tcp://HOST:PORT.")
+@click.option("--timeout", "timeout_s", type=click.FloatRange(min=0), default=3600.0, show_default=True,
+              metavar="SECONDS", help="A batch stops a bake that runs longer than this (it fails alone); 0: no limit.")
+@click.option("--max-memory", callback=_memory, default=None, metavar="BYTES",
+              help="Address space of each bake process of a batch, e.g. 8GiB (past it the bake fails alone); "
+                   "0: no limit [default: the machine's memory divided by -j, at least 4GiB].")
+@options.limit
 @options.as_json
 @options.verbosity
 def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, hausdorff_samples, reunwrap, hull,
-            baked_texture_px, jobs, force, scheduler, as_json, quiet, verbose):
+            baked_texture_px, jobs, force, scheduler, timeout_s, max_memory, limits, as_json, quiet, verbose):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
     rep = options.reporter(quiet, verbose)
     batch = len(inputs) > 1 or any(p.is_dir() for p in inputs) or _is_folder_output(output)
@@ -90,22 +108,28 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
     if batch:
         from instlod.bake.batch import run_batch  # noqa: PLC0415
 
+        from instlod.cli.progress import printable  # noqa: PLC0415
+
         out_dir = Path(output)
-        options.check_writable(out_dir, "folder")
+        # A folder to create is checked now; an existing one only once something needs baking (a
+        # read-only folder whose assets are all cached is fine).
+        if not out_dir.exists():
+            options.check_writable(out_dir, "folder")
         result = run_batch(list(inputs), out_dir, settings, jobs=jobs, force=force, scheduler=scheduler,
                            progress=rep.verbosity >= 0, verbose=rep.verbosity >= 1,
-                           echo=lambda s: click.echo(s, err=True))
+                           echo=lambda s: click.echo(printable(s, newlines=True), err=True),
+                           timeout_s=timeout_s or None, max_memory=max_memory, limits=limits)
         if as_json:
             options.emit_json(result.to_json())
         else:
-            click.echo(result.table())
+            click.echo(printable(result.table(), newlines=True))
         sys.exit(result.exit_code)
 
     src = inputs[0]
     out = Path(output) if output is not None else Path.cwd() / (src.stem + ".lodpack")
     options.check_writable(out, "pack")
     try:
-        summary = bake_file(src, out, settings, progress=rep.stage, step=rep.step)
+        summary = bake_file(src, out, settings, progress=rep.stage, step=rep.step, limits=limits)
     finally:
         rep.close()
     if rep.verbosity >= 1:
@@ -116,6 +140,8 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
     if as_json:
         options.emit_json(summary)
     else:
-        click.echo(f"{out}: {len(summary['levels'])} levels "
-                   f"({' / '.join(str(lv['triangles']) for lv in summary['levels'])} triangles), "
-                   f"{summary['bytes'] / 1e6:.2f} MB in {summary['seconds']['total']:.2f} s")
+        from instlod.cli.progress import printable  # noqa: PLC0415
+
+        click.echo(printable(f"{out}: {len(summary['levels'])} levels "
+                             f"({' / '.join(str(lv['triangles']) for lv in summary['levels'])} triangles), "
+                             f"{summary['bytes'] / 1e6:.2f} MB in {summary['seconds']['total']:.2f} s"))
