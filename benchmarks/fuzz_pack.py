@@ -4,11 +4,14 @@
     python benchmarks/fuzz_pack.py --seconds 30 --save findings/
 
 Each execution applies one random mutation (byte flips, truncation, header fields, manifest values /
-deletions / insertions / text edits re-checksummed, blob payloads re-checksummed: see
-``tests/corpus/make_corpus.py``), writes the file and calls ``exercise`` on it (open, every level's
-arrays, groups, textures, info, imposter).  An outcome is "valid" or "rejected" (PackFormatError);
-anything else is a finding, grouped by exception type and the line that raised it.  Also reported:
-executions per second, the slowest execution and the peak resident memory (bounded time and memory).
+deletions / insertions / text edits re-checksummed, blob payloads re-checksummed, blobs declared near
+or past the size limits, imposter entries with hostile fields such as 2**70, 10**400 or 1e999, textures
+of odd shapes: see ``tests/corpus/make_corpus.py``), writes the file and calls ``exercise`` on it
+(open, every level's arrays, groups, textures, info and its JSON, imposter).  One execution in three
+reads with tiny limits (``instlod.runtime.limits``: 256 bytes a blob, 1 KiB a pack), so that the limit
+checks meet real blobs too.  An outcome is "valid" or "rejected" (PackFormatError); anything else is a
+finding, grouped by exception type and the line that raised it.  Also reported: executions per second,
+the slowest execution and the peak resident memory (bounded time and memory).
 """
 from __future__ import annotations
 
@@ -24,6 +27,13 @@ import traceback
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _small_limits():
+    """Limits small enough that the base pack's own blobs meet them."""
+    from instlod.runtime.limits import Limits  # noqa: PLC0415
+
+    return Limits(blob_bytes=256, pack_bytes=1024)
 
 
 def _load_corpus_module():
@@ -43,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     mc = _load_corpus_module()
+    small = _small_limits()
     rng = random.Random(args.seed)
     outcomes = collections.Counter()
     by_kind = collections.Counter()
@@ -59,8 +70,9 @@ def main(argv: list[str] | None = None) -> int:
             kind, data = mc.mutate(base, rng)
             path.write_bytes(data)
             t = time.perf_counter()
+            limits = small if rng.random() < 1 / 3 else None
             try:
-                outcome = mc.exercise(path, imposter=not args.no_imposter)
+                outcome = mc.exercise(path, imposter=not args.no_imposter, limits=limits)
             except Exception as err:  # noqa: BLE001 (every other exception is what we are looking for)
                 tb = traceback.extract_tb(err.__traceback__)[-1]
                 where = (type(err).__name__, Path(tb.filename).name, tb.lineno)

@@ -40,7 +40,7 @@ limit = click.option(
     "--limit", "limits", multiple=True, metavar="NAME=N", callback=_limits,
     help="Raise (or lower) a limit on what an input may declare, e.g. --limit pixels=1e8 --limit "
          "pack-bytes=4GiB. Names: pixels, triangles, source-bytes, blob-bytes, pack-bytes, instances, "
-         "terrain-samples (defaults: docs/pipeline.md).")
+         "terrain-samples, frame-rays (defaults: docs/pipeline.md).")
 
 
 def verbosity(fn):

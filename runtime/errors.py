@@ -59,3 +59,10 @@ def os_reason(err: OSError) -> str:
     if err.errno == errno.EROFS:
         return "a read-only file system"
     return err.strerror or str(err)
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line: control characters (newlines in a file name, escape sequences in a
+    manifest string) as visible escapes (``\\n``, ``\\x1b``).  Every message of these errors is one
+    line naming the file and the problem."""
+    return "".join(ch if ch >= " " and ch != "\x7f" else repr(ch)[1:-1] for ch in str(text))

@@ -40,6 +40,8 @@ class Limits:
     instances : instances in one scene file, checked from the arrays' headers before they are read
         [20,000,000; see also ``instlod.runtime.scene.MAX_INSTANCES``].
     terrain_samples : height samples of a scene file's terrain [16,777,216 = 4096 x 4096].
+    frame_rays : rays of one frame a scene file asks for, ``camera.width x camera.height x
+        render.samples`` [67,108,864: 8192 x 8192 at 1 sample, 1920 x 1080 at 32].
     """
 
     pixels: int = 1 << 24
@@ -49,6 +51,7 @@ class Limits:
     pack_bytes: int = 1 << 30
     instances: int = 20_000_000
     terrain_samples: int = 1 << 24
+    frame_rays: int = 1 << 26
 
     def replace(self, **changes) -> "Limits":
         """A copy with ``changes`` (field names, e.g. ``source_bytes=4 << 30``)."""

@@ -24,7 +24,7 @@ import numpy as np
 
 from instlod.runtime import limits as _limits
 from instlod.runtime.camera import Camera
-from instlod.runtime.errors import InputError, PackFormatError
+from instlod.runtime.errors import InputError, PackFormatError, one_line
 from instlod.runtime.limits import Limits
 from instlod.runtime.lod import LodSettings, parse_up, up_vector
 from instlod.runtime.pack import load_pack
@@ -33,9 +33,15 @@ from instlod.runtime.terrain import Terrain
 
 #: Largest scene file read (JSON; instances in bulk belong in ``positions_file`` arrays).
 MAX_SCENE_BYTES = 64 << 20
-#: Largest world coordinate or length a scene file may give (the runtime traces in float32:
-#: ``instlod.runtime.scene.MAX_COORDINATE``).
-MAX_WORLD = 1e30
+#: Largest world coordinate or length a scene file may give: distances are squared in float32 by the
+#: level selection (3.4e38), so coordinates stay within 1e18 (the runtime's own bound, for Python
+#: callers, is ``instlod.runtime.scene.MAX_COORDINATE``).
+MAX_WORLD = 1e18
+#: Range of an instance's scale in a scene file (distances are divided by it in float32).
+MIN_SCALE, MAX_SCALE = 1e-12, 1e12
+#: Ranges of the LOD numbers a scene file may give (pixels, world units, degrees).
+_LOD_RANGES = {"error_px": (1e-6, 1e9), "imposter_px": (0, 1e9), "move_threshold_world": (0, MAX_WORLD),
+               "turn_threshold_deg": (0, 360), "card_turn_deg": (0, 360)}
 #: Peak memory of a frame per instance, bytes, measured with the compiled tracer: 1e7 instances took
 #: 4.5 GB, 2e7 took 8.9 GB (``instlod render``, 320 x 180, most of them imposters).  A scene file whose
 #: instances would need more than the memory available is refused before anything is built.
@@ -110,7 +116,7 @@ class _Reader:
         self.limits = limits
 
     def fail(self, problem: str) -> InputError:
-        return InputError(f"{self.path}: {problem}")
+        return InputError(one_line(f"{self.path}: {problem}"))
 
     def obj(self, v: Any, where: str, keys: set) -> dict:
         if not isinstance(v, dict):
@@ -147,10 +153,21 @@ class _Reader:
         return a
 
     def resolve(self, rel: Any, where: str) -> Path:
-        if not isinstance(rel, str) or not rel or "\x00" in rel:
+        if not isinstance(rel, str) or not rel or "\x00" in rel or len(rel) > 4096:
             raise self.fail(f"{where} must be a path string, not {_short(rel)}")
+        try:
+            os.fsencode(rel)
+        except UnicodeError:  # a lone surrogate ("\ud800" is valid JSON): no file can have that name
+            raise self.fail(f"{where} must be a path string, not {_short(rel)}") from None
         p = Path(rel)
         return p if p.is_absolute() else self.base / p
+
+    def exists(self, p: Path) -> bool:
+        try:
+            os.stat(p)
+        except OSError:  # missing, a name too long, a symbolic link loop, ...
+            return False
+        return True
 
     def npy_shape(self, rel: Any, where: str) -> tuple[Path, tuple[int, ...], np.dtype, int]:
         """(path, shape, dtype, data offset) of an ``.npy`` file from its header alone, after checking
@@ -163,6 +180,8 @@ class _Reader:
             raise self.fail(f"{where}: {p} does not exist") from None
         except OSError as err:
             raise self.fail(f"{where}: {p} cannot be read ({err.strerror or err})") from None
+        except ValueError as err:  # an embedded NUL
+            raise self.fail(f"{where}: {p} cannot be read ({err})") from None
         if not stat.S_ISREG(st.st_mode):
             raise self.fail(f"{where}: {p} is not a regular file")
         try:
@@ -174,7 +193,7 @@ class _Reader:
                     raise ValueError(f"unsupported .npy format version {version}")
                 shape, _, dtype = read[version](f)
                 offset = f.tell()
-        except (OSError, ValueError, SyntaxError, TypeError) as err:
+        except Exception as err:  # noqa: BLE001 (numpy's header parser raises many kinds: SyntaxError, TokenError...)
             raise self.fail(f"{where}: {p} is not a readable .npy array ({str(err).strip()[:200]})") from None
         if dtype.hasobject or dtype.kind not in "fiu" or dtype.subdtype is not None:
             raise self.fail(f"{where}: {p} must hold a numeric array, not {dtype}")
@@ -218,13 +237,18 @@ class _Reader:
                 if a.shape != (n,):
                     raise self.fail(f"{where}.{key}: {a.size} values for {n} instances")
             else:
-                return self.number(v, f"{where}.{key}", lo=0 if positive else None, lo_open=positive)
+                x = self.number(v, f"{where}.{key}", lo=0 if positive else None, lo_open=positive)
+                if positive and not MIN_SCALE <= x <= MAX_SCALE:
+                    raise self.fail(f"{where}.{key} must be within [{MIN_SCALE:g}, {MAX_SCALE:g}], not {x!r}")
+                return x
         else:
             return None
         if not np.isfinite(a).all():
             raise self.fail(f"{where}: {key} values must be finite")
         if positive and not (a > 0).all():
             raise self.fail(f"{where}: {key} values must be > 0")
+        if positive and a.size and not (MIN_SCALE <= a.min() and a.max() <= MAX_SCALE):
+            raise self.fail(f"{where}: {key} values must be within [{MIN_SCALE:g}, {MAX_SCALE:g}]")
         return a
 
 
@@ -296,7 +320,7 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     packs = {}
     for name, rel in packs_doc.items():
         p = rd.resolve(rel, f"packs.{name}")
-        if not p.exists():
+        if not rd.exists(p):
             raise rd.fail(f"packs.{name}: {p} does not exist")
         try:
             packs[name] = load_pack(p, limits=limits)
@@ -375,8 +399,15 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
             sp, "terrain.spacing", lo=0, lo_open=True, hi=MAX_WORLD)
         stride = t.get("stride", 1)
         rd.number(stride, "terrain.stride", lo=1, integer=True)
+        origin = rd.vec(t.get("origin", [0.0, 0.0]), "terrain.origin", 2)
+        steps = np.broadcast_to(np.asarray(spacing, dtype=np.float64), (2,))
+        for axis, count in ((0, heights.shape[1] if heights.ndim == 2 else 0), (1, heights.shape[0] if heights.ndim == 2 else 0)):
+            coords = origin[axis] + np.arange(count, dtype=np.float64) * steps[axis]
+            if count > 1 and not (np.diff(coords) > 0).all():  # samples that coincide in float64
+                raise rd.fail(f"terrain.spacing {steps[axis]:g} is too fine for an origin at {origin[axis]:g}: "
+                              f"its samples coincide")
         try:
-            terrain = Terrain(heights, origin=rd.vec(t.get("origin", [0.0, 0.0]), "terrain.origin", 2),
+            terrain = Terrain(heights, origin=origin,
                               spacing=spacing, up=up, stride=int(stride),
                               **({"color": rd.vec(t["color"], "terrain.color")} if "color" in t else {}))
         except (ValueError, TypeError) as err:
@@ -392,11 +423,11 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     projection = c.get("projection", "perspective")
     if not isinstance(projection, str) or projection not in ("perspective", "orthographic"):
         raise rd.fail(f"camera.projection must be 'perspective' or 'orthographic', not {_short(projection)}")
-    fov = rd.number(c.get("fov_y_deg", 60.0), "camera.fov_y_deg", lo=0, lo_open=True, hi=179.9)
+    fov = rd.number(c.get("fov_y_deg", 60.0), "camera.fov_y_deg", lo=1e-3, hi=179.9)
     half_height = rd.number(c.get("half_height", 1.0), "camera.half_height", lo=0, lo_open=True, hi=MAX_WORLD)
     if projection == "orthographic" and "half_height" not in c:
         raise rd.fail("camera.half_height is needed for an orthographic camera")
-    cam_up = rd.vec(c["up"], "camera.up", world=False) if "up" in c else up_vector(up)
+    cam_up = rd.vec(c["up"], "camera.up") if "up" in c else up_vector(up)
     try:
         camera = Camera.look_at(rd.vec(c["position"], "camera.position"), rd.vec(c["look_at"], "camera.look_at"),
                                 cam_up, width=int(width), height=int(height), fov_y_deg=float(fov),
@@ -407,8 +438,11 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     lod_doc = rd.obj(doc.get("lod", {}), "lod", _LOD_KEYS)
     kw = {}
     for key in ("error_px", "imposter_px", "hysteresis", "move_threshold_world", "turn_threshold_deg", "card_turn_deg"):
-        if key in lod_doc:
-            kw[key] = float(rd.number(lod_doc[key], f"lod.{key}"))
+        if key in lod_doc:  # (bounded: the selection compares them in float32)
+            lo, hi = _LOD_RANGES.get(key, (None, None))
+            kw[key] = float(rd.number(lod_doc[key], f"lod.{key}", lo=lo, hi=hi))
+    if 0 < kw.get("imposter_px", 16) < 1e-3:
+        raise rd.fail(f"lod.imposter_px must be 0 (no imposters) or >= 0.001, not {kw['imposter_px']!r}")
     if "mode" in lod_doc:
         if not isinstance(lod_doc["mode"], str):
             raise rd.fail(f"lod.mode must be 'error', 'distance' or 'full', not {_short(lod_doc['mode'])}")
@@ -417,7 +451,7 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         dv = lod_doc["distances"]
         if not isinstance(dv, list):
             raise rd.fail("lod.distances must be a list of numbers")
-        kw["distances"] = tuple(float(rd.number(x, "lod.distances")) for x in dv)
+        kw["distances"] = tuple(float(rd.number(x, "lod.distances", lo=0, hi=MAX_WORLD)) for x in dv)
     if "frustum_cull" in lod_doc:
         if not isinstance(lod_doc["frustum_cull"], bool):
             raise rd.fail("lod.frustum_cull must be true or false")
@@ -436,4 +470,9 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     for key in ("sun_elevation_deg", "sun_azimuth_deg"):
         if key in render:
             opts[key] = float(rd.number(render[key], f"render.{key}"))
+    spp = opts.get("samples", 1)
+    rays = int(width) * int(height) * spp
+    if rays > limits.frame_rays:  # time and memory of the frame: a 32768 x 32768 camera at 1024 samples
+        raise rd.fail(f"camera: {int(width)} x {int(height)} pixels x {spp} sample{'s' if spp != 1 else ''} = "
+                      f"{_limits.over('frame-rays', rays, limits.frame_rays, 'rays')}")
     return SceneFile(path, scene, camera, lod, opts)

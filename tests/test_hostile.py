@@ -488,11 +488,16 @@ class TestSceneFilesAreOneLineNeverATraceback:
         w.refused(w.run("render", "scene.json", "-o", "../out/f.png"), 4,
                   "scene.json: camera.width must be a finite number, not 1" + "0" * 56 + "...")
 
+    def test_a_frame_of_a_billion_rays(self, w):
+        _scene(w.inp, **{"camera.width": 32768, "camera.height": 32768})
+        w.refused(w.run("render", "scene.json", "-o", "../out/f.png"), 4,
+                  "scene.json: camera: 32768 x 32768 pixels x 1 sample = 1,073,741,824 rays, over the limit of "
+                  "67,108,864 (--limit frame-rays=N raises it)")
+
     def test_a_scale_of_1e300(self, w):
         _scene(w.inp, **{"instances.0.scale": 1e300})
         w.refused(w.run("render", "scene.json", "-o", "../out/f.png"), 4,
-                  "scene.json: instances[0]: group box.lodpack: positions and scale x pack size must stay below 1e+30 "
-                  "world units (float32 tracing), not 1.37e+300")
+                  "scene.json: instances[0].scale must be within [1e-12, 1e+12], not 1e+300")
 
     def test_an_npy_header_claiming_2_tib(self, w):
         _scene(w.inp)

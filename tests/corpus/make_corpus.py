@@ -556,20 +556,63 @@ def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
             fields_["shape"] = [len(raw) // itemsize] if len(raw) % itemsize == 0 else e["shape"]
         region = put_blob(m, region, name, data, **fields_)
         return kind, assemble(m, region)
+    if kind == "size":  # a blob declared near (or past) a size limit, its payload small: never inflated
+        from instlod.runtime.limits import DEFAULT  # noqa: PLC0415
+
+        name = rng.choice(sorted(m["blobs"]))
+        e = m["blobs"][name]
+        target = rng.choice([DEFAULT.blob_bytes - 1, DEFAULT.blob_bytes, DEFAULT.blob_bytes + 1,
+                             DEFAULT.pack_bytes, 2 ** 32, 2 ** 40, rng.randint(65, 1 << 30)])
+        item = np.dtype(e["dtype"]).itemsize
+        count = max(1, target // item)
+        shape = [count] if rng.random() < 0.5 or count < 4 else [count // 4, 4]
+        payload = zlib.compress(bytes(rng.randrange(256) for _ in range(rng.randint(0, 64))))
+        region = put_blob(m, region, name, payload, encoding="zlib", shape=shape,
+                          raw_nbytes=int(np.prod(shape)) * item if rng.random() < 0.8 else target)
+        return kind, assemble(m, region)
+    if kind == "imposter":  # an imposter entry (valid, or nearly) with hostile fields
+        entry = {"version": 1, "tile": 4, "elevations_deg": [10.0], "azimuths_deg": [0.0],
+                 "center": [0.0, 0.0, 0.0], "half_extent": 1.0, "alpha_bounds": [[0, 0, 4, 4]],
+                 "sphere_radius": 1.0,
+                 "blobs": {"albedo": "textures/0", "normal": "imposter/normal", "depth": "imposter/depth"}}
+        region = put_blob(m, region, "imposter/normal", np.zeros((4, 4, 3), np.uint8).tobytes(), dtype="<u1",
+                          shape=[4, 4, 3])
+        depth = np.full((4, 4), np.inf if rng.random() < 0.5 else 0.0, np.float32)
+        region = put_blob(m, region, "imposter/depth", depth.astype("<f4").tobytes(), dtype="<f4", shape=[4, 4])
+        for _ in range(rng.randint(0, 3)):
+            key = rng.choice(sorted(entry) + ["depth_reference"])
+            entry[key] = rng.choice([2 ** 70, 10 ** 400, -1, 0, 8193, [], [1e308], [[0, 0, 4, 4]] * 2, "x", None,
+                                     {"albedo": "textures/0"}, [10.0, 89.5], 1e-300]) \
+                if rng.random() < 0.8 else _hostile(rng, m)
+        m["imposter"] = entry
+        text = canonical(m)
+        if rng.random() < 0.3:  # numbers JSON cannot write: 1e999 parses as inf
+            text = text.replace(b'"half_extent":1.0', b'"half_extent":1e999', 1) if rng.random() < 0.5 else \
+                text.replace(b'"sphere_radius":1.0', b'"sphere_radius":1e999', 1)
+        return kind, assemble(None, region, mbytes=text)
+    if kind == "texture":  # a texture of odd shape or dtype, re-checksummed
+        shape = rng.choice([[0, 0, 4], [0, 4, 4], [4, 0, 4], [4, 4, 3], [4, 4], [1, 1, 4], [4, 4, 4, 1], [2, 2, 4]])
+        dtype = rng.choice(["<u1", "<u1", "<f4", "<u2"])
+        raw = bytes(rng.randrange(256) for _ in range(int(np.prod(shape)) * np.dtype(dtype).itemsize))
+        region = put_blob(m, region, "textures/0", zlib.compress(raw), encoding="zlib", shape=shape, dtype=dtype,
+                          raw_nbytes=len(raw))
+        return kind, assemble(m, region)
     raise ValueError(f"unknown mutation {kind!r}")
 
 
-MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob"]
+MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob", "size",
+             "imposter", "texture"]
 
 
-def exercise(path: Path, *, imposter: bool = True) -> str:
-    """Open a pack and use everything a renderer would.  Returns "valid" or "rejected" (PackFormatError);
-    any other exception propagates: that is a finding."""
+def exercise(path: Path, *, imposter: bool = True, limits=None) -> str:
+    """Open a pack (within ``limits``: default the reader's) and use everything a renderer and
+    ``instlod info`` would.  Returns "valid" or "rejected" (PackFormatError); any other exception
+    propagates: that is a finding."""
     from instlod.runtime.errors import PackFormatError
-    from instlod.runtime.pack import load_pack
+    from instlod.runtime.pack import json_safe, load_pack
 
     try:
-        pack = load_pack(path)
+        pack = load_pack(path, limits=limits)
         for lv in pack.levels:
             lv.positions, lv.indices, lv.normals, lv.uvs
             lv.face_materials()
@@ -588,13 +631,30 @@ def exercise(path: Path, *, imposter: bool = True) -> str:
             assert all(type(x) is float for x in mat.base_color_factor), "non-float colour"
             assert np.isfinite([mat.alpha_cutoff, *mat.base_color_factor]).all(), "non-finite material"
         assert isinstance(info["levels"], list)
+        # instlod info --json: always valid JSON (no NaN/Infinity); its text: strings only
+        json.loads(json.dumps(json_safe(info), allow_nan=False), parse_constant=_no_constant)
+        assert all(isinstance(x, str) for x in (info["format"], info["version"], info["up_axis"]))
+        assert info["generator"] is None or isinstance(info["generator"], str)
+        assert all(isinstance(v, str) for v in info["source"].values())
+        for lv in pack.levels:
+            if lv.uvs is not None:
+                assert np.isfinite(lv.uvs).all(), "non-finite UVs"
+        for mat in pack.materials:
+            tex = mat.base_color_texture
+            assert tex is None or (tex.ndim == 3 and tex.shape[0] >= 1 and tex.shape[1] >= 1), "empty texture"
         if imposter and pack.imposter is not None:
             imp = pack.imposter
             for attr in ("albedo", "normal", "depth"):
                 getattr(imp, attr, None)
+            imp.nearest_view(np.array([0.0, 0.0, 1.0]))
+            imp.texel_points(0), imp.surface_points(0), imp.project(0, np.zeros((2, 3)))
     except PackFormatError:
         return "rejected"
     return "valid"
+
+
+def _no_constant(name: str):
+    raise AssertionError(f"{name} in instlod info --json")
 
 
 def build_all() -> dict[str, tuple[str, str, bytes]]:
