@@ -302,9 +302,23 @@ def obj_for_trimesh(res: sources.Resolved, data: bytes) -> tuple[bytes, dict]:
     return (f"mtllib {MERGED_MTL}\n" + text).encode("utf-8"), served
 
 
+def _quiet_trimesh() -> None:
+    """trimesh logs what it works around (a texture it could not open, with a traceback) through
+    ``logging``; with no handler configured Python prints that on stderr.  The loader says what
+    matters in one line of its own: trimesh's log goes to a null handler."""
+    import logging  # noqa: PLC0415
+
+    log = logging.getLogger("trimesh")
+    if not any(isinstance(h, logging.NullHandler) for h in log.handlers):
+        log.addHandler(logging.NullHandler())
+    log.propagate = False
+
+
 def _parse(src: Path, res: sources.Resolved, limits: Limits, warnings: list[str] | None):
     import trimesh  # noqa: PLC0415 (bake-side, heavy)
     from PIL import Image  # noqa: PLC0415
+
+    _quiet_trimesh()
 
     data, served = _trimesh_input(res, limits)
     resolver = _Served(res, served, limits, warnings)

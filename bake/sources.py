@@ -597,9 +597,9 @@ def check_gltf(src: Path, doc: dict, limits: Limits = _limits.DEFAULT) -> int:
     for i, a in enumerate(accessors):
         if "bufferView" in a:
             index(a["bufferView"], "bufferViews", f"accessors[{i}].bufferView")
-        if a.get("componentType") not in _COMPONENTS:
+        if type(a.get("componentType")) is not int or a["componentType"] not in _COMPONENTS:
             raise fail(f"accessors[{i}].componentType must be one of {sorted(_COMPONENTS)}, not {_short(a.get('componentType'))}")
-        if a.get("type") not in _TYPES:
+        if not isinstance(a.get("type"), str) or a["type"] not in _TYPES:
             raise fail(f"accessors[{i}].type must be one of {', '.join(_TYPES)}, not {_short(a.get('type'))}")
         if type(a.get("count")) is not int or not 0 <= a["count"] < 1 << 32:
             raise fail(f"accessors[{i}].count must be an integer in [0, 2**32), not {_short(a.get('count'))}")
