@@ -2,7 +2,9 @@
 
 The batch process is the only writer of the output folder: a bake writes into this batch's locked work
 folder (:class:`WorkDir`), and :func:`install_pack` checks the result completely before renaming it
-into place, so a bake killed at any moment leaves the previous pack or none.
+into place, so a bake killed at any moment leaves the previous pack or none.  Whoever writes a pack
+(a single bake, an install) holds its :class:`OutputLock`, and removes the temporary files killed
+writers left for it (:func:`remove_own_temps`).
 """
 from __future__ import annotations
 
@@ -24,6 +26,10 @@ try:
 except ImportError:  # pragma: no cover (Windows: stale work folders are then judged by age alone)
     fcntl = None
 
+#: How long an install waits for the lock of its pack (seconds): another batch's install holds it for
+#: the length of a rename; a single bake writing that pack holds it for its whole bake (then the asset
+#: fails, and is baked again next run).
+INSTALL_LOCK_WAIT_S = 10.0
 #: A ``*.lodpack.tmp-*`` file older than this (seconds) is a leftover of a killed bake.  A live
 #: writer holds its temporary file for the time of one write, far less than this.
 STALE_TEMP_SECONDS = 600.0
@@ -57,14 +63,27 @@ class OutputLock:
     is no longer the path's) tries again, so two holders never hold different files of one name.
     """
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, *, wait_s: float = 0.0):
         self.path = Path(path)
         self.lock_path = self.path.parent / f".{self.path.name}.lock"
+        self.wait_s = wait_s  # how long to wait for another holder before refusing
         self._fd: int | None = None
 
     def acquire(self) -> "OutputLock":
         if fcntl is None:  # pragma: no cover
             return self
+        deadline = time.monotonic() + self.wait_s
+        while True:
+            try:
+                return self._try_acquire()
+            except _Held as held:
+                if time.monotonic() >= deadline:
+                    raise OutputError(f"{self.path}: another instlod process"
+                                      f"{f' (pid {held.pid})' if held.pid else ''} is writing it; try again "
+                                      f"when it is done") from None
+                time.sleep(0.05)
+
+    def _try_acquire(self) -> "OutputLock":
         for _ in range(100):
             try:
                 fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o644)
@@ -75,8 +94,7 @@ class OutputLock:
             except OSError:
                 holder = _read_pid(fd)
                 os.close(fd)
-                raise OutputError(f"{self.path}: another instlod process{f' (pid {holder})' if holder else ''} "
-                                  f"is writing it; try again when it is done") from None
+                raise _Held(holder) from None
             try:
                 same = os.fstat(fd).st_ino == os.stat(self.lock_path).st_ino
             except FileNotFoundError:
@@ -107,6 +125,14 @@ class OutputLock:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+class _Held(Exception):
+    """The lock is held by another process (``pid`` if it wrote it)."""
+
+    def __init__(self, pid: int | None):
+        super().__init__(pid)
+        self.pid = pid
 
 
 def _read_pid(fd: int) -> int | None:
@@ -156,7 +182,7 @@ def install_pack(partial: Path, final: Path, *, limits: Limits | None = None) ->
     levels = levels_of(pack)
     digest = cache.file_sha256(partial)
     final.parent.mkdir(parents=True, exist_ok=True)
-    with OutputLock(final):
+    with OutputLock(final, wait_s=INSTALL_LOCK_WAIT_S):  # another batch's install takes milliseconds
         remove_own_temps(final)
         return _rename_into_place(partial, final, digest, levels)
 

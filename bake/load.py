@@ -334,13 +334,15 @@ def _parse(src: Path, res: sources.Resolved, limits: Limits, warnings: list[str]
                                  resolver=resolver)
     except InputError:
         raise
-    except IndexError as err:
-        raise _err(src, f"face index out of range ({err})") from None
-    except RecursionError:
-        raise _err(src, f"cannot read {ext.upper()} file (nested too deeply)") from None
     except MemoryError:
         raise
     except Exception as err:  # trimesh raises many kinds for malformed files
+        if resolver.errors:  # what the resolver refused (a limit, a FIFO) made trimesh fail: say that
+            raise resolver.errors[0] from None
+        if isinstance(err, IndexError):
+            raise _err(src, f"face index out of range ({err})") from None
+        if isinstance(err, RecursionError):
+            raise _err(src, f"cannot read {ext.upper()} file (nested too deeply)") from None
         raise _err(src, f"cannot read {ext.upper()} file ({sources._first_line(err)})") from None
     finally:
         Image.MAX_IMAGE_PIXELS = old_max

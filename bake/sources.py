@@ -146,7 +146,7 @@ class Budget:
         if self.used > self.limit:
             over = _limits.over("source-bytes", self.used, self.limit, "bytes")
             raise _err(self.src, f"is {over}" if len(self._seen) == 1 else
-                                 f"and the files it references come to {over}")
+                                 f"it and the files it references take {over}")
 
 
 def read_file(path: Path, budget: Budget, *, owner: Path | None = None, what: str = "",

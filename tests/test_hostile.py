@@ -209,6 +209,16 @@ class TestDeclaredSizesAreBoundedBeforeAllocating:
         r = w.run("bake", "row.gltf", "-o", "../out/row.lodpack", *NO_IMP, "--limit", "triangles=240")
         assert r.code == 0 and load_pack(w.out / "row.lodpack").levels[0].triangles == 240
 
+    def test_a_source_and_its_references_are_read_within_source_bytes(self, w):
+        doc = H.gltf([H.grid_mesh(8)], [{"mesh": 0}])
+        (w.inp / "a.bin").write_bytes(base64_buffer(doc))
+        doc["buffers"][0]["uri"] = "a.bin"
+        H.write_json(w.inp / "a.gltf", doc)
+        size, both = (w.inp / "a.gltf").stat().st_size, sum(p.stat().st_size for p in w.inp.iterdir())
+        r = w.run("bake", "a.gltf", "-o", "../out/a.lodpack", *NO_IMP, "--limit", f"source-bytes={size + 10}")
+        w.refused(r, 4, f"a.gltf: it and the files it references take {both:,} bytes, over the limit of "
+                        f"{size + 10:,} (--limit source-bytes=N raises it)")
+
     def test_a_2_mb_pack_whose_texture_inflates_to_1_gib_is_refused_from_its_manifest(self, w):
         base = H.corpus().base_pack(w.root / "base.lodpack")
         (w.root / "base.lodpack").unlink()
@@ -709,6 +719,12 @@ class TestMinor:
         assert r.lines[0].startswith(f"instlod: warning: m.obj: {warning}") and \
             r.lines[0].endswith("): loaded without it"), r.lines
         assert all(m.texture_blob is None for m in load_pack(w.out / "m.lodpack").materials)
+
+    def test_a_plys_missing_texture_is_one_warning_and_nothing_else_on_stderr(self, w):
+        """trimesh logs the texture it could not open with a traceback: that goes to a null handler."""
+        H.textured_ply(w.inp / "a.ply", "tex.png")
+        r = w.run("bake", "a.ply", "-o", "../out/a.lodpack", *NO_IMP, "-q")
+        assert r.code == 0 and r.lines == ["instlod: warning: a.ply: texture 'tex.png' is missing: loaded without it"]
 
     def test_a_full_disk_in_a_batch_is_reported_as_a_full_disk(self, w, tiny_tmpfs):
         H.write_obj(w.inp / "a.obj")
