@@ -27,12 +27,12 @@ from instlod.bake import sources
 from instlod.bake.mesh import LevelData, MaterialData, SourceMesh
 from instlod.bake.sources import SUPPORTED, source_problem  # noqa: F401 (the loader's words, re-exported)
 from instlod.runtime import limits as _limits
-from instlod.runtime.errors import InputError, one_line
+from instlod.runtime.errors import InputError, printable
 from instlod.runtime.limits import Limits
 
 
 def _err(path: Path, problem: str) -> InputError:
-    return InputError(one_line(f"{path}: {problem}"))
+    return InputError(printable(f"{path}: {problem}"))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ from typing import Any
 from urllib.parse import unquote
 
 from instlod.runtime import limits as _limits
-from instlod.runtime.errors import InputError, one_line
+from instlod.runtime.errors import InputError, printable
 from instlod.runtime.limits import Limits
 
 SUPPORTED = (".glb", ".gltf", ".obj", ".ply", ".stl")
@@ -58,7 +58,7 @@ _CHUNK = 1 << 20
 
 
 def _err(path: Path, problem: str) -> InputError:
-    return InputError(one_line(f"{path}: {problem}"))
+    return InputError(printable(f"{path}: {problem}"))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -11,29 +11,11 @@ from __future__ import annotations
 
 import shutil
 import sys
-import unicodedata
 from typing import TextIO
 
 import click
 
-
-def printable(text: str, *, newlines: bool = False) -> str:
-    """``text`` safe to show on a terminal: control characters (escape sequences, carriage returns,
-    backspaces; newlines too unless ``newlines``), bidirectional overrides and lone surrogates (an
-    undecodable file name) become visible escapes (``\\x1b``, ``\\u202e``).  File names and manifest
-    strings are untrusted: printed raw, they could rewrite what the terminal shows."""
-    out = []
-    for ch in str(text):
-        if ch == "\n" and newlines:
-            out.append(ch)
-            continue
-        cat = unicodedata.category(ch)
-        if cat in ("Cc", "Cs") or (cat == "Cf" and ch not in "\u200d"):
-            code = ord(ch)
-            out.append(f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}")
-        else:
-            out.append(ch)
-    return "".join(out)
+from instlod.runtime.errors import printable  # the one escaping of untrusted text (also for cmd_*.py)
 
 
 class Reporter:

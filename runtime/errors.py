@@ -61,8 +61,25 @@ def os_reason(err: OSError) -> str:
     return err.strerror or str(err)
 
 
-def one_line(text: str) -> str:
-    """``text`` on one line: control characters (newlines in a file name, escape sequences in a
-    manifest string) as visible escapes (``\\n``, ``\\x1b``).  Every message of these errors is one
-    line naming the file and the problem."""
-    return "".join(ch if ch >= " " and ch != "\x7f" else repr(ch)[1:-1] for ch in str(text))
+
+def printable(text: str, *, newlines: bool = False) -> str:
+    """``text`` on one line and safe to show on a terminal: control characters (newlines in a file name
+    unless ``newlines``, carriage returns, terminal escape sequences of a manifest string), bidirectional
+    overrides and lone surrogates (an undecodable file name) become visible escapes (``\\n``,
+    ``\\x1b``, ``\\u202e``).  Every message of these errors is made so; the command passes every line
+    it prints through it too."""
+    import unicodedata  # noqa: PLC0415
+
+    out = []
+    for ch in str(text):
+        if ch == "\n" and newlines:
+            out.append(ch)
+            continue
+        cat = unicodedata.category(ch)
+        if cat in ("Cc", "Cs") or (cat == "Cf" and ch != "\u200d"):  # (keep the zero-width joiner)
+            code = ord(ch)
+            out.append({"\n": "\\n", "\r": "\\r", "\t": "\\t"}.get(ch) or
+                       (f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}"))
+        else:
+            out.append(ch)
+    return "".join(out)

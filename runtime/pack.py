@@ -38,7 +38,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from instlod.runtime import limits as _limits
-from instlod.runtime.errors import OutputError, PackFormatError, PackNotFoundError, one_line
+from instlod.runtime.errors import OutputError, PackFormatError, PackNotFoundError, printable
 from instlod.runtime.limits import Limits
 
 FORMAT_NAME = "instlod-pack"
@@ -211,7 +211,7 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
 # ----------------------------------------------------------------------------------------------
 
 def _fail(path: Path, problem: str) -> PackFormatError:
-    return PackFormatError(one_line(f"{path}: {problem}"))
+    return PackFormatError(printable(f"{path}: {problem}"))
 
 
 class _BlobReader:

@@ -24,7 +24,7 @@ import numpy as np
 
 from instlod.runtime import limits as _limits
 from instlod.runtime.camera import Camera
-from instlod.runtime.errors import InputError, PackFormatError, one_line
+from instlod.runtime.errors import InputError, PackFormatError, printable
 from instlod.runtime.limits import Limits
 from instlod.runtime.lod import LodSettings, parse_up, up_vector
 from instlod.runtime.pack import load_pack
@@ -116,7 +116,7 @@ class _Reader:
         self.limits = limits
 
     def fail(self, problem: str) -> InputError:
-        return InputError(one_line(f"{self.path}: {problem}"))
+        return InputError(printable(f"{self.path}: {problem}"))
 
     def obj(self, v: Any, where: str, keys: set) -> dict:
         if not isinstance(v, dict):

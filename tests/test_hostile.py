@@ -607,7 +607,7 @@ class TestPacksAreCheckedWhenOpened:
         r = w.run("info", "odd.lodpack")
         assert r.code == 0 and "\x1b" not in r.stdout and "\r" not in r.stdout and "\u202e" not in r.stdout
         assert ("odd.lodpack: instlod-pack 1.1, 0.01 MB, from \\x1b[2J\\x1b]0;owned\\x07cube\\u202e.obj "
-                "(gen\\x0derase)") in r.stdout
+                "(gen\\rerase)") in r.stdout
 
 
 # ----------------------------------------------------------------------------------------------
