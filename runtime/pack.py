@@ -210,6 +210,16 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
 # Reading
 # ----------------------------------------------------------------------------------------------
 
+def _open_regular(path: Path):
+    """``path`` opened for reading without blocking, refused unless what was opened is a regular file
+    (a file swapped for a FIFO after the ``stat`` that checked it is caught here)."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise _fail(path, "not a regular file")
+    return os.fdopen(fd, "rb")
+
+
 def _fail(path: Path, problem: str) -> PackFormatError:
     return PackFormatError(printable(f"{path}: {problem}"))
 
@@ -248,9 +258,12 @@ class _BlobReader:
         if meta is None:
             raise _fail(self.path, f"manifest refers to a missing blob {name!r}")
         start = self.data_start + meta["offset"]
-        with open(self.path, "rb") as f:
-            f.seek(start)
-            data = f.read(meta["nbytes"])
+        try:
+            with _open_regular(self.path) as f:
+                f.seek(start)
+                data = f.read(meta["nbytes"])
+        except OSError as err:  # removed or replaced since it was opened
+            raise _fail(self.path, f"cannot read blob {name!r} ({err.strerror or err})") from err
         if len(data) != meta["nbytes"]:
             raise _fail(self.path, f"blob {name!r} is truncated")
         self.bytes_read += len(data)
@@ -332,7 +345,7 @@ def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
         if not stat.S_ISREG(st.st_mode):
             raise _fail(path, "not a regular file")
         size = st.st_size
-        with open(path, "rb") as f:
+        with _open_regular(path) as f:
             head = f.read(HEADER.size)
             if head[:len(MAGIC)] != MAGIC:
                 raise _fail(path, "not a .lodpack file (bad magic bytes)")
