@@ -15,6 +15,8 @@ from typing import TextIO
 
 import click
 
+from instlod.runtime.errors import printable  # the one escaping of untrusted text (also for cmd_*.py)
+
 
 class Reporter:
     """Stage lines, a progress bar and warnings on ``stream`` (default: stderr)."""
@@ -30,7 +32,7 @@ class Reporter:
 
     def _line(self, text: str) -> None:
         self._clear()
-        click.echo(text, file=self.stream)
+        click.echo(printable(text), file=self.stream)
 
     def _clear(self) -> None:
         if self._bar_shown:

@@ -47,3 +47,39 @@ class PackFormatError(InstlodError, ValueError):
 
 class PackNotFoundError(PackFormatError, FileNotFoundError):
     """A .lodpack file does not exist (also a :class:`FileNotFoundError`)."""
+
+
+def os_reason(err: OSError) -> str:
+    """The reason an :class:`OSError` gives, in the words a user acts on: ``the disk is full`` (no
+    space, or over quota), ``a read-only file system``, else the system's own words."""
+    import errno  # noqa: PLC0415
+
+    if err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return "the disk is full"
+    if err.errno == errno.EROFS:
+        return "a read-only file system"
+    return err.strerror or str(err)
+
+
+
+def printable(text: str, *, newlines: bool = False) -> str:
+    """``text`` on one line and safe to show on a terminal: control characters (newlines in a file name
+    unless ``newlines``, carriage returns, terminal escape sequences of a manifest string), bidirectional
+    overrides and lone surrogates (an undecodable file name) become visible escapes (``\\n``,
+    ``\\x1b``, ``\\u202e``).  Every message of these errors is made so; the command passes every line
+    it prints through it too."""
+    import unicodedata  # noqa: PLC0415
+
+    out = []
+    for ch in str(text):
+        if ch == "\n" and newlines:
+            out.append(ch)
+            continue
+        cat = unicodedata.category(ch)
+        if cat in ("Cc", "Cs") or (cat == "Cf" and ch != "\u200d"):  # (keep the zero-width joiner)
+            code = ord(ch)
+            out.append({"\n": "\\n", "\r": "\\r", "\t": "\\t"}.get(ch) or
+                       (f"\\x{code:02x}" if code < 0x100 else f"\\u{code:04x}"))
+        else:
+            out.append(ch)
+    return "".join(out)

@@ -61,7 +61,8 @@ def gltf_asset(folder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     doc = {"asset": {"version": "2.0"}, "buffers": [{"uri": "geo.bin", "byteLength": 4},
                                                     {"uri": "more.bin", "byteLength": 4}],
-           "images": [{"uri": "img/base.png"}, {"uri": "data:image/png;base64,AAAA"}]}
+           "images": [{"uri": "img/base.png"}, {"uri": "data:image/png;base64,AAAA"}],
+           "extras": {"revision": 7}}  # last: the digit same_size_edit moves on (the file stays valid)
     (folder / "a.gltf").write_text(json.dumps(doc))
     (folder / "geo.bin").write_bytes(b"\0" * 4)
     (folder / "more.bin").write_bytes(b"\1" * 4)
@@ -121,7 +122,9 @@ def test_equal_settings_give_equal_keys(tmp_path):
 # Files
 # ----------------------------------------------------------------------------------------------
 
-OBJ_FILES = ["a.mtl", "a.obj", "b.mtl", "tex/bump.png", "tex/d.png", "tex/kd.png"]
+# The MTL's bump and d maps are not keyed: the loader reads map_Kd only (trimesh reads nothing else;
+# tests/test_hostile.py checks that the key lists exactly the files the loader opens).
+OBJ_FILES = ["a.mtl", "a.obj", "b.mtl", "tex/kd.png"]
 GLTF_FILES = ["a.gltf", "geo.bin", "img/base.png", "more.bin"]
 
 
@@ -172,14 +175,14 @@ def test_changing_any_one_file_changes_the_key_and_unrelated_files_do_not(tmp_pa
 
 def test_a_missing_dependency_is_keyed_as_missing_and_creating_it_changes_the_key(tmp_path):
     src = obj_asset(tmp_path)
-    (tmp_path / "tex" / "d.png").unlink()
+    (tmp_path / "tex" / "kd.png").unlink()
     k = key(src)
-    assert dict(k.files)["tex/d.png"] == "missing"
-    (tmp_path / "tex" / "d.png").write_bytes(png((0, 0, 0)))
+    assert dict(k.files)["tex/kd.png"] == "missing"
+    (tmp_path / "tex" / "kd.png").write_bytes(png((0, 0, 0)))
     assert key(src).key != k.key
     # An empty file is not a missing one.
-    (tmp_path / "tex" / "d.png").write_bytes(b"")
-    assert key(src).key != k.key and dict(key(src).files)["tex/d.png"] == hashlib.sha256(b"").hexdigest()
+    (tmp_path / "tex" / "kd.png").write_bytes(b"")
+    assert key(src).key != k.key and dict(key(src).files)["tex/kd.png"] == hashlib.sha256(b"").hexdigest()
 
 
 def test_a_change_past_the_first_mebibyte_of_a_large_buffer_changes_the_key(tmp_path):

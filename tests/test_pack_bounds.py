@@ -200,17 +200,17 @@ def test_a_one_texel_texture_is_read_and_looked_up(tmp_path, shape):
 
 
 @pytest.mark.parametrize("shape", [(0, 4, 4), (4, 0, 4), (0, 0, 4)])
-def test_an_empty_texture_is_refused_when_first_used(tmp_path, shape):
+def test_an_empty_texture_is_refused_when_opened(tmp_path, shape):
     path = write(tmp_path, "t.lodpack", *quad_manifest(extra=textured(np.zeros(shape, np.uint8))))
-    refused(path, rf"material 'leaf': texture must be \(H, W, 4\) uint8 with H, W >= 1, found \({shape[0]}, "
-                  rf"{shape[1]}, 4\) uint8", "use")
+    refused(path, rf"material 0: texture must be \(H, W, 4\) uint8 with H, W >= 1, found \[{shape[0]}, "
+                  rf"{shape[1]}, 4\] <u1", "open")
 
 
 @pytest.mark.parametrize("shape, dtype", [((4, 4, 3), np.uint8), ((4, 4, 5), np.uint8), ((4, 4), np.uint8),
                                           ((4, 4, 4), np.float32)])
-def test_a_texture_of_the_wrong_layout_is_refused_when_first_used(tmp_path, shape, dtype):
+def test_a_texture_of_the_wrong_layout_is_refused_when_opened(tmp_path, shape, dtype):
     path = write(tmp_path, "t.lodpack", *quad_manifest(extra=textured(np.zeros(shape, dtype))))
-    refused(path, r"material 'leaf': texture must be \(H, W, 4\) uint8", "use")
+    refused(path, r"material 0: texture must be \(H, W, 4\) uint8 with H, W >= 1, found ", "open")
 
 
 @pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf])
@@ -365,11 +365,13 @@ def use_imposter(pack) -> None:
 
 
 def imposter_refused(tmp_path, name, edit, problem):
-    pack = imposter_pack(tmp_path, name, edit=edit)
+    """The pack with the imposter entry ``edit``-ed is refused when opened (the reader checks the
+    entry with the manifest), in one line naming the file."""
     with pytest.raises(PackFormatError) as info:
-        pack.imposter
+        imposter_pack(tmp_path, name, edit=edit).imposter
     msg = str(info.value)
-    assert msg.startswith(f"{pack.path}: imposter: ") and re.search(problem, msg), msg
+    assert msg.startswith(f"{tmp_path / name}: imposter: ") and re.search(problem, msg), msg
+    assert "\n" not in msg
 
 
 def test_alpha_bounds_may_reach_the_tiles_edge_but_not_beyond(tmp_path):
@@ -416,10 +418,9 @@ def test_up_to_16_elevations_and_64_azimuths_are_read(tmp_path):
     assert imp.n_views == 1024 and imp.albedo.shape == (1024, 2, 2, 4)
     assert imp.tile_origin(1023) == (30, 126)
     for n_elev, n_azim in ((17, 8), (2, 65), (0, 8), (2, 0)):
-        pack = grid_imposter_pack(tmp_path, f"bad{n_elev}x{n_azim}.lodpack", n_elev, n_azim)
-        with pytest.raises(PackFormatError, match=rf"imposter: needs 1-16 elevations and 1-64 azimuths, found "
-                                                  rf"{n_elev} and {n_azim}"):
-            pack.imposter
+        with pytest.raises(PackFormatError, match=r"imposter: needs 1-16 elevations and 1-64 azimuths "
+                                                  r"\(finite numbers\), found \["):
+            grid_imposter_pack(tmp_path, f"bad{n_elev}x{n_azim}.lodpack", n_elev, n_azim).imposter
 
 
 def test_elevations_below_89_degrees_are_read_and_89_is_refused(tmp_path):

@@ -260,6 +260,39 @@ def _not_utf8(base: bytes) -> bytes:
     return assemble(None, region, mbytes=canonical(m).replace(b"cube.obj", b"cube\xff\xfe.obj"))
 
 
+def _many_big_blobs(m: dict) -> None:
+    """Five extra blobs, each declared to inflate to 250 MiB (under the one-blob limit, 1.25 GiB in all):
+    the payloads are never read, the manifest alone is refused."""
+    for k in range(5):
+        m["blobs"][f"extra/{k}"] = dict(m["blobs"]["textures/0"], shape=[250 << 20], raw_nbytes=250 << 20)
+
+
+def _imposter(**fields) -> Callable[[dict], None]:
+    """An imposter entry of one 1-texel view (its blobs are the texture's, which the reader never gets
+    to: the defects are in the entry's fields), with ``fields`` replaced."""
+    def fn(m: dict) -> None:
+        entry = {"version": 1, "tile": 1, "elevations_deg": [10.0], "azimuths_deg": [0.0],
+                 "center": [0.25, 0.25, 0.25], "half_extent": 1.0, "alpha_bounds": [[0, 0, 1, 1]],
+                 "blobs": {"albedo": "textures/0", "normal": "textures/0", "depth": "textures/0"}}
+        entry.update(fields)
+        m["imposter"] = entry
+    return fn
+
+
+def _text_edit(old: bytes, new: bytes, edit: Callable[[dict], None] | None = None) -> Callable[[bytes], bytes]:
+    """A manifest text replacement (for values JSON cannot write, such as ``1e999``), re-checksummed;
+    ``edit`` first changes the parsed manifest."""
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        m = copy.deepcopy(m)
+        if edit is not None:
+            edit(m)
+        text = canonical(m)
+        assert old in text, old
+        return assemble(None, region, mbytes=text.replace(old, new, 1))
+    return build
+
+
 DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     # header
     "empty": ("open", "bad magic bytes", lambda b: b""),
@@ -350,8 +383,37 @@ DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
                             _blob("levels/0/indices", lambda a: a.reshape(-1).tobytes(), shape=[36])),
     "normals_wrong_shape": ("use", "normals must be (8, 3) float32",
                             _blob("levels/0/normals", lambda a: a[:4].tobytes(), shape=[4, 3], raw_nbytes=48)),
-    "texture_wrong_shape": ("use", "texture must be (H, W, 4) uint8",
+    "uvs_nan": ("use", "level 0: uvs are not all finite",
+                _blob("levels/0/uvs", lambda a: np.where(a > 0.5, np.nan, a).astype("<f4").tobytes())),
+    "normals_infinite": ("use", "level 0: normals are not all finite",
+                         _blob("levels/0/normals", lambda a: np.where(a > 0, np.inf, a).astype("<f4").tobytes())),
+    # checked at open since 0.2 (issue 14): what later code would choke on
+    "texture_wrong_shape": ("open", "texture must be (H, W, 4) uint8",
                             _blob("textures/0", lambda a: a.reshape(16, 4).tobytes(), shape=[16, 4])),
+    "texture_empty": ("open", "texture must be (H, W, 4) uint8 with H, W >= 1, found [0, 0, 4]",
+                      _blob("textures/0", lambda a: b"", shape=[0, 0, 4])),
+    "blob_over_blob_limit": ("open", "blob 'textures/0' exceeds the limit of one blob: it inflates to "
+                                     "314,572,800 bytes, over the limit of 268,435,456 (--limit blob-bytes=N raises it)",
+                             _edit(lambda m: m["blobs"]["textures/0"].update(shape=[8192, 9600, 4],
+                                                                              raw_nbytes=8192 * 9600 * 4))),
+    "pack_over_pack_limit": ("open", "its blobs exceed the limit of one pack: they inflate to",
+                             _edit(_many_big_blobs)),
+    "source_not_object": ("open", "manifest 'source' must be an object of strings", _edit(_set("source", [1, 2]))),
+    "generator_not_string": ("open", "manifest 'generator' must be a string", _edit(_set("generator", {"a": 1}))),
+    "up_axis_unknown": ("open", "manifest 'up_axis' must be an axis", _edit(_set("up_axis", "\x1b[2J"))),
+    "area_ratio_infinite": ("open", "level 1: bad 'area_ratio'", _text_edit(b'"ratio":0.33', b'"area_ratio":1e999,"ratio":0.33')),
+    "uv_source_unknown": ("open", "level 0: bad 'uv_source'", _edit(_set("levels.0.uv_source", 7))),
+    "imposter_tile_2_70": ("open", "imposter: tile must be an integer in [1, 8192], not 1180591620717411303424",
+                           _edit(_imposter(tile=2 ** 70))),
+    "imposter_half_extent_10_400": ("open", "imposter: half_extent must be a finite number > 0, not 1000000",
+                                    _edit(_imposter(half_extent=10 ** 400))),
+    "imposter_alpha_bounds_2_70": ("open", "imposter: alpha_bounds must be 1 boxes within the 1-texel tile",
+                                   _edit(_imposter(alpha_bounds=[[0, 0, 2 ** 70, 1]]))),
+    "imposter_center_infinite": ("open", "imposter: center must be 3 finite numbers",
+                                 _text_edit(b'"center":[0.25,0.25,0.25]', b'"center":[1e999,0,0]', _imposter())),
+    "imposter_elevations_10_400": ("open", "imposter: needs 1-16 elevations and 1-64 azimuths (finite numbers)",
+                                   _edit(_imposter(elevations_deg=[10 ** 400]))),
+    "imposter_not_object": ("open", "manifest 'imposter' must be an object or null", _edit(_set("imposter", [1]))),
 }
 
 
@@ -494,20 +556,63 @@ def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
             fields_["shape"] = [len(raw) // itemsize] if len(raw) % itemsize == 0 else e["shape"]
         region = put_blob(m, region, name, data, **fields_)
         return kind, assemble(m, region)
+    if kind == "size":  # a blob declared near (or past) a size limit, its payload small: never inflated
+        from instlod.runtime.limits import DEFAULT  # noqa: PLC0415
+
+        name = rng.choice(sorted(m["blobs"]))
+        e = m["blobs"][name]
+        target = rng.choice([DEFAULT.blob_bytes - 1, DEFAULT.blob_bytes, DEFAULT.blob_bytes + 1,
+                             DEFAULT.pack_bytes, 2 ** 32, 2 ** 40, rng.randint(65, 1 << 30)])
+        item = np.dtype(e["dtype"]).itemsize
+        count = max(1, target // item)
+        shape = [count] if rng.random() < 0.5 or count < 4 else [count // 4, 4]
+        payload = zlib.compress(bytes(rng.randrange(256) for _ in range(rng.randint(0, 64))))
+        region = put_blob(m, region, name, payload, encoding="zlib", shape=shape,
+                          raw_nbytes=int(np.prod(shape)) * item if rng.random() < 0.8 else target)
+        return kind, assemble(m, region)
+    if kind == "imposter":  # an imposter entry (valid, or nearly) with hostile fields
+        entry = {"version": 1, "tile": 4, "elevations_deg": [10.0], "azimuths_deg": [0.0],
+                 "center": [0.0, 0.0, 0.0], "half_extent": 1.0, "alpha_bounds": [[0, 0, 4, 4]],
+                 "sphere_radius": 1.0,
+                 "blobs": {"albedo": "textures/0", "normal": "imposter/normal", "depth": "imposter/depth"}}
+        region = put_blob(m, region, "imposter/normal", np.zeros((4, 4, 3), np.uint8).tobytes(), dtype="<u1",
+                          shape=[4, 4, 3])
+        depth = np.full((4, 4), np.inf if rng.random() < 0.5 else 0.0, np.float32)
+        region = put_blob(m, region, "imposter/depth", depth.astype("<f4").tobytes(), dtype="<f4", shape=[4, 4])
+        for _ in range(rng.randint(0, 3)):
+            key = rng.choice(sorted(entry) + ["depth_reference"])
+            entry[key] = rng.choice([2 ** 70, 10 ** 400, -1, 0, 8193, [], [1e308], [[0, 0, 4, 4]] * 2, "x", None,
+                                     {"albedo": "textures/0"}, [10.0, 89.5], 1e-300]) \
+                if rng.random() < 0.8 else _hostile(rng, m)
+        m["imposter"] = entry
+        text = canonical(m)
+        if rng.random() < 0.3:  # numbers JSON cannot write: 1e999 parses as inf
+            text = text.replace(b'"half_extent":1.0', b'"half_extent":1e999', 1) if rng.random() < 0.5 else \
+                text.replace(b'"sphere_radius":1.0', b'"sphere_radius":1e999', 1)
+        return kind, assemble(None, region, mbytes=text)
+    if kind == "texture":  # a texture of odd shape or dtype, re-checksummed
+        shape = rng.choice([[0, 0, 4], [0, 4, 4], [4, 0, 4], [4, 4, 3], [4, 4], [1, 1, 4], [4, 4, 4, 1], [2, 2, 4]])
+        dtype = rng.choice(["<u1", "<u1", "<f4", "<u2"])
+        raw = bytes(rng.randrange(256) for _ in range(int(np.prod(shape)) * np.dtype(dtype).itemsize))
+        region = put_blob(m, region, "textures/0", zlib.compress(raw), encoding="zlib", shape=shape, dtype=dtype,
+                          raw_nbytes=len(raw))
+        return kind, assemble(m, region)
     raise ValueError(f"unknown mutation {kind!r}")
 
 
-MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob"]
+MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob", "size",
+             "imposter", "texture"]
 
 
-def exercise(path: Path, *, imposter: bool = True) -> str:
-    """Open a pack and use everything a renderer would.  Returns "valid" or "rejected" (PackFormatError);
-    any other exception propagates: that is a finding."""
+def exercise(path: Path, *, imposter: bool = True, limits=None) -> str:
+    """Open a pack (within ``limits``: default the reader's) and use everything a renderer and
+    ``instlod info`` would.  Returns "valid" or "rejected" (PackFormatError); any other exception
+    propagates: that is a finding."""
     from instlod.runtime.errors import PackFormatError
-    from instlod.runtime.pack import load_pack
+    from instlod.runtime.pack import json_safe, load_pack
 
     try:
-        pack = load_pack(path)
+        pack = load_pack(path, limits=limits)
         for lv in pack.levels:
             lv.positions, lv.indices, lv.normals, lv.uvs
             lv.face_materials()
@@ -526,13 +631,30 @@ def exercise(path: Path, *, imposter: bool = True) -> str:
             assert all(type(x) is float for x in mat.base_color_factor), "non-float colour"
             assert np.isfinite([mat.alpha_cutoff, *mat.base_color_factor]).all(), "non-finite material"
         assert isinstance(info["levels"], list)
+        # instlod info --json: always valid JSON (no NaN/Infinity); its text: strings only
+        json.loads(json.dumps(json_safe(info), allow_nan=False), parse_constant=_no_constant)
+        assert all(isinstance(x, str) for x in (info["format"], info["version"], info["up_axis"]))
+        assert info["generator"] is None or isinstance(info["generator"], str)
+        assert all(isinstance(v, str) for v in info["source"].values())
+        for lv in pack.levels:
+            if lv.uvs is not None:
+                assert np.isfinite(lv.uvs).all(), "non-finite UVs"
+        for mat in pack.materials:
+            tex = mat.base_color_texture
+            assert tex is None or (tex.ndim == 3 and tex.shape[0] >= 1 and tex.shape[1] >= 1), "empty texture"
         if imposter and pack.imposter is not None:
             imp = pack.imposter
             for attr in ("albedo", "normal", "depth"):
                 getattr(imp, attr, None)
+            imp.nearest_view(np.array([0.0, 0.0, 1.0]))
+            imp.texel_points(0), imp.surface_points(0), imp.project(0, np.zeros((2, 3)))
     except PackFormatError:
         return "rejected"
     return "valid"
+
+
+def _no_constant(name: str):
+    raise AssertionError(f"{name} in instlod info --json")
 
 
 def build_all() -> dict[str, tuple[str, str, bytes]]:
