@@ -47,3 +47,17 @@ class PackFormatError(InstlodError, ValueError):
 
 class PackNotFoundError(PackFormatError, FileNotFoundError):
     """A .lodpack file does not exist (also a :class:`FileNotFoundError`)."""
+
+
+class LevelNotHeldError(InstlodError, LookupError):
+    """The arrays of a level that a partial pack does not hold were asked for (the runtime never asks:
+    it draws the nearest level the pack holds instead, see ``docs/runtime.md``)."""
+
+
+class InstlodWarning(UserWarning):
+    """Root of the warnings instlod issues (the command prints each as one ``instlod: warning:`` line)."""
+
+
+class PlanMissWarning(InstlodWarning):
+    """A partial pack was asked for a level it does not hold (the camera left the region it was baked
+    for); said once per pack."""

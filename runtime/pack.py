@@ -36,11 +36,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from instlod.runtime.errors import PackFormatError, PackNotFoundError
+from instlod.runtime.errors import LevelNotHeldError, PackFormatError, PackNotFoundError
 
 FORMAT_NAME = "instlod-pack"
-#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.
-FORMAT_VERSION = (1, 1)
+#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.  1.2: taken by
+#: another change (per-level ``coverage_loss``).  1.3: adds the optional ``partial`` key: a pack baked
+#: for one scene, holding only the levels that scene's camera can select (``docs/pack-format.md``).
+FORMAT_VERSION = (1, 3)
+#: The first version whose packs may be partial.
+PARTIAL_VERSION = (1, 3)
 MAGIC = b"LODPACK\x00"
 HEADER = struct.Struct("<8sHHIQ32s")  # magic, major, minor, flags, manifest length, manifest sha256
 ALIGN = 64
@@ -51,6 +55,8 @@ MAX_BLOB_BYTES = 4 << 30
 MAX_BLOBS = 100_000
 MAX_LEVELS = 64
 MAX_DIM = 1 << 31
+#: Longest ``partial.scene`` path and ``partial.pack`` name a reader accepts, characters.
+MAX_PARTIAL_TEXT = 4096
 
 _NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
 _DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
@@ -357,6 +363,9 @@ class Level:
         self._pack = pack
         self._entry = entry
         self.index: int = entry["index"]
+        #: False for a level a partial pack does not hold (its counts and measured error are known,
+        #: its arrays are not in the file; reading them raises :class:`LevelNotHeldError`).
+        self.held: bool = entry.get("arrays") is not None
         self.triangles: int = entry["triangles"]
         self.vertices: int = entry["vertices"]
         self.error_max: float = float(entry["error_max"])
@@ -369,6 +378,10 @@ class Level:
         self._checked = False
 
     def _get(self, key: str) -> np.ndarray | None:
+        if not self.held:
+            raise LevelNotHeldError(f"{self._pack.path}: level {self.index} is not held by this partial pack "
+                                    f"(baked for {self._pack.partial['scene']}, holds "
+                                    f"{held_text(self._pack.partial['levels_held'], self._pack.has_imposter)})")
         name = self._entry["arrays"].get(key)
         if name is None:
             return None
@@ -423,8 +436,8 @@ class Level:
 
     @property
     def loaded(self) -> bool:
-        """True once this level's arrays have been read from the file."""
-        return self._pack._reader.is_loaded(self._entry["arrays"]["positions"])
+        """True once this level's arrays have been read from the file (never for a level not held)."""
+        return self.held and self._pack._reader.is_loaded(self._entry["arrays"]["positions"])
 
     def group_indices(self, group: int) -> np.ndarray:
         """(k, 3) uint32 triangles of group number ``group`` (a view into ``indices``)."""
@@ -464,7 +477,21 @@ class Pack:
                                    m.get("base_color_texture"), self._reader)
                           for m in manifest["materials"]]
         self.levels = [Level(self, e) for e in manifest["levels"]]
+        #: None for a full pack; for a partial one (format 1.3) the manifest's ``partial`` entry:
+        #: ``scene`` (the scene file it was baked for, relative to the pack's folder),
+        #: ``scene_sha256``, ``pack`` (its name in the scene), ``inputs_sha256`` (what the plan was
+        #: computed from) and ``levels_held`` (the mesh levels whose arrays the file holds).
+        self.partial: dict | None = manifest.get("partial")
         self._imposter = None
+
+    @property
+    def has_imposter(self) -> bool:
+        return self.manifest.get("imposter") is not None
+
+    @property
+    def held_levels(self) -> list[int]:
+        """Indices of the mesh levels whose arrays this file holds (every level for a full pack)."""
+        return [lv.index for lv in self.levels if lv.held]
 
     @property
     def imposter(self):
@@ -522,6 +549,7 @@ class Pack:
                           for m in self.materials],
             "levels": self.level_summaries(),
             "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
+            "partial": None if self.partial is None else dict(self.partial),
             "file_bytes": self._reader.file_size,
         }
 
@@ -529,7 +557,7 @@ class Pack:
         return f"Pack({str(self.path)!r}, levels={len(self.levels)}, version={self.manifest['version']})"
 
 
-def _check_manifest(path: Path, m: dict) -> None:
+def _check_manifest(path: Path, m: dict, version: tuple[int, int] = FORMAT_VERSION) -> None:
     """Structural checks on the manifest, so that later code can index it without surprises."""
     def need(cond: bool, problem: str) -> None:
         if not cond:
@@ -561,6 +589,7 @@ def _check_manifest(path: Path, m: dict) -> None:
     levels = m.get("levels")
     need(isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS,
          f"manifest must list 1 to {MAX_LEVELS} levels")
+    held = _check_partial(path, m, len(levels), version)
     for i, e in enumerate(levels):
         need(isinstance(e, dict), f"level {i} is not an object")
         need(type(e.get("index")) is int and e["index"] == i, f"level {i} has index {e.get('index')!r}")
@@ -569,8 +598,13 @@ def _check_manifest(path: Path, m: dict) -> None:
         for key in ("error_max", "error_rms"):
             need(_finite(e.get(key)) and e[key] >= 0, f"level {i}: bad {key!r}")
         arrays = e.get("arrays")
-        need(isinstance(arrays, dict) and "positions" in arrays and "indices" in arrays,
-             f"level {i}: arrays must name positions and indices")
+        if arrays is None and held is not None:  # a level a partial pack does not hold
+            need(i not in held, f"level {i}: partial.levels_held lists it but it names no arrays")
+            arrays = {}
+        else:
+            need(isinstance(arrays, dict) and "positions" in arrays and "indices" in arrays,
+                 f"level {i}: arrays must name positions and indices")
+            need(held is None or i in held, f"level {i}: names arrays but partial.levels_held leaves it out")
         for key, name in arrays.items():
             need(key in ("positions", "indices", "normals", "uvs"), f"level {i}: unknown array {key!r}")
             need(isinstance(name, str) and name in blobs, f"level {i}: blob {name!r} missing")
@@ -589,6 +623,51 @@ def _check_manifest(path: Path, m: dict) -> None:
             need(e["triangles"] <= levels[i - 1]["triangles"], f"level {i} has more triangles than level {i - 1}")
     imp = m.get("imposter")
     need(imp is None or isinstance(imp, dict), "manifest 'imposter' must be an object or null")
+    need(held is None or held or imp is not None,
+         "partial.levels_held is empty and there is no imposter: the pack holds nothing to draw")
+
+
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_PARTIAL_KEYS = ("scene", "scene_sha256", "pack", "inputs_sha256", "levels_held")
+
+
+def _check_partial(path: Path, m: dict, n_levels: int, version: tuple[int, int]) -> set[int] | None:
+    """The ``partial`` entry (format 1.3): None for a full pack, else the set of held level indices."""
+    p = m.get("partial")
+    if p is None:
+        return None
+    if tuple(version) < PARTIAL_VERSION:
+        raise _fail(path, f"manifest key 'partial' needs format {PARTIAL_VERSION[0]}.{PARTIAL_VERSION[1]}, "
+                          f"the pack says {version[0]}.{version[1]}")
+    if not isinstance(p, dict):
+        raise _fail(path, "manifest 'partial' must be an object or null")
+    for key in _PARTIAL_KEYS:
+        if key not in p:
+            raise _fail(path, f"partial lacks {key!r}")
+    for key in ("scene", "pack"):
+        v = p[key]
+        if not (isinstance(v, str) and 0 < len(v) <= MAX_PARTIAL_TEXT and v.isprintable()):
+            raise _fail(path, f"partial.{key} must be a printable string of 1 to {MAX_PARTIAL_TEXT} characters")
+    for key in ("scene_sha256", "inputs_sha256"):
+        if not (isinstance(p[key], str) and _HEX64.fullmatch(p[key])):
+            raise _fail(path, f"partial.{key} must be 64 lowercase hex digits")
+    held = p["levels_held"]
+    if (not isinstance(held, list) or not all(type(i) is int and 0 <= i < n_levels for i in held)
+            or any(b <= a for a, b in zip(held, held[1:]))):
+        raise _fail(path, f"partial.levels_held must be increasing level indices in 0..{n_levels - 1}")
+    return set(held)
+
+
+def held_text(levels_held, imposter: bool) -> str:
+    """``"LOD1, LOD2 and the imposter"``, ``"the imposter only"``: what a partial pack holds, in words."""
+    parts = [f"LOD{i}" for i in levels_held]
+    if imposter:
+        parts.append("the imposter")
+    if not parts:
+        return "nothing"
+    if len(parts) == 1:
+        return parts[0] + (" only" if imposter else "")
+    return ", ".join(parts[:-1]) + " and " + parts[-1]
 
 
 def load_pack(path: str | os.PathLike) -> Pack:
@@ -602,7 +681,7 @@ def load_pack(path: str | os.PathLike) -> Pack:
     manifest, data_start, size, version = _read_manifest(path)
     _check_blob_table(path, manifest.get("blobs"), data_start, size)
     try:
-        _check_manifest(path, manifest)
+        _check_manifest(path, manifest, version)
         return Pack(path, manifest, data_start, size, version)
     except PackFormatError:
         raise

@@ -76,7 +76,7 @@ def test_opening_reads_no_arrays_and_levels_load_on_first_use(tmp_path):
 def test_newer_major_version_is_refused(tmp_path):
     m, arrays = _manifest()
     write_pack(tmp_path / "v2.lodpack", m, arrays, version=(FORMAT_VERSION[0] + 1, 0))
-    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.1\); upgrade instlod"):
+    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.3\); upgrade instlod"):
         load_pack(tmp_path / "v2.lodpack")
 
 

@@ -292,7 +292,8 @@ def _with_blob_table_edit(path: Path, name: str, **fields) -> Path:
     region = data[HEADER.size + mlen + (-(HEADER.size + mlen)) % ALIGN:]
     m["blobs"][name].update(fields)
     mbytes = json.dumps(m, sort_keys=True, separators=(",", ":")).encode()
-    head = HEADER.pack(b"LODPACK\x00", 1, 1, 0, len(mbytes), hashlib.sha256(mbytes).digest()) + mbytes
+    major, minor = HEADER.unpack_from(data)[1:3]
+    head = HEADER.pack(b"LODPACK\x00", major, minor, 0, len(mbytes), hashlib.sha256(mbytes).digest()) + mbytes
     out = path.with_name(f"{path.stem}-{name.replace('/', '_')}-edit.lodpack")
     out.write_bytes(head + b"\x00" * ((-len(head)) % ALIGN) + region)
     return out

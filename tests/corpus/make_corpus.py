@@ -69,10 +69,19 @@ def base_pack_arrays() -> tuple[dict, dict, dict]:
 
 
 def base_pack(path: Path) -> bytes:
-    """Write the valid base pack to ``path`` and return its bytes."""
+    """Write the valid base pack to ``path`` (format 1.1, the version the corpus was made at: newer
+    minor versions only add optional keys) and return its bytes."""
     manifest, arrays, compress = base_pack_arrays()
-    write_pack(path, manifest, arrays, compress=compress)
+    write_pack(path, manifest, arrays, compress=compress, version=(1, 1))
     return Path(path).read_bytes()
+
+
+def make_partial(m: dict) -> None:
+    """Turn the base manifest into a valid partial one (format 1.3): LOD1 held, LOD0 not."""
+    m["version"] = "1.3"
+    m["partial"] = {"scene": "../scenes/far.json", "scene_sha256": "a" * 64, "pack": "cube",
+                    "inputs_sha256": "b" * 64, "levels_held": [1]}
+    m["levels"][0]["arrays"] = None
 
 
 def split(data: bytes) -> tuple[tuple, dict, bytes]:
@@ -140,6 +149,19 @@ def _blob(name: str, make: Callable[[np.ndarray], bytes], **fields) -> Callable[
         arr = np.frombuffer(raw, dtype=np.dtype(b["dtype"])).reshape(b["shape"]).copy()
         region = put_blob(m, region, name, make(arr), **fields)
         return assemble(m, region)
+    return build
+
+
+def _partial(fn: Callable[[dict], None] | None = None, *, minor: int = 3) -> Callable[[bytes], bytes]:
+    """The base made partial (:func:`make_partial`), then ``fn``, re-checksummed, header 1.``minor``."""
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        m = copy.deepcopy(m)
+        make_partial(m)
+        m["version"] = f"1.{minor}"
+        if fn is not None:
+            fn(m)
+        return assemble(m, region, minor=minor)
     return build
 
 
@@ -335,6 +357,32 @@ DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     "groups_first_float": ("open", "groups must tile the triangles in order", _edit(_set("levels.0.groups.0.first", 0.0))),
     "groups_cover_too_few": ("open", "groups cover 11 of 12 triangles", _edit(_set("levels.0.groups.0.count", 11))),
     "group_material_out_of_range": ("open", "group names a material out of range", _edit(_set("levels.0.groups.0.material", 3))),
+    # partial packs (format 1.3)
+    "partial_in_v1_1": ("open", "manifest key 'partial' needs format 1.3, the pack says 1.1", _partial(minor=1)),
+    "partial_not_object": ("open", "manifest 'partial' must be an object or null", _partial(_set("partial", [1]))),
+    "partial_no_levels_held": ("open", "partial lacks 'levels_held'",
+                               _partial(lambda m: m["partial"].pop("levels_held"))),
+    "partial_scene_newline": ("open", "partial.scene must be a printable string",
+                              _partial(_set("partial.scene", "far.json\nx"))),
+    "partial_scene_too_long": ("open", "partial.scene must be a printable string of 1 to 4096 characters",
+                               _partial(_set("partial.scene", "x" * 4097))),
+    "partial_sha_upper": ("open", "partial.scene_sha256 must be 64 lowercase hex digits",
+                          _partial(_set("partial.scene_sha256", "A" * 64))),
+    "partial_held_out_of_range": ("open", "partial.levels_held must be increasing level indices in 0..1",
+                                  _partial(_set("partial.levels_held", [1, 2]))),
+    "partial_held_unsorted": ("open", "partial.levels_held must be increasing level indices in 0..1",
+                              _partial(_set("partial.levels_held", [1, 1]))),
+    "partial_held_float": ("open", "partial.levels_held must be increasing level indices in 0..1",
+                           _partial(_set("partial.levels_held", [1.0]))),
+    "partial_held_names_no_arrays": ("open", "level 0: partial.levels_held lists it but it names no arrays",
+                                     _partial(_set("partial.levels_held", [0, 1]))),
+    "partial_unheld_names_arrays": ("open", "level 1: names arrays but partial.levels_held leaves it out",
+                                    _partial(_set("partial.levels_held", []))),
+    "partial_holds_nothing": ("open", "partial.levels_held is empty and there is no imposter",
+                              _partial(lambda m: (m["partial"].update(levels_held=[]),
+                                                  m["levels"][1].update(arrays=None)))),
+    "arrays_null_in_full_pack": ("open", "level 0: arrays must name positions and indices",
+                                 _edit(_set("levels.0.arrays", None))),
     # blob contents (re-checksummed): caught when the arrays are used
     "blob_checksum": ("use", "fails its checksum", _flip_byte(lambda b: _blob_start(b, "levels/0/positions") + 3)),
     "zlib_garbage": ("use", "does not decompress", _zlib_garbage),
@@ -509,6 +557,8 @@ def exercise(path: Path, *, imposter: bool = True) -> str:
     try:
         pack = load_pack(path)
         for lv in pack.levels:
+            if not lv.held:  # a partial pack: the file has no arrays for it (LevelNotHeldError)
+                continue
             lv.positions, lv.indices, lv.normals, lv.uvs
             lv.face_materials()
             for g in range(len(lv.groups)):
