@@ -26,7 +26,7 @@ import numpy as np
 
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.bake.texels import dilate
-from instlod.runtime.imposter import IMPOSTER_VERSION, view_directions
+from instlod.runtime.imposter import IMPOSTER_VERSION, MARGIN_TEXELS, view_directions
 
 #: Elevations of the two view rings, degrees above the horizon: 10 serves ground-level cameras
 #: (which see a distant object from -5 to +20 degrees), 45 serves elevated ones (30 to 60+).
@@ -34,8 +34,6 @@ ELEVATIONS_DEG = (10.0, 45.0)
 #: Eight azimuths every 45 degrees, offset 22.5 so no view looks along a symmetry plane of a
 #: four-fold object (a lattice mast's legs would hide each other).
 AZIMUTHS_DEG = tuple(22.5 + 45.0 * k for k in range(8))
-#: Texels left empty (at least) between the bounding sphere's outline and the tile border.
-MARGIN_TEXELS = 2
 
 BLOB_NAMES = {"albedo": "imposter/albedo", "normal": "imposter/normal", "depth": "imposter/depth"}
 

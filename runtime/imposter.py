@@ -26,6 +26,9 @@ from instlod.runtime.errors import PackFormatError
 UP = np.array([0.0, 1.0, 0.0])
 #: The version of the imposter entry this reader understands.
 IMPOSTER_VERSION = 1
+#: Texels the baker leaves empty (at least) between the bounding sphere's outline and the tile border
+#: (so a tile of T texels shows the sphere's diameter across T - 2 * MARGIN_TEXELS of them).
+MARGIN_TEXELS = 2
 
 
 def view_directions(elevations_deg, azimuths_deg) -> np.ndarray:

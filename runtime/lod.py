@@ -383,6 +383,40 @@ def _clip_known(cur, lo, hi, raw, n_levels, cur_imp):
     return np.where(known, np.clip(cur, lo, hi), raw).astype(np.int16, copy=False)
 
 
+def sphere_diameter_px(radius: float, scale, distance, view: "ViewParams") -> np.ndarray:
+    """Projected diameter in pixels of a bounding sphere of ``radius`` (object units) scaled by
+    ``scale`` at ``distance`` (world units, camera to its centre): ``2 r s k / d`` (perspective, ``k`` of
+    :func:`focal_px`), ``2 r s H / (2 half_height)`` (orthographic).  The quantity the imposter rule
+    compares with ``imposter_px``; arrays broadcast (float64)."""
+    rs = 2.0 * float(radius) * np.asarray(scale, dtype=np.float64)
+    if view.orthographic:
+        return np.broadcast_to(rs * view.height_px / (2.0 * view.half_height), np.shape(distance)).astype(np.float64)
+    with np.errstate(divide="ignore"):
+        return rs * focal_px(view.height_px, view.fov_y_deg) / np.asarray(distance, dtype=np.float64)
+
+
+def held_level_map(n_levels: int, held, has_imposter: bool) -> np.ndarray:
+    """(n_levels + 2,) int16 lookup: entry ``l + 1`` is the level drawn when level ``l`` is selected,
+    for a pack holding the mesh levels ``held`` (and the imposter if ``has_imposter``).
+
+    A held level (or the imposter, or -1: none) maps to itself; a level not held to the nearest finer
+    level held, or, with none finer, the nearest coarser one (the imposter, level ``n_levels``, being
+    the coarsest).  Index with ``table[levels + 1]``.
+    """
+    held = sorted(int(i) for i in held)
+    avail = held + ([n_levels] if has_imposter else [])
+    if not avail:
+        raise ValueError("a pack must hold at least one mesh level or an imposter")
+    out = np.empty(n_levels + 2, np.int16)
+    out[0] = -1
+    for lv in range(n_levels + 1):
+        finer = [h for h in avail if h <= lv]
+        out[lv + 1] = finer[-1] if finer else min(avail)
+    if not has_imposter:
+        out[n_levels + 1] = n_levels  # no imposter is ever selected then; keep the table total
+    return out
+
+
 def frustum_visible(centers: np.ndarray, radii: np.ndarray, planes: np.ndarray) -> np.ndarray:
     """(N,) bool: the spheres (``centers`` (N, 3) camera-relative world units, ``radii`` (N,)) that are
     not entirely outside any of ``planes`` (P, 4): plane ``(n, c)`` keeps points with ``n . x + c >= 0``

@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 
 import numpy as np
 
 from instlod.runtime import native
 from instlod.runtime.arrangement import CARD_REACH, Arrangement, PeeledArrangement
 from instlod.runtime.embree import default_threads
-from instlod.runtime.lod import (LodSettings, PackLevels, apply_rotations, check_rotations, frustum_visible, select_levels,
-                                 up_rotation, up_vector, yaw_matrices)
-from instlod.runtime.pack import Pack
+from instlod.runtime.errors import PlanMissWarning
+from instlod.runtime.lod import (LodSettings, PackLevels, apply_rotations, check_rotations, frustum_visible,
+                                 held_level_map, select_levels, up_rotation, up_vector, yaw_matrices)
+from instlod.runtime.pack import Pack, held_text
 from instlod.runtime.render import render
 from instlod.runtime.trace import occluded, trace
 
@@ -30,6 +32,26 @@ ARRANGEMENTS = ("native", "combined", "flat", "instanced")
 MAX_COORDINATE = 1e30
 #: float32 unit roundoff.
 _F32_EPS = 2.0 ** -23
+
+
+def object_rotations(yaw_rad: np.ndarray | None, rotation: np.ndarray | None, n: int, up: str) -> np.ndarray:
+    """(n, 3, 3) float64 object -> world rotations ``R @ U`` (no scale): ``U`` the up mapping
+    (:func:`~instlod.runtime.lod.up_rotation`), ``R`` the rotation about the world up axis by
+    ``yaw_rad`` (n,) radians, or the (n, 3, 3) ``rotation`` matrices, or the identity (both None)."""
+    u = up_rotation(up)
+    if rotation is not None:
+        return np.einsum("nij,jk->nik", rotation, u)
+    if yaw_rad is not None:
+        return np.einsum("nij,jk->nik", yaw_matrices(yaw_rad, up_vector(up)), u)
+    return np.broadcast_to(u, (n, 3, 3)).copy()
+
+
+def sphere_centres(positions: np.ndarray, rotations: np.ndarray, scales: np.ndarray,
+                   center_obj: np.ndarray) -> np.ndarray:
+    """(N, 3) float64 world bounding-sphere centres ``p + s R U c`` of instances at ``positions`` (N, 3)
+    with object -> world ``rotations`` (N, 3, 3), ``scales`` (N,) and the pack's object-space centre
+    ``center_obj`` (3,): the points level selection measures distances to."""
+    return positions + np.asarray(scales, dtype=np.float64)[:, None] * apply_rotations(rotations, center_obj)
 
 
 class InstanceGroup:
@@ -100,9 +122,14 @@ class InstanceGroup:
                                  np.array([x.triangles for x in lv], dtype=np.int64))
         self.n_levels = len(lv)
         self.imposter_level = self.n_levels
+        #: What is drawn for each selected level (+1): the level itself, or for a partial pack that
+        #: does not hold it the nearest finer level held (else the nearest coarser; lod.held_level_map).
+        self.level_map = held_level_map(self.n_levels, pack.held_levels, self.levels.has_imposter)
+        self.partial = pack.partial is not None
         # State, filled by the scene.
         self.first = 0          # global id of instance 0
-        self.level = np.full(n, -1, np.int16)
+        self.selected = np.full(n, -1, np.int16)  # the level selection chose (hysteresis runs on it)
+        self.level = np.full(n, -1, np.int16)     # the level drawn (= selected, but for plan misses)
         self.deep = np.zeros(n, bool)
         self.card_view = np.full(n, -1, np.int16)
         self.card_azimuth = np.zeros(n, np.float32)
@@ -118,12 +145,8 @@ class InstanceGroup:
 
     def rotations(self, idx: np.ndarray, up: str) -> np.ndarray:
         """(k, 3, 3) float64 ``R @ U`` (object -> world rotation, no scale) of instances ``idx``."""
-        u = up_rotation(up)
-        if self.rotation is not None:
-            return np.einsum("nij,jk->nik", self.rotation[idx], u)
-        if self.yaw is not None:
-            return np.einsum("nij,jk->nik", yaw_matrices(self.yaw[idx], up_vector(up)), u)
-        return np.broadcast_to(u, (len(idx), 3, 3)).copy()
+        return object_rotations(None if self.yaw is None else self.yaw[idx],
+                                None if self.rotation is None else self.rotation[idx], len(idx), up)
 
     def __repr__(self) -> str:
         return f"InstanceGroup({self.name!r}, n={self.n}, levels={self.n_levels})"
@@ -205,18 +228,14 @@ class Scene:
     def _finalize(self) -> None:
         if self._final:
             return
-        w = up_vector(self.up)
         if self.terrain is not None:
             t_lo, t_hi = self.terrain.bounds()
             self._terrain_frame = (t_lo + t_hi) / 2.0
             verts_unused = self.terrain.mesh(self._terrain_frame)  # fixes the traced float32 vertices
             del verts_unused
-            h1, h2 = self.terrain.h1, self.terrain.h2
             for g in self.groups:
                 if g.on_terrain:
-                    z = self.terrain.height_at(g.positions @ h1, g.positions @ h2)
-                    z = np.where(np.isnan(z), g.positions @ w, z + g.terrain_offset)
-                    g.positions = g.positions + (z - g.positions @ w)[:, None] * w
+                    g.positions = self.terrain.snap(g.positions, g.terrain_offset)
         if self._origin_given is not None:
             origin = self._origin_given
         elif self.groups:
@@ -237,7 +256,7 @@ class Scene:
             s = g.scales(idx)
             c_obj = g.pack.center
             rel = g.positions - self._origin
-            centres = rel + s[:, None] * apply_rotations(rot, c_obj)
+            centres = sphere_centres(rel, rot, s, c_obj)
             g.centres = np.ascontiguousarray(centres.T.astype(np.float32))
             g.radius_world = g.pack.radius * (g.scale if np.ndim(g.scale) == 0 else g.scale)
             # LOD0 box grown by the largest measured level error: every level's vertices lie inside.
@@ -318,7 +337,7 @@ class Scene:
             dx *= dx
             d2 += dx
             d = np.sqrt(d2, out=d2)
-            cur = g.level if (g.level >= 0).any() else None
+            cur = g.selected if (g.selected >= 0).any() else None
             lv = select_levels(d, g.scale, g.levels, view, settings, cur)
             if planes is not None:
                 rel = c.T.astype(np.float64) - (camera.position - self._origin)
@@ -350,7 +369,7 @@ class Scene:
         self.settings = settings
         self._last_view = (camera.position.copy(), camera.forward.copy(), camera.key(), settings)
         t_select = time.perf_counter() - t0
-        changed, rebuilt, top_rebuilt, t_build = self._backend.apply(new_levels, camera, settings)
+        changed, rebuilt, top_rebuilt, t_build = self._backend.apply(self._drawn(new_levels), camera, settings)
         self.last_update = {"reselected": True, "update_s": t_select, "build_s": t_build + t_final,
                             "finalize_s": t_final, "changed_instances": changed, "rebuilt_chunks": rebuilt,
                             "top_rebuilt": top_rebuilt}
@@ -365,10 +384,37 @@ class Scene:
             if x.shape != (g.n,) or (x < -1).any() or (x > g.imposter_level).any() or (
                     (x == g.imposter_level).any() and not g.levels.has_imposter):
                 raise ValueError(f"levels for group {g.name!r} must be (N,) in -1..{g.imposter_level}")
-        changed, rebuilt, top_rebuilt, t_build = self._backend.apply(lv, None, self.settings or LodSettings())
+        changed, rebuilt, top_rebuilt, t_build = self._backend.apply(self._drawn(lv), None,
+                                                                     self.settings or LodSettings())
         self.last_update = {"reselected": True, "update_s": 0.0, "build_s": t_build,
                             "changed_instances": changed, "rebuilt_chunks": rebuilt, "top_rebuilt": top_rebuilt}
         return self.last_update
+
+    def _drawn(self, selected: list[np.ndarray]) -> list[np.ndarray]:
+        """Remember the ``selected`` levels (per group) and return the levels to draw: the same, except
+        where a partial pack does not hold the selected level (a plan miss: its nearest finer level
+        held is drawn, else the nearest coarser one).  Warns once per pack about misses."""
+        out = []
+        for g, lv in zip(self.groups, selected):
+            lv = np.asarray(lv, dtype=np.int16)
+            g.selected = lv.copy()
+            if not g.partial:
+                out.append(lv)
+                continue
+            drawn = g.level_map[lv.astype(np.int64) + 1]
+            miss = drawn != lv
+            if miss.any() and not getattr(g.pack, "_plan_miss_warned", False):
+                g.pack._plan_miss_warned = True
+                asked = np.unique(lv[miss])
+                names = ", ".join("the imposter" if a == g.imposter_level else f"LOD{a}" for a in asked)
+                p = g.pack.partial
+                warnings.warn(f"{g.pack.path}: a partial pack (baked for {p['scene']}, holding "
+                              f"{held_text(p['levels_held'], g.levels.has_imposter)}) was asked for {names} "
+                              f"by {int(miss.sum())} instances: drawing the nearest level it holds "
+                              f"(counted in plan_misses; the camera is outside the plan)",
+                              PlanMissWarning, stacklevel=3)
+            out.append(drawn)
+        return out
 
     # -- arrangement -----------------------------------------------------------------------
 
@@ -436,9 +482,10 @@ class Scene:
         for g in self.groups:
             for a in (g.positions, g.centres, g.box_lo, g.box_hi, g.level, g.deep, g.card_view,
                       g.card_azimuth, g.chunk, g.yaw, g.rotation, g.scale, getattr(g, "card_lo", None),
-                      getattr(g, "card_hi", None)):
+                      getattr(g, "card_hi", None), g.selected if g.partial else None):
                 inst_bytes += getattr(a, "nbytes", 0)
         inst_bytes += arr.pop("reference_bytes")
+        misses = sum(int(np.count_nonzero((g.selected >= 0) & (g.selected != g.level))) for g in self.groups)
         return {
             "instances": self.n_instances,
             "instances_per_level": per.tolist(),
@@ -450,6 +497,7 @@ class Scene:
             "pack_bytes": pack_bytes,
             "instance_bytes": inst_bytes,
             "arrangement": self.arrangement,
+            "plan_misses": misses,
         }
 
 

@@ -131,3 +131,12 @@ class Terrain:
         z = np.where(upper, za + fc * (zb - za) + fr * (zd - zb), za + fr * (zc - za) + fc * (zd - zc))
         outside = (x < xs[0]) | (x > xs[-1]) | (y < ys[0]) | (y > ys[-1]) | ~np.isfinite(x) | ~np.isfinite(y)
         return np.where(outside, np.nan, z)
+
+    def snap(self, positions: np.ndarray, offset: float = 0.0) -> np.ndarray:
+        """(N, 3) float64 world ``positions`` with the up coordinate replaced by the traced surface's
+        :meth:`height_at` plus ``offset`` (world units); positions outside the grid are kept as they
+        are.  What ``on_terrain`` groups get (the scene and the plan both call this)."""
+        p = np.asarray(positions, dtype=np.float64)
+        z = self.height_at(p @ self.h1, p @ self.h2)
+        z = np.where(np.isnan(z), p @ self.w, z + float(offset))
+        return p + (z - p @ self.w)[:, None] * self.w
