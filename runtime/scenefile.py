@@ -20,7 +20,8 @@ from instlod.runtime.pack import load_pack
 from instlod.runtime.scene import ARRANGEMENTS, Scene
 from instlod.runtime.terrain import Terrain
 
-_TOP_KEYS = {"up", "packs", "instances", "camera", "lod", "terrain", "arrangement", "render", "comment"}
+_TOP_KEYS = {"up", "packs", "instances", "camera", "camera_path", "camera_region", "lod", "terrain", "arrangement",
+             "render", "comment"}
 _GROUP_KEYS = {"pack", "positions", "positions_file", "yaw_deg", "yaw_deg_file", "scale", "scale_file",
                "on_terrain", "terrain_offset", "name", "comment"}
 _CAMERA_KEYS = {"position", "look_at", "up", "fov_y_deg", "width", "height", "projection", "half_height"}
@@ -28,17 +29,61 @@ _LOD_KEYS = {"mode", "error_px", "imposter_px", "hysteresis", "distances", "move
              "turn_threshold_deg", "frustum_cull", "card_turn_deg"}
 _TERRAIN_KEYS = {"heights", "heights_file", "origin", "spacing", "stride", "color"}
 _RENDER_KEYS = {"samples", "ambient", "sun_elevation_deg", "sun_azimuth_deg"}
+_PATH_KEYS = {"positions", "positions_file", "comment"}
+_REGION_KEYS = {"min", "max", "comment"}
+
+
+@dataclass
+class GroupSpec:
+    """One instance group as the file describes it (positions before any terrain snapping)."""
+
+    pack: str
+    positions: np.ndarray              # (N, 3) float64 world
+    yaw_deg: Any                       # None, a number or (N,) float64 degrees
+    scale: Any                         # a number or (N,) float64
+    on_terrain: bool
+    terrain_offset: float
+    name: str
+
+
+@dataclass
+class SceneSpec:
+    """A scene file read and checked, nothing built: what :func:`load_scene_file` builds a
+    :class:`Scene` from, and what ``instlod plan`` and ``instlod bake --for-scene`` plan from.
+
+    ``pack_paths``: {name: path} (resolved against the file's folder); ``packs``: the opened packs
+    (manifests only), or None when read with ``open_packs=False``.  ``camera_path``: (K, 3) float64
+    world points of the camera path (K >= 2) or None; ``camera_region``: (min (3,), max (3,)) float64
+    world corners of the box the camera may be anywhere in, or None (``docs/scene-file.md``).
+    """
+
+    path: Path
+    up: str
+    arrangement: str | None
+    pack_paths: dict
+    packs: dict | None
+    groups: list
+    terrain: Terrain | None
+    camera: Camera
+    lod: LodSettings
+    render: dict
+    camera_path: np.ndarray | None
+    camera_region: tuple | None
+    sha256: str
 
 
 @dataclass
 class SceneFile:
-    """A loaded scene file: the scene, its camera, its LOD rules and render options."""
+    """A loaded scene file: the scene, its camera, its LOD rules and render options, and the places
+    the camera may be (``camera_path``, ``camera_region``: see :class:`SceneSpec`)."""
 
     path: Path
     scene: Scene
     camera: Camera
     lod: LodSettings
     render: dict
+    camera_path: np.ndarray | None = None
+    camera_region: tuple | None = None
 
 
 class _Reader:
@@ -120,10 +165,28 @@ class _Reader:
 def load_scene_file(path, *, arrangement: str | None = None, threads: int | None = None) -> SceneFile:
     """Read a scene file: open its packs (manifests only), build the :class:`Scene` (not yet traced),
     its :class:`Camera` and :class:`LodSettings`.  Raises :class:`InputError` for any problem."""
+    spec = read_scene_file(path, arrangement=arrangement)
+    scene = Scene(up=spec.up, arrangement=spec.arrangement, threads=threads)
+    for g in spec.groups:
+        scene.add_group(spec.packs[g.pack], g.positions, yaw_deg=g.yaw_deg, scale=g.scale,
+                        on_terrain=g.on_terrain, terrain_offset=g.terrain_offset, name=g.name)
+    if spec.terrain is not None:
+        scene.set_terrain(spec.terrain)
+    return SceneFile(spec.path, scene, spec.camera, spec.lod, spec.render, spec.camera_path, spec.camera_region)
+
+
+def read_scene_file(path, *, arrangement: str | None = None, open_packs: bool = True) -> SceneSpec:
+    """Read and check a scene file without building anything (see :class:`SceneSpec`).  With
+    ``open_packs`` (the default) every pack must exist and open (manifest only); without, the pack
+    paths are only resolved (``instlod bake --for-scene`` bakes them).  Raises :class:`InputError`
+    (one line naming the file and the key) for any problem."""
+    import hashlib  # noqa: PLC0415
+
     path = Path(path)
     rd = _Reader(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        raw = path.read_bytes()
+        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise InputError(f"{path}: no such scene file") from None
     except (OSError, UnicodeDecodeError) as err:
@@ -146,9 +209,12 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     packs_doc = doc.get("packs")
     if not isinstance(packs_doc, dict) or not packs_doc:
         raise rd.fail("'packs' must be a non-empty object {name: path}")
-    packs = {}
+    pack_paths, packs = {}, {} if open_packs else None
     for name, rel in packs_doc.items():
         p = rd.resolve(rel, f"packs.{name}")
+        pack_paths[name] = p
+        if not open_packs:
+            continue
         if not p.exists():
             raise rd.fail(f"packs.{name}: {p} does not exist")
         try:
@@ -156,7 +222,7 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         except PackFormatError as err:
             raise rd.fail(f"packs.{name}: {err}") from err
 
-    scene = Scene(up=up, arrangement=arr, threads=threads)
+    group_specs = []
 
     groups = doc.get("instances")
     if not isinstance(groups, list) or not groups:
@@ -165,8 +231,8 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         where = f"instances[{i}]"
         g = rd.obj(g, where, _GROUP_KEYS)
         pname = g.get("pack")
-        if pname not in packs:
-            raise rd.fail(f"{where}.pack: {pname!r} is not one of the packs ({', '.join(sorted(packs))})")
+        if not isinstance(pname, str) or pname not in pack_paths:
+            raise rd.fail(f"{where}.pack: {pname!r} is not one of the packs ({', '.join(sorted(pack_paths))})")
         if ("positions" in g) == ("positions_file" in g):
             raise rd.fail(f"{where}: give exactly one of 'positions' and 'positions_file'")
         if "positions" in g:
@@ -192,9 +258,10 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
         name = g.get("name", pname)
         if not isinstance(name, str):
             raise rd.fail(f"{where}.name must be a string")
-        scene.add_group(packs[pname], positions, yaw_deg=yaw, scale=1.0 if scale is None else scale,
-                        on_terrain=on_terrain, terrain_offset=offset, name=name)
+        group_specs.append(GroupSpec(pname, positions, yaw, 1.0 if scale is None else scale, on_terrain,
+                                     float(offset), name))
 
+    terrain = None
     if "terrain" in doc:
         t = rd.obj(doc["terrain"], "terrain", _TERRAIN_KEYS)
         if ("heights" in t) == ("heights_file" in t):
@@ -220,7 +287,6 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
                               **({"color": rd.vec(t["color"], "terrain.color")} if "color" in t else {}))
         except ValueError as err:
             raise rd.fail(f"terrain: {err}") from None
-        scene.set_terrain(terrain)
 
     c = rd.obj(doc.get("camera"), "camera", _CAMERA_KEYS)
     for key in ("position", "look_at"):
@@ -242,6 +308,8 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
                                 projection=projection, half_height=float(half_height))
     except ValueError as err:
         raise rd.fail(f"camera: {err}") from None
+    camera_path = _camera_path(rd, doc["camera_path"]) if "camera_path" in doc else None
+    camera_region = _camera_region(rd, doc["camera_region"]) if "camera_region" in doc else None
 
     lod_doc = rd.obj(doc.get("lod", {}), "lod", _LOD_KEYS)
     kw = {}
@@ -273,4 +341,41 @@ def load_scene_file(path, *, arrangement: str | None = None, threads: int | None
     for key in ("sun_elevation_deg", "sun_azimuth_deg"):
         if key in render:
             opts[key] = float(rd.number(render[key], f"render.{key}"))
-    return SceneFile(path, scene, camera, lod, opts)
+    return SceneSpec(path, up, arr, pack_paths, packs, group_specs, terrain, camera, lod, opts, camera_path,
+                     camera_region, hashlib.sha256(raw).hexdigest())
+
+
+def _camera_path(rd: _Reader, v: Any) -> np.ndarray:
+    """``camera_path``: {"positions": [[x, y, z], ...]} or {"positions_file": "path.npy"}, >= 2 points."""
+    c = rd.obj(v, "camera_path", _PATH_KEYS)
+    if ("positions" in c) == ("positions_file" in c):
+        raise rd.fail("camera_path: give exactly one of 'positions' and 'positions_file'")
+    if "positions" in c:
+        pos = c["positions"]
+        if not isinstance(pos, list) or len(pos) < 2:
+            raise rd.fail("camera_path.positions must be a list of at least 2 points [x, y, z]")
+        pts = np.array([rd.vec(p, f"camera_path.positions[{k}]") for k, p in enumerate(pos)])
+    else:
+        pts = rd.npy(c["positions_file"], "camera_path.positions_file").astype(np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] < 2:
+            raise rd.fail(f"camera_path.positions_file must hold a (K, 3) array with K >= 2, not shape {pts.shape}")
+        bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
+        if bad.size:
+            raise rd.fail(f"camera_path.positions_file: point {int(bad[0])} is not finite ({pts[bad[0]].tolist()})")
+    return pts
+
+
+def _camera_region(rd: _Reader, v: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``camera_region``: {"min": [x, y, z], "max": [x, y, z]}, max > min on every axis."""
+    c = rd.obj(v, "camera_region", _REGION_KEYS)
+    for key in ("min", "max"):
+        if key not in c:
+            raise rd.fail(f"camera_region.{key} is missing")
+    lo = rd.vec(c["min"], "camera_region.min")
+    hi = rd.vec(c["max"], "camera_region.max")
+    bad = np.flatnonzero(~(hi > lo))
+    if bad.size:
+        a = int(bad[0])
+        raise rd.fail(f"camera_region: a region of zero or negative size (max {hi[a]:g} <= min {lo[a]:g} "
+                      f"on axis {'xyz'[a]}); max must exceed min on every axis")
+    return lo, hi
