@@ -149,6 +149,7 @@ class AssetRecord:
     traceback: str | None = None  # internal errors only
     warnings: list[str] = field(default_factory=list)
     stage_seconds: dict = field(default_factory=dict)
+    partial: dict | None = None  # a scene-aware bake: the pack's ``partial`` entry (read back)
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -168,6 +169,8 @@ class BatchResult:
     scheduler: str | None = None
     removed_stale: int = 0
     removed_output: bool = False  # every asset failed: the output folder this batch created is gone
+    skipped: list[str] = field(default_factory=list)  # --for-scene: sources the scene names no pack for
+    scene: str | None = None                          # --for-scene: the scene file
 
     def count(self, status: str) -> int:
         return sum(r.status == status for r in self.records)
@@ -189,7 +192,9 @@ class BatchResult:
                         "failed": self.count("failed"), "seconds": {"total": round(self.seconds, 3)},
                         "jobs": self.jobs, "scheduler": self.scheduler,
                         "removed_stale_files": self.removed_stale,
-                        "warnings": sum(len(r.warnings) for r in self.records)},
+                        "warnings": sum(len(r.warnings) for r in self.records),
+                        "skipped": len(self.skipped)},
+            "scene": self.scene, "skipped": list(self.skipped),
             "exit_code": self.exit_code,
         }
 
@@ -208,6 +213,8 @@ class BatchResult:
             lines.append(f"failed: {r.error}")
         for r in self.records:
             lines.extend(f"warning: {w}" for w in r.warnings)
+        if self.skipped:
+            lines.append(f"skipped (no pack of {self.scene} is made from them): {', '.join(self.skipped)}")
         where = f"on {self.scheduler}" if self.scheduler else f"with -j {self.jobs}"
         lines.append(f"{len(self.records)} assets in {self.seconds:.2f} s {where}: {self.count('ok')} baked, "
                      f"{self.count('cached')} cached, {self.count('failed')} failed")
@@ -271,7 +278,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
               force: bool = False, scheduler: str | None = None, progress: bool = True,
               echo: Echo | None = None, timeout_s: float | None = None,
               stale_temp_seconds: float = STALE_TEMP_SECONDS, bake_fn: str = DEFAULT_BAKE_FN,
-              verbose: bool = False) -> BatchResult:
+              verbose: bool = False, scene=None, scene_outputs: bool = False) -> BatchResult:
     """Bake every source of ``inputs`` into ``out_dir``, skipping those whose pack is current and
     those that failed before with the same content.
 
@@ -290,6 +297,14 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     stale_temp_seconds : age after which a leftover ``*.lodpack.tmp-*`` in ``out_dir`` is removed.
     bake_fn : "module:function" run per asset (for tests); default the single-asset bake.
     verbose : progress lines also say why each asset was baked.
+    scene : a :class:`~instlod.runtime.scenefile.SceneSpec` (read without opening its packs): bake
+        scene-aware (``--for-scene``).  Each asset is baked for the scene's pack it makes
+        (:func:`instlod.runtime.plan.match_pack`: the pack whose path is its output, else the one named
+        after it); assets that make no pack of the scene are skipped (``BatchResult.skipped``).  The
+        plan's inputs enter each asset's cache key.
+    scene_outputs : with ``scene``: each asset is written to the path the scene expects for its pack
+        (matched by name; ``out_dir`` must be a folder holding them all), and a pack of the scene that
+        no input makes is a failed record.
 
     Returns a :class:`BatchResult` (``exit_code`` 6 if any asset failed).  Raises :class:`UsageError`
     for unusable arguments (two inputs mapping to one pack, ``jobs`` < 1, an output that is a file),
@@ -308,7 +323,12 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"{out_dir}: the output of a batch must be a folder")
     assets = discover(list(inputs), out_dir)
-    n_jobs = min(jobs or _default_jobs(), len(assets))
+    plans: dict[int, Any] = {}
+    skipped: list[str] = []
+    missing: list[AssetRecord] = []
+    if scene is not None:
+        assets, plans, skipped, missing = _for_scene(assets, out_dir, scene, scene_outputs)
+    n_jobs = max(1, min(jobs or _default_jobs(), len(assets)))
     created = not out_dir.exists()
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -329,8 +349,9 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 records[i] = rec
                 prog.update(rec)
                 continue
+            plan = plans.get(i)
             try:
-                key = cache.compute_key(a.src, settings)
+                key = cache.compute_key(a.src, settings, plan=None if plan is None else plan.key_fields())
             except Exception as err:  # a bad reference (InputError) or a loader bug: this asset only
                 rec.error = one_line(err if isinstance(err, InstlodError) else
                                       f"{a.display}: internal error reading its references "
@@ -343,6 +364,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
             hit, reason, cached = cache.check_hit(out_dir, a.rel_out, key)
             if hit and not force:
                 rec.status, rec.cache_hit, rec.levels = "cached", True, cached.get("levels")
+                rec.partial = cached.get("partial")
                 rec.warnings = list(cached.get("warnings") or [])
                 rec.error = None
                 rec.seconds = time.perf_counter() - t0
@@ -358,7 +380,7 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
                 records[i] = rec
                 prog.update(rec)
                 continue
-            tasks.append(Task(i, a, key, "forced" if hit else reason, work.path / f"{i}.partial"))
+            tasks.append(Task(i, a, key, "forced" if hit else reason, work.path / f"{i}.partial", plan=plan))
 
         if tasks:
             # Longest first (input size as the proxy): the batch ends sooner than in name order.
@@ -372,12 +394,65 @@ def run_batch(inputs: list[Path], out_dir: Path, settings: Any, *, jobs: int | N
     finally:
         prog.close()
         work.close()
-    done = [r for r in records if r is not None]
+    done = [r for r in records if r is not None] + missing
     removed_output = False
     if created and not any(r.status in ("ok", "cached") for r in done):
         removed_output = _remove_created_output(out_dir)
     return BatchResult(done, time.perf_counter() - t_start, jobs=n_jobs, scheduler=scheduler,
-                       removed_stale=removed, removed_output=removed_output)
+                       removed_stale=removed, removed_output=removed_output, skipped=skipped,
+                       scene=None if scene is None else str(scene.path))
+
+
+def _for_scene(assets: list[Asset], out_dir: Path, scene, scene_outputs: bool):
+    """(assets to bake, {asset index: PlanRequest}, skipped sources, failed records of packs no input
+    makes) for a scene-aware batch (see :func:`run_batch`)."""
+    from instlod.runtime.plan import match_pack, plan_requests, scene_reference  # noqa: PLC0415
+
+    reqs = plan_requests(scene)
+    out_res = Path(out_dir).resolve()
+    kept, plans, skipped, made = [], {}, [], {}
+    for a in assets:
+        if a.problem is not None:
+            kept.append(a)
+            continue
+        name = match_pack(scene, a.src, None if scene_outputs else out_dir / a.rel_out)
+        if name is None:
+            skipped.append(a.display)
+            continue
+        if scene_outputs:
+            target = Path(os.path.normpath(scene.pack_paths[name]))
+            try:
+                rel = target.resolve().relative_to(out_res).as_posix()
+            except ValueError:  # pragma: no cover (out_dir is the packs' common folder)
+                raise UsageError(f"{target} is not inside {out_dir}") from None
+            a = Asset(a.src, a.display, rel)
+        if name in made:
+            raise UsageError(f"{made[name]} and {a.display} would both be baked for pack {name!r} of {scene.path}; "
+                             f"name one of them")
+        made[name] = a.display
+        req = reqs[name]
+        req.scene = scene_reference(scene.path, out_dir / a.rel_out)
+        plans[len(kept)] = req
+        kept.append(a)
+    missing = []
+    if scene_outputs:
+        for name, p in scene.pack_paths.items():
+            if name not in made:
+                missing.append(AssetRecord(
+                    source=name, output=os.path.normpath(p), status="failed",
+                    error=f"{scene.path}: packs.{name}: no input is a source named {Path(p).stem} "
+                          f"({', '.join(SUPPORTED)})"))
+    return kept, plans, skipped, missing
+
+
+def scene_output_folder(scene) -> Path:
+    """The folder a ``--for-scene`` batch without ``-o`` writes into: the deepest folder holding every
+    pack of the scene (paths normalised)."""
+    common = Path(os.path.commonpath([os.path.abspath(Path(p).parent) for p in scene.pack_paths.values()]))
+    try:
+        return common.relative_to(Path.cwd())
+    except ValueError:
+        return common
 
 
 def _remove_created_output(out_dir: Path) -> bool:
@@ -421,4 +496,11 @@ def _finish(t: Task, res: dict, out_dir: Path) -> AssetRecord:
         rec.error = one_line(f"{out_dir / a.rel_out}: cannot install the pack ({err.strerror or err})")
         return rec
     rec.status, rec.levels, rec.error = "ok", levels, None
+    if t.plan is not None:
+        from instlod.runtime.pack import load_pack  # noqa: PLC0415
+
+        try:
+            rec.partial = load_pack(out_dir / a.rel_out).partial
+        except InstlodError:  # replaced meanwhile: the record stays right, the report says nothing
+            rec.partial = None
     return rec

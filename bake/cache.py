@@ -104,16 +104,23 @@ class CacheKey:
     files: tuple[tuple[str, str], ...]  # (relative name, sha256 or "missing")
     nbytes: int = 0  # total size of the files (the batch bakes big assets first)
     toolchain: dict = field(default_factory=dict)  # {library: version}
+    plan: dict | None = None  # a scene-aware bake: what the plan asks for (PlanRequest.key_fields())
 
     def record_fields(self) -> dict:
-        return {"key": self.key, "instlod": self.instlod, "toolchain": self.toolchain,
-                "settings": self.settings, "files": [list(f) for f in self.files]}
+        out = {"key": self.key, "instlod": self.instlod, "toolchain": self.toolchain,
+               "settings": self.settings, "files": [list(f) for f in self.files]}
+        if self.plan is not None:
+            out["plan"] = self.plan
+        return out
 
 
 def compute_key(src: Path, settings: Any, *, version: str = INSTLOD_VERSION,
-                libraries: dict | None = None) -> CacheKey:
+                libraries: dict | None = None, plan: dict | None = None) -> CacheKey:
     """Hash the source, its dependencies, the settings, the instlod version and the toolchain's
-    versions (``libraries``, default :func:`toolchain`); see the module doc."""
+    versions (``libraries``, default :func:`toolchain`); see the module doc.  ``plan``: for a
+    scene-aware bake, what the plan asks for (``PlanRequest.key_fields()``: the scene as the pack names
+    it, its SHA-256, the pack's name and the SHA-256 of the plan's inputs), added to the body as
+    ``"plan"``; absent for a full bake (whose key is unchanged)."""
     files = []
     nbytes = 0
     for rel, path in source_files(Path(src)):
@@ -129,7 +136,10 @@ def compute_key(src: Path, settings: Any, *, version: str = INSTLOD_VERSION,
     libs = dict(toolchain() if libraries is None else libraries)
     body = {"cache_format": CACHE_FORMAT, "instlod": version, "toolchain": libs, "settings": sj,
             "files": [list(f) for f in files]}
-    return CacheKey(hashlib.sha256(canonical_json(body)).hexdigest(), version, sj, tuple(files), nbytes, libs)
+    if plan is not None:
+        body["plan"] = dict(plan)
+    return CacheKey(hashlib.sha256(canonical_json(body)).hexdigest(), version, sj, tuple(files), nbytes, libs,
+                    None if plan is None else dict(plan))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -214,6 +224,16 @@ def _why_keys_differ(rec: dict, key: CacheKey) -> str:
     changed = [f"{n} {old_libs.get(n)} -> {v}" for n, v in sorted(key.toolchain.items()) if old_libs.get(n) != v]
     if changed:
         return "toolchain changed (" + ", ".join(changed) + ")"
+    if rec.get("plan") != key.plan:
+        old = rec.get("plan") if isinstance(rec.get("plan"), dict) else {}
+        new = key.plan or {}
+        if not old or not new:
+            return "now baked for a scene" if new else "now baked in full (no scene)"
+        if old.get("scene") != new.get("scene") or old.get("pack") != new.get("pack"):
+            return f"baked for another scene or pack ({old.get('scene')} {old.get('pack')} -> {new.get('scene')} {new.get('pack')})"
+        if old.get("scene_sha256") != new.get("scene_sha256"):
+            return f"{new.get('scene')} changed"
+        return "the plan's inputs changed"
     if rec.get("settings") != key.settings:
         old = rec.get("settings") if isinstance(rec.get("settings"), dict) else {}
         changed = sorted(k for k in set(old) | set(key.settings) if old.get(k) != key.settings.get(k))
@@ -260,4 +280,5 @@ def check_hit(out_dir: Path, rel_out: str, key: CacheKey) -> tuple[bool, str, di
     except InstlodError as err:
         return False, f"pack does not open ({err})", rec
     rec["levels"] = opened.level_summaries()  # read back from the pack, as for a fresh bake
+    rec["partial"] = opened.partial
     return True, "", rec

@@ -55,7 +55,8 @@ def install_pack(partial: Path, final: Path) -> tuple[dict, list[dict]]:
     for name in pack.manifest["blobs"]:
         pack.blob(name)
     for lv in pack.levels:
-        lv.positions  # noqa: B018 (validates shapes and index ranges)
+        if lv.held:  # a partial pack names no arrays for the others
+            lv.positions  # noqa: B018 (validates shapes and index ranges)
     levels = levels_of(pack)
     digest = cache.file_sha256(partial)
     final.parent.mkdir(parents=True, exist_ok=True)

@@ -104,6 +104,7 @@ class BuiltLevel:
     seconds_measure: float = 0.0
     area_ratio: float = 1.0  # surface area / LOD0's
     seconds_reunwrap: float = 0.0
+    rebake: bool | None = None  # appearance deferred (build_levels(appearance=False)): the re-bake flag
 
 
 #: ``progress(stage, seconds, detail)``: called once at the end of each stage (load, LOD1, ...,
@@ -163,7 +164,8 @@ def _with_appearance(data: LevelData, err: LevelError, lod0: LevelData, material
 
 
 def _hull_level(groups: list[Group], ref: Reference, lod0: LevelData, materials: list[MaterialData],
-                settings: BakeSettings, radius: float, n_last: int) -> tuple[BuiltLevel | None, int]:
+                settings: BakeSettings, radius: float, n_last: int,
+                appearance: bool = True) -> tuple[BuiltLevel | None, int]:
     """(the convex-hull level, or None when it would not have fewer than MIN_REDUCTION of ``n_last``
     triangles; the hull's triangle count)."""
     from instlod.bake import appearance  # noqa: PLC0415
@@ -179,6 +181,8 @@ def _hull_level(groups: list[Group], ref: Reference, lod0: LevelData, materials:
     t_meas = time.perf_counter() - t
     t = time.perf_counter()
     data = groups_to_level(hull, "none")
+    if not appearance:
+        return BuiltLevel(hull, data, err, None, t_dec, t_meas, rebake=True), len(faces)
     data = _with_appearance(data, err, lod0, materials, settings, radius, force=True)
     t_re = time.perf_counter() - t
     return BuiltLevel(hull, data, err, None, t_dec, t_meas, seconds_reunwrap=t_re), len(faces)
@@ -200,11 +204,15 @@ def _stage_detail(lv: BuiltLevel, radius: float, what: str = "") -> str:
 def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
                  progress: Progress | None = None,
                  materials: list[MaterialData] | None = None, *,
-                 notes: list[str] | None = None, step: Step | None = None) -> list[BuiltLevel]:
+                 notes: list[str] | None = None, step: Step | None = None,
+                 appearance: bool = True) -> list[BuiltLevel]:
     """LOD0 plus the reduced levels, each measured against LOD0.
 
     ``materials`` (the source's) gains one baked material per re-unwrapped level.  ``notes`` receives
     one line per requested level that was not baked, and for ``--hull`` adding no level.
+    ``appearance=False`` leaves out the UV check, re-unwrap and colour bake (each level keeps the flag
+    in ``rebake``): :func:`finish_appearance` does them afterwards for the levels that are kept, so a
+    scene-aware bake re-unwraps no level it does not store.
 
     Exit conditions, in order: the target is below MIN_TRIANGLES; a level would keep more than
     MIN_REDUCTION of the previous level's triangles (nothing left to reduce); a level's measured error
@@ -271,6 +279,12 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
             break
         uv_source = "decimated" if any(g.wedge_uvs is not None for g in reduced) else "none"
         data = groups_to_level(reduced, uv_source)
+        if not appearance:
+            lv = BuiltLevel(reduced, data, err, ratio, t_dec, t_meas, rebake=rebake)
+            levels.append(lv)
+            if progress:
+                progress(name, t_dec + t_meas, _stage_detail(lv, radius))
+            continue
         t = time.perf_counter()
         if materials is not None:
             if rebake or rebake_ok:
@@ -283,7 +297,8 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
             progress(name, t_dec + t_meas + t_re, _stage_detail(lv, radius))
     if settings.hull and materials is not None:
         tick(f"LOD{len(levels)}: convex hull", len(ladder), len(ladder) + 1)
-        hull, n_hull = _hull_level(groups, ref, lod0_data, materials, settings, radius, levels[-1].data.triangles)
+        hull, n_hull = _hull_level(groups, ref, lod0_data, materials, settings, radius, levels[-1].data.triangles,
+                                   appearance)
         if hull is None:
             say_note(f"--hull added no level: the convex hull has {n_hull} triangles, not fewer than "
                      f"{MIN_REDUCTION:.0%} of LOD{len(levels) - 1}'s {levels[-1].data.triangles}")
@@ -294,6 +309,30 @@ def build_levels(groups: list[Group], settings: BakeSettings, radius: float,
                          hull.seconds_decimate + hull.seconds_measure + hull.seconds_reunwrap,
                          _stage_detail(hull, radius, "convex hull, "))
     return levels
+
+
+def finish_appearance(levels: list[BuiltLevel], keep, materials: list[MaterialData], settings: BakeSettings,
+                      radius: float, step: Step | None = None) -> None:
+    """The appearance step :func:`build_levels` left out (``appearance=False``), for the levels whose
+    index is in ``keep`` (in level order, so baked materials are appended in that order); the other
+    levels keep their decimated data (their arrays are not stored)."""
+    textured = any(m.texture is not None for m in materials)
+    rebake_ok = settings.reunwrap != "never" and textured
+    lod0 = levels[0].data
+    for i, lv in enumerate(levels):
+        if i == 0 or lv.rebake is None or i not in keep:
+            continue
+        t = time.perf_counter()
+        if lv.ratio is None:  # the convex hull: always re-baked
+            if step:
+                step(f"LOD{i}: convex hull colour", i, len(levels))
+            lv.data = _with_appearance(lv.data, lv.error, lod0, materials, settings, radius, force=True)
+        elif lv.rebake or rebake_ok:
+            if step:
+                step(f"LOD{i}: re-unwrap and bake colour" if lv.rebake else f"LOD{i}: check UVs", i, len(levels))
+            lv.data = _with_appearance(lv.data, lv.error, lod0, materials, settings, radius, force=lv.rebake)
+        lv.seconds_reunwrap = time.perf_counter() - t
+        lv.rebake = None
 
 
 def bounds_of(positions: np.ndarray) -> dict:
@@ -320,14 +359,19 @@ def _level_arrays(i: int, lv: LevelData) -> tuple[dict, dict]:
 
 def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds: dict,
                       materials: list[MaterialData], levels: list[BuiltLevel], hygiene: dict,
-                      imposter: tuple[dict, dict, dict] | None) -> int:
-    """Assemble the manifest and write the pack (atomic, deterministic).  Returns the file size."""
+                      imposter: tuple[dict, dict, dict] | None, partial: dict | None = None) -> int:
+    """Assemble the manifest and write the pack (atomic, deterministic).  Returns the file size.
+
+    ``partial`` (a scene-aware bake): the manifest's ``partial`` entry; only the levels its
+    ``levels_held`` lists get arrays, and only the textures of materials those levels use are stored."""
     arrays: dict[str, np.ndarray] = {}
     compress: dict[str, bool] = {}
+    held = None if partial is None else set(partial["levels_held"])
+    used = None if held is None else {m for i, lv in enumerate(levels) if i in held for m, _, _ in lv.data.groups}
     mats = []
     for k, m in enumerate(materials):
         tex = None
-        if m.texture is not None:
+        if m.texture is not None and (used is None or k in used):
             tex = f"textures/{k}"
             arrays[tex] = np.ascontiguousarray(m.texture, dtype=np.uint8)
             compress[tex] = True
@@ -336,8 +380,11 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
                      "double_sided": bool(m.double_sided), "base_color_texture": tex})
     entries = []
     for i, lv in enumerate(levels):
-        names, arr = _level_arrays(i, lv.data)
-        arrays.update(arr)
+        if held is None or i in held:
+            names, arr = _level_arrays(i, lv.data)
+            arrays.update(arr)
+        else:
+            names = None  # not held: counts, groups and measured error only
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                         "error_max": lv.error.max, "error_rms": lv.error.rms,
                         "error_samples": lv.error.samples, "ratio": lv.ratio,
@@ -352,6 +399,8 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
         manifest["imposter"] = entry
         arrays.update(imp_arrays)
         compress.update(imp_compress)
+    if partial is not None:
+        manifest["partial"] = partial
     write_pack(out, manifest, arrays, compress=compress)
     return out.stat().st_size
 
@@ -382,6 +431,8 @@ class BakeResult:
     seconds: dict = field(default_factory=dict)
     hygiene: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    partial: dict | None = None   # a scene-aware bake: the pack's ``partial`` entry
+    plan: dict | None = None      # ... and the plan it was baked to (instlod.runtime.plan.PackPlan)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -411,11 +462,17 @@ def level_warnings(src: Path, levels: list[BuiltLevel]) -> list[str]:
 
 
 def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSettings(), *,
-              progress: Progress | None = None, step: Step | None = None) -> dict:
+              progress: Progress | None = None, step: Step | None = None, plan=None) -> dict:
     """Bake ``src`` into the pack ``out``.  Returns the JSON-able summary (see :class:`BakeResult`).
 
     ``progress`` is called at the end of each stage, ``step`` within the long ones (see
     :data:`Progress`, :data:`Step`).
+
+    ``plan`` (an :class:`instlod.runtime.plan.PlanRequest`): a **scene-aware** bake.  Every level is
+    still decimated from LOD0 and measured (selection needs every level's error), then the plan is
+    computed from those errors (:func:`instlod.runtime.plan.plan_pack`), and the pack holds only what it
+    asks for: the selectable levels' arrays (re-unwrapped if need be; the others are not), an imposter
+    atlas with the plan's tile, or none when no instance can be an imposter (``docs/pack-format.md``).
 
     Raises :class:`InputError` (one line naming the file) for bad input, :class:`OutputError` when
     ``out`` cannot be written; nothing is written then.
@@ -440,7 +497,19 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
 
     t = time.perf_counter()
     notes: list[str] = []
-    levels = build_levels(groups, settings, bounds["radius"], progress, materials, notes=notes, step=step)
+    levels = build_levels(groups, settings, bounds["radius"], progress, materials, notes=notes, step=step,
+                          appearance=plan is None)
+    pack_plan = partial = None
+    if plan is not None:
+        from instlod.runtime.lod import PackLevels  # noqa: PLC0415
+        from instlod.runtime.plan import plan_pack  # noqa: PLC0415
+
+        measured = PackLevels(np.array([lv.error.max for lv in levels]), float(bounds["radius"]),
+                              settings.imposter, np.array([lv.data.triangles for lv in levels], np.int64))
+        pack_plan = plan_pack(plan, measured, np.asarray(bounds["center"]), float(bounds["radius"]))
+        partial = {"scene": plan.scene, "scene_sha256": plan.scene_sha256, "pack": plan.pack,
+                   "inputs_sha256": plan.inputs_sha256(), "levels_held": list(pack_plan.levels_held)}
+        finish_appearance(levels, set(pack_plan.levels_held), materials, settings, bounds["radius"], step)
     area0 = surface_area(levels[0].data)
     for lv in levels:
         lv.area_ratio = surface_area(lv.data) / area0
@@ -451,22 +520,30 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     warnings += [f"{src}: {n}" for n in notes] + level_warnings(src, levels)
 
     imposter = None
-    if settings.imposter:
+    tile = settings.imposter_tile_px if pack_plan is None else pack_plan.atlas_tile_px
+    if settings.imposter and tile is not None:
         from instlod.bake.atlas import bake_imposter  # noqa: PLC0415 (pyrender/OSMesa)
 
         t = time.perf_counter()
         views = (lambda done, total: step("imposter: render views", done, total)) if step else None
         imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),
-                                 radius=bounds["radius"], tile=settings.imposter_tile_px, step=views)
+                                 radius=bounds["radius"], tile=tile, step=views)
         seconds["imposter"] = time.perf_counter() - t
-        say("imposter", seconds["imposter"], f"16 views, {settings.imposter_tile_px} px tiles")
+        say("imposter", seconds["imposter"], f"16 views, {tile} px tiles"
+            + ("" if pack_plan is None else f" (the plan's largest imposter: {pack_plan.imposter_px_max:.1f} px)"))
+    if pack_plan is not None:
+        held = ", ".join(f"LOD{i}" for i in pack_plan.levels_held) or "no mesh level"
+        where = ("" if pack_plan.distance_min_world is None else
+                 f", {pack_plan.distance_min_world:.4g} to {pack_plan.distance_max_world:.4g} away")
+        say("plan", 0.0, f"{plan.pack} in {plan.scene}: {pack_plan.instances} instances{where}; holds {held}"
+            + (" and the imposter" if imposter is not None else ", no imposter"))
 
     t = time.perf_counter()
     source = {"name": src.name, "sha256": file_sha256(src)}
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
-                                   levels=levels, hygiene=hygiene, imposter=imposter)
+                                   levels=levels, hygiene=hygiene, imposter=imposter, partial=partial)
     except OSError as err:
         raise OutputError(f"{out}: cannot write the pack ({err.strerror or err})") from err
     seconds["write"] = time.perf_counter() - t
@@ -476,5 +553,6 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     result = BakeResult(source=str(src), output=str(out), levels=load_pack(out).level_summaries(),
                         imposter=imposter is not None, bytes=nbytes,
                         seconds={k: round(v, 4) for k, v in seconds.items()}, hygiene=hygiene,
-                        warnings=warnings)
+                        warnings=warnings, partial=partial,
+                        plan=None if pack_plan is None else pack_plan.to_json())
     return result.to_json()

@@ -50,8 +50,9 @@ def _resolve(ref: str) -> Callable:
     return getattr(importlib.import_module(module), attr)
 
 
-def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN) -> dict:
-    """Bake ``src`` into the file ``partial``; never raises for a bad asset.
+def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN, plan: Any = None) -> dict:
+    """Bake ``src`` into the file ``partial``; never raises for a bad asset.  ``plan``: a scene-aware
+    bake's :class:`~instlod.runtime.plan.PlanRequest` (passed to the bake as ``plan=``), or None.
 
     Returns {"status": "ok"|"failed", "seconds", "error", "traceback", "instlod", "toolchain",
     "warnings", "stage_seconds", "remember"}: ``warnings`` and ``stage_seconds`` from the bake's
@@ -63,7 +64,7 @@ def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE
                            "toolchain": cache.toolchain(), "warnings": [], "stage_seconds": {},
                            "remember": False}
     try:
-        summary = _resolve(bake_fn)(Path(src), Path(partial), settings)
+        summary = _resolve(bake_fn)(Path(src), Path(partial), settings, **({} if plan is None else {"plan": plan}))
         if isinstance(summary, dict):
             res["warnings"] = [one_line(w) for w in summary.get("warnings") or []]
             res["stage_seconds"] = {k: float(v) for k, v in (summary.get("seconds") or {}).items()}
@@ -82,7 +83,7 @@ def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE
 def _child_entry(conn, job: dict) -> None:
     """Target of a local per-asset process: bake, send the result, exit."""
     try:
-        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"]))
+        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"], job.get("plan")))
     finally:
         conn.close()
 
@@ -92,7 +93,7 @@ def _child_main(argv: list[str]) -> int:
     job_file, result_file = argv
     with open(job_file, "rb") as f:
         job = pickle.load(f)  # written by our own task, in a private temporary folder
-    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"])
+    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"], job.get("plan"))
     cache.write_atomic(Path(result_file), pickle.dumps(res))
     return 0
 
@@ -121,6 +122,7 @@ class Task:
     started: float = 0.0
     proc: Any = None
     conn: Any = None
+    plan: Any = None  # a scene-aware bake's PlanRequest
 
 
 def _mp_context():
@@ -147,7 +149,7 @@ def run_local(tasks: list[Task], settings: Any, *, jobs: int, bake_fn: str,
                 t = queue.pop()
                 recv, send = ctx.Pipe(duplex=False)
                 job = {"src": str(t.asset.src.resolve()), "partial": str(t.partial), "settings": settings,
-                       "bake_fn": bake_fn}
+                       "bake_fn": bake_fn, "plan": t.plan}
                 t.proc = ctx.Process(target=_child_entry, args=(send, job), daemon=True,
                                      name=f"instlod-bake-{t.index}")
                 t.started = time.perf_counter()
@@ -259,7 +261,7 @@ def run_dask(tasks: list[Task], settings: Any, *, scheduler: str, bake_fn: str,
     try:
         for t in tasks:
             job = {"src": str(t.asset.src.resolve()), "display": t.asset.display, "settings": settings,
-                   "bake_fn": bake_fn, "timeout_s": timeout_s}
+                   "bake_fn": bake_fn, "timeout_s": timeout_s, "plan": t.plan}
             t.started = time.perf_counter()
             # A unique key: two clients baking the same content must not share a task (paths differ).
             fut = client.submit(_dask_task, job, key=f"instlod-bake-{t.key.key[:12]}-{uuid.uuid4().hex[:12]}",
