@@ -63,16 +63,26 @@ def _is_folder_output(output: str | None) -> bool:
 @click.option("--force", is_flag=True, help="Bake even when the content cache says the pack is current "
                                             "(or that the asset failed with the same content).")
 @click.option("--scheduler", default=None, help="Run the batch on a Dask cluster, e.g. tcp://HOST:PORT.")
+@click.option("--for-scene", "for_scene", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              metavar="SCENE.json",
+              help="Bake scene-aware: only what SCENE's camera (and its camera_path / camera_region) can "
+                   "select (see instlod plan). Without -o, each pack goes where the scene expects it.")
 @options.as_json
 @options.verbosity
 def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, hausdorff_samples, reunwrap, hull,
-            baked_texture_px, jobs, force, scheduler, as_json, quiet, verbose):
+            baked_texture_px, jobs, force, scheduler, for_scene, as_json, quiet, verbose):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
     rep = options.reporter(quiet, verbose)
-    batch = len(inputs) > 1 or any(p.is_dir() for p in inputs) or _is_folder_output(output)
-    if batch and output is None:
+    spec = None
+    if for_scene is not None:
+        from instlod.runtime.scenefile import read_scene_file  # noqa: PLC0415
+
+        spec = read_scene_file(for_scene, open_packs=False)  # a bad scene: one line, exit 4, nothing written
+    scene_outputs = spec is not None and output is None
+    batch = len(inputs) > 1 or any(p.is_dir() for p in inputs) or _is_folder_output(output) or scene_outputs
+    if batch and output is None and not scene_outputs:
         raise click.UsageError("several inputs or a folder need -o OUT/ (the folder for the packs)")
-    if batch and not _is_folder_output(output) and (output.endswith(".lodpack") or Path(output).exists()):
+    if batch and output is not None and not _is_folder_output(output) and (output.endswith(".lodpack") or Path(output).exists()):
         what = f"{len(inputs)} inputs need" if len(inputs) > 1 else f"the folder {inputs[0]} needs"
         raise click.UsageError(f"-o {output}: {what} an output folder (such as out/), not a file")
     if not batch and output is not None and not output.endswith(".lodpack"):
@@ -88,13 +98,15 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
                             imposter_tile_px=imposter_tile_px, hausdorff_samples=hausdorff_samples,
                             reunwrap=reunwrap, hull=hull, baked_texture_px=baked_texture_px)
     if batch:
-        from instlod.bake.batch import run_batch  # noqa: PLC0415
+        from instlod.bake.batch import run_batch, scene_output_folder  # noqa: PLC0415
 
-        out_dir = Path(output)
+        out_dir = scene_output_folder(spec) if scene_outputs else Path(output)
         options.check_writable(out_dir, "folder")
         result = run_batch(list(inputs), out_dir, settings, jobs=jobs, force=force, scheduler=scheduler,
                            progress=rep.verbosity >= 0, verbose=rep.verbosity >= 1,
-                           echo=lambda s: click.echo(s, err=True))
+                           echo=lambda s: click.echo(s, err=True), scene=spec, scene_outputs=scene_outputs)
+        if result.skipped:
+            rep.note(f"{spec.path} names no pack made from {', '.join(result.skipped)}: not baked")
         if as_json:
             options.emit_json(result.to_json())
         else:
@@ -103,9 +115,21 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
 
     src = inputs[0]
     out = Path(output) if output is not None else Path.cwd() / (src.stem + ".lodpack")
+    plan = None
+    if spec is not None:
+        from instlod.runtime.plan import match_pack, plan_requests, scene_reference  # noqa: PLC0415
+
+        name = match_pack(spec, src, out)
+        if name is None:
+            packs = ", ".join(f"{n} ({p})" for n, p in spec.pack_paths.items())
+            raise click.UsageError(f"-o {out}: not a pack of {spec.path}, and no pack there is named after "
+                                   f"{src.name} (its packs: {packs})")
+        plan = plan_requests(spec, names={name})[name]
+        plan.scene = scene_reference(spec.path, out)
     options.check_writable(out, "pack")
     try:
-        summary = bake_file(src, out, settings, progress=rep.stage, step=rep.step)
+        summary = bake_file(src, out, settings, progress=rep.stage, step=rep.step,
+                            **({} if plan is None else {"plan": plan}))
     finally:
         rep.close()
     if rep.verbosity >= 1:
@@ -119,3 +143,8 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
         click.echo(f"{out}: {len(summary['levels'])} levels "
                    f"({' / '.join(str(lv['triangles']) for lv in summary['levels'])} triangles), "
                    f"{summary['bytes'] / 1e6:.2f} MB in {summary['seconds']['total']:.2f} s")
+        if summary.get("partial") is not None:
+            from instlod.runtime.pack import held_text  # noqa: PLC0415
+
+            p = summary["partial"]
+            click.echo(f"  partial: for {p['pack']} of {p['scene']}, holds {held_text(p['levels_held'], summary['imposter'])}")

@@ -24,11 +24,14 @@ def command(pack: str, as_json: bool):
                f"up {info['up_axis']}; {len(info['materials'])} materials")
     click.echo(f"{'level':>5} {'triangles':>10} {'vertices':>10} {'error_max':>11} {'error_rms':>11} "
                f"{'max/radius':>10} {'area':>6} {'tris (asked)':>14}  uvs")
+    partial = info["partial"]
+    held = None if partial is None else set(partial["levels_held"])
     for lv in info["levels"]:
         asked = "(-)" if lv["ratio"] is None else f"({lv['ratio']:.0%})"
         click.echo(f"{lv['index']:>5} {lv['triangles']:>10} {lv['vertices']:>10} {lv['error_max']:>11.4g} "
                    f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%} "
-                   f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}")
+                   f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}"
+                   + ("" if held is None or lv["index"] in held else "  (not held)"))
     imp = info["imposter"]
     if imp is None:
         click.echo("imposter: none")
@@ -37,3 +40,8 @@ def command(pack: str, as_json: bool):
         brief["half_extent"] = f"{imp['half_extent']:.4g}"
         click.echo(f"imposter: {len(imp.get('alpha_bounds', [])) or 16} views, "
                    + ", ".join(f"{k} {v}" for k, v in brief.items()))
+    if partial is not None:
+        from instlod.runtime.pack import held_text  # noqa: PLC0415
+
+        click.echo(f"partial: baked for pack {partial['pack']!r} of {partial['scene']} (sha256 "
+                   f"{partial['scene_sha256'][:12]}...); holds {held_text(partial['levels_held'], imp is not None)}")

@@ -142,7 +142,7 @@ def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, ar
                "culled": s["culled"], "triangles": s["triangles"], "instanced_triangles": s["instanced_triangles"],
                "scene_bytes": s["scene_bytes"], "update_s": s["update_s"], "build_s": s["build_s"],
                "trace_s": s["trace_s"], "rays": s["rays"], "arrangement": s["arrangement"],
-               "deep_instances": s["deep_instances"], "chunks": s["chunks"]}
+               "deep_instances": s["deep_instances"], "chunks": s["chunks"], "plan_misses": s["plan_misses"]}
     if as_json:
         options.emit_json(figures)
     else:
@@ -151,4 +151,5 @@ def command(scene_file, output, lod_colors, lod_colors_out, samples, aov_dir, ar
         click.echo(f"{out}: {s['instances']} instances ({levels}; culled {s['culled']}), "
                    f"{s['triangles']} triangles traced, {s['scene_bytes'] / 1e6:.1f} MB; "
                    f"select {s['update_s'] * 1e3:.1f} ms, build {s['build_s'] * 1e3:.1f} ms, "
-                   f"trace {s['trace_s'] * 1e3:.1f} ms")
+                   f"trace {s['trace_s'] * 1e3:.1f} ms"
+                   + (f"; plan misses {s['plan_misses']}" if s["plan_misses"] else ""))

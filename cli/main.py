@@ -16,8 +16,22 @@ from instlod.runtime.errors import InstlodError
 
 class InstlodGroup(click.Group):
     def invoke(self, ctx):
+        import warnings  # noqa: PLC0415
+
+        from instlod.runtime.errors import InstlodWarning  # noqa: PLC0415
+
+        default_show = warnings.showwarning
+
+        def show(message, category, filename, lineno, file=None, line=None):
+            if issubclass(category, InstlodWarning):  # one line, as every warning of the command
+                click.echo(f"instlod: warning: {message}", err=True)
+            else:
+                default_show(message, category, filename, lineno, file, line)
+
         try:
-            return super().invoke(ctx)
+            with warnings.catch_warnings():
+                warnings.showwarning = show
+                return super().invoke(ctx)
         except InstlodError as err:
             click.echo(f"instlod: error: {err}", err=True)
             sys.exit(err.exit_code)
@@ -47,7 +61,7 @@ def _register():
     main.add_command(cmd_info.command)
     import importlib  # noqa: PLC0415
 
-    for name in ("cmd_preview", "cmd_render", "cmd_bench"):
+    for name in ("cmd_preview", "cmd_render", "cmd_bench", "cmd_plan"):
         try:
             mod = importlib.import_module(f"instlod.cli.{name}")
         except ModuleNotFoundError as err:
