@@ -45,8 +45,14 @@ bench: setup
 	$(PY) benchmarks/bench_runtime.py
 
 # CI recipe: bake every asset under assets/ into $(OUT)/packs/ (content-cached; exits 6 if any fails).
+# With SCENE=scene.json: bake, scene-aware, the packs that scene names (from the assets named after
+# them) into the paths the scene expects, holding only what its camera can select (docs/cli.md).
 bake-assets: setup
+ifdef SCENE
+	$(INSTLOD) bake assets/ --for-scene $(SCENE) -j 2
+else
 	$(INSTLOD) bake assets/ -o $(OUT)/packs/ -j 2
+endif
 
 # Regenerate the bundled meshes from code.
 assets: setup
