@@ -236,7 +236,7 @@ def test_cli_bake_then_info_json(sphere_obj, tmp_path):
     r = CliRunner().invoke(main, ["info", str(out), "--json"])
     assert r.exit_code == 0, r.output
     info = json.loads(r.stdout)
-    assert info["format"] == "instlod-pack" and info["version"] == "1.1"
+    assert info["format"] == "instlod-pack" and info["version"] == "1.3"
     assert set(info["bounds"]) >= {"center", "radius"} and info["imposter"] is None
     assert [lv["triangles"] for lv in info["levels"]] == [lv["triangles"] for lv in summary["levels"]]
     assert [lv["error_max"] for lv in info["levels"]] == [lv["error_max"] for lv in summary["levels"]]

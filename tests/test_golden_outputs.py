@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from instlod.runtime.errors import LevelNotHeldError
 from instlod.runtime.pack import ALIGN, HEADER, MAGIC, canonical_json, load_pack, write_pack
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
@@ -48,8 +49,36 @@ ARRAYS = dict(np.load(GOLDEN / "outputs.npz"))
 
 def test_the_writer_writes_the_golden_bytes_today(tmp_path):
     manifest, arrays, compress = mg.writer_content()
-    write_pack(tmp_path / "w.lodpack", manifest, arrays, compress=compress)
+    write_pack(tmp_path / "w.lodpack", manifest, arrays, compress=compress, version=(1, 1))
     assert (tmp_path / "w.lodpack").read_bytes() == (GOLDEN / "v1.1-writer.lodpack").read_bytes()
+
+
+def test_the_writer_writes_the_partial_golden_bytes_today(tmp_path):
+    manifest, arrays, compress = mg.partial_content()
+    write_pack(tmp_path / "p.lodpack", manifest, arrays, compress=compress)  # today's version: 1.3
+    assert (tmp_path / "p.lodpack").read_bytes() == (GOLDEN / "v1.3-partial.lodpack").read_bytes()
+
+
+def test_the_partial_golden_reads_field_by_field():
+    data = (GOLDEN / "v1.3-partial.lodpack").read_bytes()
+    assert data[8:12] == b"\x01\x00\x03\x00"
+    assert hashlib.sha256(data).hexdigest() == PARTIAL_SHA256
+    pack = load_pack(GOLDEN / "v1.3-partial.lodpack")
+    assert pack.version == (1, 3) and pack.manifest["version"] == "1.3"
+    assert pack.partial == {"scene": "../scenes/far.json", "scene_sha256": "5c" * 32, "pack": "tetra",
+                            "inputs_sha256": "e1" * 32, "levels_held": [1]}
+    assert [lv.held for lv in pack.levels] == [False, True] and pack.held_levels == [1]
+    assert [(lv.triangles, lv.vertices, lv.error_max) for lv in pack.levels] == [(4, 4, 0.0), (1, 3, 0.5773502691896258)]
+    assert pack.levels[0].groups == [(0, 0, 3), (1, 3, 1)] and pack.levels[0].loaded is False
+    with pytest.raises(LevelNotHeldError, match=r"v1.3-partial.lodpack: level 0 is not held by this partial pack "
+                                                r"\(baked for ../scenes/far.json, holds LOD1 and the imposter\)"):
+        pack.levels[0].positions
+    np.testing.assert_array_equal(pack.levels[1].positions, mg.writer_content()[1]["levels/1/positions"])
+    assert pack.imposter.tile == 8 and pack.info()["partial"]["levels_held"] == [1]
+    assert "levels/0/positions" not in pack.manifest["blobs"]
+
+
+PARTIAL_SHA256 = "1878259ad1ad1fc18974ed7ff88bc72327b984360f0cdc375ce8e207444fbf78"
 
 
 def test_the_writer_golden_is_laid_out_as_documented():

@@ -1,7 +1,8 @@
 """Write the golden pack of each released format version (run once per version; keep the files).
 
-    python tests/golden/make_golden.py            # both
+    python tests/golden/make_golden.py            # all
     python tests/golden/make_golden.py writer     # only v1.1-writer.lodpack
+    python tests/golden/make_golden.py partial    # only v1.3-partial.lodpack
 
 v1.1-box.lodpack: a 12-triangle box baked with an 16-texel imposter; the test reads it with today's
 reader and checks every field, so a reader change that breaks version 1.1 files fails the tests.
@@ -10,6 +11,10 @@ v1.1-writer.lodpack: :func:`writer_content` written by ``write_pack`` (no bake):
 and zlib blobs of 1 to 4 dimensions, a non-ASCII name.  The test writes the same content again and
 compares bytes, so any change of what the writer puts in a file (header, canonical JSON, alignment,
 blob order, compression) fails the tests; a deliberate one is a new format version.
+
+v1.3-partial.lodpack: :func:`partial_content` (the writer's content made a partial pack of format 1.3:
+LOD0 not held, an imposter of 8-texel tiles) written by ``write_pack``; read field by field and written
+again byte for byte, like the writer's golden.
 """
 import sys
 from pathlib import Path
@@ -54,6 +59,35 @@ def writer_content():
     return manifest, arrays, compress
 
 
+def partial_content():
+    """(manifest, arrays, compress) of the 1.3 golden: :func:`writer_content` with LOD0 not held
+    (arrays null, its blobs gone), a ``partial`` entry, and an imposter of 8-texel tiles."""
+    sys.path.insert(0, str(HERE.parent))
+    from packs import imposter_entry
+
+    manifest, arrays, compress = writer_content()
+    for key in ("positions", "indices", "normals", "uvs"):
+        arrays.pop(f"levels/0/{key}")
+    manifest["levels"][0]["arrays"] = None
+    alpha = np.zeros((8, 8), np.uint8)
+    alpha[2:6, 3:5] = 255
+    entry, imp = imposter_entry((0.5, 0.5, 0.5), 0.9, alpha)
+    manifest["imposter"] = entry
+    arrays.update(imp)
+    compress.update({name: True for name in imp})
+    manifest["partial"] = {"scene": "../scenes/far.json", "scene_sha256": "5c" * 32, "pack": "tetra",
+                           "inputs_sha256": "e1" * 32, "levels_held": [1]}
+    return manifest, arrays, compress
+
+
+def write_partial_golden(path: Path) -> None:
+    sys.path.insert(0, str(HERE.parent))
+    from instlod.runtime.pack import write_pack
+
+    manifest, arrays, compress = partial_content()
+    write_pack(path, manifest, arrays, compress=compress, version=(1, 3))
+
+
 def write_writer_golden(path: Path) -> None:
     sys.path.insert(0, str(HERE.parent))
     from instlod.runtime.pack import write_pack
@@ -76,12 +110,14 @@ def write_box_golden(path: Path) -> None:
         src.unlink()
 
 
-def main(which=("box", "writer")):
+def main(which=("box", "writer", "partial")):
     if "box" in which:
         write_box_golden(HERE / "v1.1-box.lodpack")
     if "writer" in which:
         write_writer_golden(HERE / "v1.1-writer.lodpack")
+    if "partial" in which:
+        write_partial_golden(HERE / "v1.3-partial.lodpack")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ("box", "writer"))
+    main(sys.argv[1:] or ("box", "writer", "partial"))
