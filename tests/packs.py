@@ -44,16 +44,23 @@ def imposter_entry(center, half_extent, alpha: np.ndarray, color=(255, 0, 0)):
     return entry, {"imposter/albedo": albedo, "imposter/normal": normal, "imposter/depth": depth}
 
 
-def make_pack(path: Path, levels, *, errors=None, imposter=None, materials=None, bounds=None, textures=None):
+def make_pack(path: Path, levels, *, errors=None, imposter=None, materials=None, bounds=None, textures=None,
+              held=None):
     """Write a pack of ``levels`` [(positions (n, 3), indices (m, 3)[, uvs (n, 2)]), ...] (triangle
     counts must not grow) with measured ``errors`` (object units, default 0.1 * level), optional
     ``imposter`` ((entry, arrays) from :func:`imposter_entry`), ``materials`` (manifest entries; a
-    ``base_color_texture`` names a key of ``textures``, (H, W, 4) uint8); open and return it."""
+    ``base_color_texture`` names a key of ``textures``, (H, W, 4) uint8); open and return it.
+    ``held``: a partial pack (format 1.3) holding only these level indices' arrays."""
     arrays, entries = {}, []
     errors = errors if errors is not None else [0.1 * i for i in range(len(levels))]
     for i, lv in enumerate(levels):
         p, idx = lv[0], lv[1]
         names = {"positions": f"levels/{i}/positions", "indices": f"levels/{i}/indices"}
+        if held is not None and i not in held:
+            entries.append({"index": i, "triangles": len(idx), "vertices": len(p), "error_max": float(errors[i]),
+                            "error_rms": float(errors[i]) / 4, "arrays": None,
+                            "groups": [{"material": 0, "first": 0, "count": len(idx)}]})
+            continue
         arrays[names["positions"]] = np.asarray(p, np.float32)
         arrays[names["indices"]] = np.asarray(idx, np.uint32)
         if len(lv) > 2:
@@ -76,13 +83,17 @@ def make_pack(path: Path, levels, *, errors=None, imposter=None, materials=None,
     if imposter is not None:
         manifest["imposter"] = imposter[0]
         arrays.update(imposter[1])
+    if held is not None:
+        manifest["partial"] = {"scene": "scene.json", "scene_sha256": "0" * 64, "pack": path.stem,
+                               "inputs_sha256": "1" * 64, "levels_held": sorted(held)}
     write_pack(path, manifest, arrays)
     return load_pack(path)
 
 
-def box_pack(path: Path, n_levels: int = 3, errors=None, imposter: bool = False):
+def box_pack(path: Path, n_levels: int = 3, errors=None, imposter: bool = False, held=None, bounds=None):
     """A unit box standing on y = 0 (object space, +Y up) at every level; level i is the box shrunk
-    by 1 % per level (so levels are told apart by their hit distance)."""
+    by 1 % per level (so levels are told apart by their hit distance).  ``held``: a partial pack
+    holding only those levels; ``bounds``: the manifest's bounds instead of the box's own."""
     levels = []
     for i in range(n_levels):
         s = 1.0 - 0.01 * i
@@ -91,7 +102,7 @@ def box_pack(path: Path, n_levels: int = 3, errors=None, imposter: bool = False)
     if imposter:
         alpha = np.full((8, 8), 255, np.uint8)
         imp = imposter_entry((0.0, 0.5, 0.0), 0.9, alpha)
-    return make_pack(path, levels, errors=errors, imposter=imp)
+    return make_pack(path, levels, errors=errors, imposter=imp, held=held, bounds=bounds)
 
 
 def box_scene_file(folder: Path, *, imposter: bool = True, heights=None) -> Path:
