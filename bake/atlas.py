@@ -156,6 +156,39 @@ def to_atlas(tiles: np.ndarray, rows: int, cols: int) -> np.ndarray:
                                 .reshape(rows * t, cols * t, *rest))
 
 
+def area_weights(n_dst: int, he_dst: float, n_src: int, he_src: float) -> np.ndarray:
+    """(n_dst, n_src) float64: the fraction of each destination texel (a tile of ``n_dst`` texels over
+    [-he_dst, he_dst]) that each source texel (``n_src`` over [-he_src, he_src], the same centre)
+    covers.  Rows and columns share it (both windows are centred; rows run top-down in both)."""
+    e_dst = np.linspace(-he_dst, he_dst, n_dst + 1)
+    e_src = np.linspace(-he_src, he_src, n_src + 1)
+    lo = np.maximum(e_dst[:-1, None], e_src[None, :-1])
+    hi = np.minimum(e_dst[1:, None], e_src[None, 1:])
+    return np.clip(hi - lo, 0.0, None) / (e_dst[1] - e_dst[0])
+
+
+def resample(albedo_pm: np.ndarray, normal_pm: np.ndarray, depth: np.ndarray, he_src: float, tile: int,
+             he_dst: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Passes rendered as (V, S, S) tiles over [-he_src, he_src] -> (V, tile, tile) over
+    [-he_dst, he_dst] (the same centre): premultiplied albedo and normals area-weighted (each
+    destination texel is the resolve of every MSAA sample of the source texels it covers, so the
+    atlas's total alpha, the object's coverage, is the source's), depth the nearest finite depth of the
+    source texels it overlaps (+inf if none)."""
+    w = area_weights(tile, he_dst, albedo_pm.shape[1], he_src).astype(np.float32)
+
+    def area(a):
+        out = np.einsum("js,vstc,kt->vjkc", w, a.astype(np.float32), w, optimize=True)
+        return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+    d = np.full((depth.shape[0], tile, tile), np.inf)
+    rows = [np.flatnonzero(w[j] > 0) for j in range(tile)]
+    for j in range(tile):
+        band = depth[:, rows[j]].min(axis=1, initial=np.inf)  # (V, S): nearest over the source rows of row j
+        for k in range(tile):
+            d[:, j, k] = band[:, rows[k]].min(axis=1, initial=np.inf)
+    return area(albedo_pm), area(normal_pm), d
+
+
 def alpha_bounds(alpha: np.ndarray) -> np.ndarray:
     """(V, 4) int32 [row0, col0, row1, col1) tight boxes of alpha > 0 per tile; zeros when empty."""
     out = np.zeros((alpha.shape[0], 4), np.int32)
@@ -171,7 +204,7 @@ def alpha_bounds(alpha: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.ndarray, radius: float,
-                  tile: int = 128, step: Callable[[int, int], None] | None = None
+                  tile: int = 128, step: Callable[[int, int], None] | None = None, render_tile: int | None = None
                   ) -> tuple[dict, dict[str, np.ndarray], dict[str, bool]]:
     """Bake the imposter of ``lod0``: 2 elevations x 8 azimuths, orthographic, three channels.
 
@@ -183,6 +216,11 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     radius : bounding-sphere radius, object units; enlarged to the farthest vertex if that is farther.
     tile : texels on a side of each view, 8 to 4096 (default 128).
     step : called as ``step(views done, 16)`` while the views render (for a progress bar).
+    render_tile : render the views as tiles of this many texels (with that tile's own window) and
+        area-resample them to ``tile`` (:func:`resample`): the small atlas then holds the coverage of
+        the large one (a lattice's sub-texel struts alias differently at each tile size: at 4 samples a
+        texel its total alpha moves by several per cent between sizes).  Scene-aware bakes render at
+        the full bake's tile and resample to the plan's (``docs/imposters.md``).  None: ``tile``.
 
     Returns
     -------
@@ -200,10 +238,16 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     if lod0.triangles == 0:
         raise ValueError("lod0 has no triangles: nothing to bake an imposter of")
 
+    render_tile = tile if render_tile is None else render_tile
+    if type(render_tile) is not int or not 8 <= render_tile <= 4096:
+        raise ValueError(f"render_tile must be an integer in [8, 4096], not {render_tile!r}")
     views = view_directions(ELEVATIONS_DEG, AZIMUTHS_DEG)
     sphere, half_extent = frame(lod0.positions, center, radius, tile)
+    _, he_render = frame(lod0.positions, center, radius, render_tile)
     albedo_pm, normal_pm, eye_depth = render_views(lod0, materials, views, center=center, sphere=sphere,
-                                                   half_extent=half_extent, tile=tile, step=step)
+                                                   half_extent=he_render, tile=render_tile, step=step)
+    if render_tile != tile:
+        albedo_pm, normal_pm, eye_depth = resample(albedo_pm, normal_pm, eye_depth, he_render, tile, half_extent)
     albedo = np.empty((len(views), tile, tile, 4), np.uint8)
     normal = np.empty((len(views), tile, tile, 3), np.uint8)
     depth = np.empty((len(views), tile, tile), np.float32)
@@ -225,6 +269,7 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
         "half_extent": float(half_extent),
         "sphere_radius": float(sphere),
         "margin_texels": MARGIN_TEXELS,
+        **({} if render_tile == tile else {"rendered_tile": render_tile}),
         "layout": {"rows": rows, "cols": cols, "order": "view = elevation_index * cols + azimuth_index"},
         "albedo_encoding": "rgba8 srgb straight_alpha",
         "normal_encoding": "rgb8 object_space n*0.5+0.5",

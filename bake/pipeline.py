@@ -526,11 +526,15 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
 
         t = time.perf_counter()
         views = (lambda done, total: step("imposter: render views", done, total)) if step else None
+        # A scene-aware tile smaller than a full bake's is rendered as the full bake's and area-resampled,
+        # so that its coverage is the full atlas's (bake/atlas.py: resample).
+        rt = tile if pack_plan is None else max(tile, settings.imposter_tile_px)
         imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),
-                                 radius=bounds["radius"], tile=tile, step=views)
+                                 radius=bounds["radius"], tile=tile, step=views, render_tile=rt)
         seconds["imposter"] = time.perf_counter() - t
         say("imposter", seconds["imposter"], f"16 views, {tile} px tiles"
-            + ("" if pack_plan is None else f" (the plan's largest imposter: {pack_plan.imposter_px_max:.1f} px)"))
+            + ("" if pack_plan is None else f" (rendered at {rt} px; the plan's largest imposter: "
+                                            f"{pack_plan.imposter_px_max:.1f} px)"))
     if pack_plan is not None:
         held = ", ".join(f"LOD{i}" for i in pack_plan.levels_held) or "no mesh level"
         where = ("" if pack_plan.distance_min_world is None else

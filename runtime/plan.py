@@ -24,7 +24,7 @@ exactly as conservative as the selection it predicts:
 3. **The imposter's largest size.**  For instances that can be imposters, the nearest distance at which
    ``select_levels`` returns the imposter (bisection again), and there the sphere's projected diameter
    (:func:`instlod.runtime.lod.sphere_diameter_px`).  The atlas tile a scene-aware pack needs shows that
-   many pixels, and never fewer than ``imposter_px``, at one texel per pixel (:func:`atlas_tile_px`).
+   many pixels, and never fewer than ``imposter_px``, at two texels per pixel (:func:`atlas_tile_px`).
 
 Outside the plan (levels imposed with ``Scene.set_levels``, a ``trace`` before the first ``update``,
 which imposes LOD0, another camera or other ``lod`` settings) a partial pack draws the nearest level it
@@ -53,6 +53,11 @@ MARGIN_REL = 2.0 ** -16
 DEFAULT_TILE_PX = 128
 #: Tiles are a multiple of this many texels.
 TILE_STEP_PX = 8
+#: Texels per pixel of the largest on-screen imposter.  Stochastic alpha turns a texel's coverage
+#: (4 MSAA samples) into a pixel's; at one texel per pixel (24 px tiles for 16 px imposters) the
+#: far-tower frame of benchmarks/bench_plan.py was measurably off (4x4-block coverage error 0.209
+#: against a noise floor of 0.184, coverage +2 %); at two (40 px) it is at the floor, as 32-128 px are.
+TEXELS_PER_PX = 2
 
 
 # ----------------------------------------------------------------------------------------------
@@ -312,11 +317,12 @@ def reachable_levels(distance_lo: list, distance_hi: list, scales: np.ndarray, p
 # ----------------------------------------------------------------------------------------------
 
 def atlas_tile_px(size_px: float, imposter_px: float) -> int:
-    """The imposter tile (texels a side) that shows a sphere of ``size_px`` pixels across at one texel
-    per pixel (or more), never below what ``imposter_px`` itself needs: the sphere spans the tile minus
-    :data:`~instlod.runtime.imposter.MARGIN_TEXELS` on each side; a multiple of :data:`TILE_STEP_PX`,
-    at least 8.  Equal to :data:`DEFAULT_TILE_PX` or more only when the need is that large."""
-    need = max(float(size_px), float(imposter_px)) + 2 * MARGIN_TEXELS
+    """The imposter tile (texels a side) that shows a sphere of ``size_px`` pixels across at
+    :data:`TEXELS_PER_PX` texels per pixel, never below what ``imposter_px`` itself needs: the sphere
+    spans the tile minus :data:`~instlod.runtime.imposter.MARGIN_TEXELS` on each side; a multiple of
+    :data:`TILE_STEP_PX`, at least 8.  More than :data:`DEFAULT_TILE_PX` only when the need is larger
+    (``imposter_px`` above 62)."""
+    need = TEXELS_PER_PX * max(float(size_px), float(imposter_px)) + 2 * MARGIN_TEXELS
     return int(max(TILE_STEP_PX, math.ceil(need / TILE_STEP_PX - 1e-9) * TILE_STEP_PX))
 
 
@@ -391,29 +397,20 @@ def pack_levels_of(pack) -> PackLevels:
 # What a scene-aware pack saves (from an existing full pack)
 # ----------------------------------------------------------------------------------------------
 
-#: Cost model of the imposter stage (seconds), measured on the 2-core reference machine with
-#: ``benchmarks/bench_plan.py`` (pyrender on OSMesa, 16 views x 3 passes): per render, fixed plus per
-#: LOD0 triangle plus per texel.  An estimate: say so wherever it is shown.
-IMPOSTER_S_PER_RENDER = 4.0e-3
-IMPOSTER_S_PER_TRIANGLE_RENDER = 1.6e-7
-IMPOSTER_S_PER_TEXEL_RENDER = 1.5e-7
-IMPOSTER_RENDERS = 48
-#: xatlas re-unwrap and colour bake of a level, seconds per triangle (ENVIRONMENT.md: ~2.6 s for 20k).
+#: xatlas re-unwrap and colour bake of a level, seconds per triangle (ENVIRONMENT.md: ~2.6 s for 20k
+#: triangles on the 2-core reference machine).  An estimate: say so wherever it is shown.
 REUNWRAP_S_PER_TRIANGLE = 1.3e-4
-
-
-def imposter_seconds(lod0_triangles: int, tile_px: int) -> float:
-    """Estimated seconds of the imposter stage (see the constants above)."""
-    return IMPOSTER_RENDERS * (IMPOSTER_S_PER_RENDER + IMPOSTER_S_PER_TRIANGLE_RENDER * lod0_triangles
-                               + IMPOSTER_S_PER_TEXEL_RENDER * tile_px * tile_px)
 
 
 def savings(pack, plan: PackPlan) -> dict:
     """Bytes and bake seconds a scene-aware bake of ``pack`` (an opened pack, full or partial) saves
     under ``plan``: ``bytes_now`` (the file), ``bytes_scene_aware`` (an estimate: the manifest, the held
     levels' blobs, the textures their materials use, the atlas scaled by the tile's area),
-    ``bytes_saved``, ``bake_seconds_saved_estimate`` (the imposter stage by :func:`imposter_seconds`,
-    and the re-unwrap of every re-unwrapped level not held)."""
+    ``bytes_saved``, ``bake_seconds_saved_estimate``: the re-unwrap (xatlas and colour bake) of every
+    re-unwrapped level not held, at :data:`REUNWRAP_S_PER_TRIANGLE`.  Nothing else: a scene-aware bake
+    still decimates and measures every level (selection needs every error) and renders the atlas at the
+    full bake's tile before resampling it (its coverage must be the full atlas's), which is most of a
+    bake (``docs/cli.md``)."""
     m = pack.manifest
     blobs = m["blobs"]
     file_bytes = pack.info()["file_bytes"]
@@ -436,11 +433,6 @@ def savings(pack, plan: PackPlan) -> dict:
         keep += int(round(atlas_now * (plan.atlas_tile_px / imp["tile"]) ** 2))
     scene_aware = overhead + keep
     secs = 0.0
-    lod0 = pack.levels[0].triangles
-    if imp is not None:
-        secs += imposter_seconds(lod0, imp["tile"])
-        if plan.atlas_tile_px is not None:
-            secs -= imposter_seconds(lod0, plan.atlas_tile_px)
     for lv in pack.levels:
         if lv.uv_source == "xatlas" and lv.index not in plan.levels_held:
             secs += REUNWRAP_S_PER_TRIANGLE * lv.triangles

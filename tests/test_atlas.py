@@ -574,3 +574,35 @@ def test_bad_arguments_are_refused():
         bake_imposter(lod0, [MaterialData()], center=np.zeros(3), radius=1.0, tile=4)
     with pytest.raises(ValueError, match="radius"):
         bake_imposter(lod0, [MaterialData()], center=np.zeros(3), radius=float("nan"))
+
+
+# ----------------------------------------------------------------------------------------------
+# Area resampling (a scene-aware bake's small tile from a full-size render)
+# ----------------------------------------------------------------------------------------------
+
+def test_area_weights_split_each_destination_texel_among_the_source_texels_it_covers():
+    from instlod.bake.atlas import area_weights
+
+    w = area_weights(4, 1.0, 8, 1.0)  # same window: each destination texel is two source texels
+    np.testing.assert_allclose(w[0], [0.5, 0.5, 0, 0, 0, 0, 0, 0])
+    np.testing.assert_allclose(w.sum(axis=1), 1.0)
+    w = area_weights(2, 2.0, 2, 1.0)  # destination texels [-2, 0], [0, 2]; source [-1, 0], [0, 1]
+    np.testing.assert_allclose(w, [[0.5, 0.0], [0.0, 0.5]])
+
+
+def test_resampling_keeps_the_total_alpha_and_takes_the_nearest_depth():
+    from instlod.bake.atlas import resample
+
+    rng = np.random.default_rng(3)
+    src = np.zeros((2, 12, 12, 4), np.uint8)
+    src[:, 2:10, 3:9, 3] = rng.integers(0, 256, (2, 8, 6))
+    src[..., 0] = src[..., 3] // 2  # premultiplied colour
+    depth = np.where(src[..., 3] > 0, rng.uniform(-1, 1, (2, 12, 12)), np.inf)
+    he_src, he_dst = 1.0, 1.2
+    a, n, d = resample(src, src, depth, he_src, 5, he_dst)
+    area_src = src[..., 3].astype(float).sum(axis=(1, 2)) * (2 * he_src / 12) ** 2
+    area_dst = a[..., 3].astype(float).sum(axis=(1, 2)) * (2 * he_dst / 5) ** 2
+    np.testing.assert_allclose(area_dst, area_src, rtol=0.01)
+    assert a.shape == (2, 5, 5, 4) and n.shape == (2, 5, 5, 4) and d.shape == (2, 5, 5)
+    assert np.isinf(d[a[..., 3] == 0]).all() or (a[..., 3] > 0).all()
+    assert np.nanmin(np.where(np.isfinite(d), d, np.nan)) == pytest.approx(depth[np.isfinite(depth)].min())

@@ -114,7 +114,7 @@ def test_the_imposter_band_from_the_imposter_side():
     p = plan_of(camera_d=63.0, region_d=(60.0, 66.0))
     assert p.levels_selectable == [2] and p.imposter_selectable
     assert p.imposter_px_max == pytest.approx(1000.0 / 60.0, rel=1e-4)
-    assert p.atlas_tile_px == 24  # 16.7 px + 2 x 2 margin texels, up to a multiple of 8
+    assert p.atlas_tile_px == 40  # 2 texels a pixel: 33.3 + 2 x 2 margin texels, up to a multiple of 8
 
 
 def test_inside_the_imposter_band_but_never_above_its_threshold_there_is_no_imposter():
@@ -126,7 +126,7 @@ def test_far_away_only_the_imposter_is_selectable_and_the_pack_holds_no_mesh_lev
     p = plan_of(camera_d=3000.0, region_d=(2500.0, 4500.0))
     assert p.levels_selectable == [] and p.imposter_selectable and p.levels_held == []
     assert p.imposter_px_max == pytest.approx(1000.0 / 2500.0, rel=1e-3)
-    assert p.atlas_tile_px == 24  # never below what imposter_px (16) itself needs
+    assert p.atlas_tile_px == 40  # never below what imposter_px (16) itself needs: 2 x 16 + 4, to 8s
 
 
 def test_the_scale_moves_every_boundary():
@@ -164,10 +164,11 @@ def test_the_margin_covers_float32_distances_and_no_more():
     assert plan_of(camera_d=6.006).levels_selectable == [1]
 
 
-@pytest.mark.parametrize("size,imposter_px,tile", [(5.0, 16.0, 24), (17.8, 16.0, 24), (20.0, 16.0, 24),
-                                                   (20.1, 16.0, 32), (0.5, 4.0, 8), (200.0, 16.0, 208),
-                                                   (124.0, 16.0, 128)])
-def test_the_atlas_tile_shows_the_largest_imposter_at_a_texel_per_pixel(size, imposter_px, tile):
+@pytest.mark.parametrize("size,imposter_px,tile", [(5.0, 16.0, 40), (17.8, 16.0, 40), (18.0, 16.0, 40),
+                                                   (18.1, 16.0, 48), (0.5, 2.0, 8), (0.5, 4.0, 16),
+                                                   (200.0, 16.0, 408), (62.0, 16.0, 128), (30.0, 62.0, 128),
+                                                   (30.0, 63.0, 136)])
+def test_the_atlas_tile_shows_the_largest_imposter_at_two_texels_per_pixel(size, imposter_px, tile):
     assert atlas_tile_px(size, imposter_px) == tile
 
 

@@ -153,7 +153,7 @@ def test_a_scene_aware_bake_holds_what_the_plan_selects_and_records_for_what(sph
     assert doc["partial"]["levels_held"] == [] and doc["partial"]["scene"] == "scene.json"
     assert doc["partial"]["scene_sha256"] == read_scene_file(scene, open_packs=False).sha256
     p = load_pack(out)
-    assert p.version == (1, 3) and p.held_levels == [] and p.imposter.tile == 24
+    assert p.version == (1, 3) and p.held_levels == [] and p.imposter.tile == 40
     assert [lv["index"] for lv in doc["levels"]] == [0, 1, 2]  # every level listed, with its measured error
     assert all(lv.error_max > 0 for lv in p.levels[1:])
     assert not any(name.startswith("levels/") for name in p.manifest["blobs"])
@@ -291,15 +291,20 @@ def test_one_tower_60_m_away_keeps_lod0(tower_pack, tmp_path):
 def test_towers_2_5_to_4_5_km_away_need_the_imposter_alone_in_a_fraction_of_the_bytes(tower_pack, tmp_path):
     scene = _bundled_scene("far_towers.json", tmp_path, tower_pack)
     plan = json.loads(run("plan", scene, "--json").stdout)["packs"][0]
-    assert plan["levels_selectable"] == [] and plan["imposter_selectable"] and plan["atlas_tile_px"] == 24
+    assert plan["levels_selectable"] == [] and plan["imposter_selectable"] and plan["atlas_tile_px"] == 40
     assert 2500.0 <= plan["distance_min_world"] and plan["distance_max_world"] <= 4500.0
     out = tmp_path / "far.lodpack"
     r = run("bake", ROOT / "assets" / "tower.glb", "-o", out, "--for-scene", scene, "--json")
     assert r.exit_code == 0, r.output
     doc = json.loads(r.stdout)
-    assert doc["partial"]["levels_held"] == [] and doc["plan"]["atlas_tile_px"] == 24
+    assert doc["partial"]["levels_held"] == [] and doc["plan"]["atlas_tile_px"] == 40
     assert out.stat().st_size <= 0.30 * tower_pack.stat().st_size
     full, part = load_pack(tower_pack), load_pack(out)
+    # the small atlas is the full one area-resampled: each view covers the same area (to rounding)
+    def areas(p):
+        return p.imposter.albedo[..., 3].astype(float).sum(axis=(1, 2)) * (2 * p.imposter.half_extent / p.imposter.tile) ** 2
+    assert part.imposter.tile == 40 and part.manifest["imposter"]["rendered_tile"] == 128
+    np.testing.assert_allclose(areas(part), areas(full), rtol=0.005)
     for a, b in zip(full.levels, part.levels):  # every level still measured (same numbers, to float32)
         assert (a.triangles, a.vertices) == (b.triangles, b.vertices)
         assert b.error_max == pytest.approx(a.error_max, rel=1e-5, abs=1e-7)
