@@ -16,8 +16,9 @@ Scenes (``assets/make_plan_scenes.py``, written into ``out/bench-plan/``): **far
    same seeds 2-9 are compared the same way (``coverage_error``, ``coverage_bias``, 4 x 4 blocks).
    Target: the scene-aware mean within the floor's mean plus two standard errors of it.  Both are also
    compared with the LOD0-everywhere frame (``mode: full`` on the default pack, seed 1), for scale.
-4. **Memory** of a far-only frame (each pack in a fresh process: load the scene, render once): peak
-   resident size above the size after imports, ``pack_bytes`` read, and which level arrays were read
+4. **Memory** of a far-only frame (each pack in a fresh process: load the scene, render once at 1 spp):
+   peak resident size above the size after imports (the compiled tracer and Embree loaded; the frame's
+   ray and output buffers are most of it), ``pack_bytes`` read, and which level arrays were read
    (none: the frame is all imposters; the scene-aware pack holds none).
 5. **Plan**: ``instlod plan`` of both scenes (the near tower keeps LOD0), and 300 random cameras in
    the far scene's region: plan misses (target 0).
@@ -99,7 +100,9 @@ def bakes(scenes: dict, repeat: int) -> dict:
 
 FRAME_CHILD = r"""
 import json, resource, sys, numpy as np
+from instlod.runtime import native
 from instlod.runtime.scenefile import load_scene_file
+native.available()  # the compiled tracer and Embree loaded before the baseline
 def rss():
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * 4096

@@ -71,9 +71,9 @@ importlib.util.find_spec = lambda name, package=None: (None if name.split('.')[0
 """
 
 
-def test_a_runtime_only_install_runs_info_render_and_bench(tmp_path):
-    """With every bake-side library (and matplotlib) unimportable, ``info``, ``render`` and ``bench``
-    still run; ``bake`` says in one line which extra it needs."""
+def test_a_runtime_only_install_runs_info_render_bench_and_plan(tmp_path):
+    """With every bake-side library (and matplotlib) unimportable, ``info``, ``render``, ``bench`` and
+    ``plan`` still run; ``bake`` says in one line which extra it needs."""
     from packs import box_scene_file  # noqa: PLC0415
 
     scene = box_scene_file(tmp_path)
@@ -83,6 +83,7 @@ from instlod.cli.main import main
 r = CliRunner()
 for args in (["info", {str(tmp_path / 'box.lodpack')!r}],
              ["render", {str(scene)!r}, "-o", {str(tmp_path / 'f.png')!r}],
+             ["plan", {str(scene)!r}, "--json"],
              ["bench", {str(scene)!r}, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height", "8",
               "--frames", "1", "--accuracy-frames", "1", "--no-isolate", "-o", {str(tmp_path / 'b')!r}]):
     res = r.invoke(main, args)
