@@ -76,7 +76,10 @@ def command(scene_file, as_json, quiet, verbose):
     rep = options.reporter(quiet, verbose)
     t = time.perf_counter()
     spec = read_scene_file(scene_file)  # packs missing or unreadable: one line naming the key, exit 4
-    plan = plan_scene(spec).to_json()
+    try:
+        plan = plan_scene(spec, step=rep.step).to_json()  # a bar per pack on a terminal (big scenes)
+    finally:
+        rep.close()
     rep.detail(f"planned {len(plan['packs'])} packs, {sum(p['instances'] for p in plan['packs'])} instances "
                f"in {time.perf_counter() - t:.2f} s")
     if as_json:

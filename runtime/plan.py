@@ -453,12 +453,15 @@ class ScenePlan:
         return {"scene": self.scene, "cameras": self.cameras, "lod": self.lod, "packs": self.packs}
 
 
-def plan_scene(spec) -> ScenePlan:
+def plan_scene(spec, step=None) -> ScenePlan:
     """The plan of every pack of a scene read with its packs opened
-    (:func:`~instlod.runtime.scenefile.read_scene_file`)."""
+    (:func:`~instlod.runtime.scenefile.read_scene_file`).  ``step(label, done, total)`` is called before
+    each pack (for a progress bar)."""
     reqs = plan_requests(spec)
     out = []
-    for name, req in reqs.items():
+    for i, (name, req) in enumerate(reqs.items()):
+        if step is not None:
+            step(f"plan {name}: {req.n} instances", i, len(reqs))
         pack = spec.packs[name]
         p = plan_pack(req, pack_levels_of(pack), pack.center, pack.radius)
         import os  # noqa: PLC0415
