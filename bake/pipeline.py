@@ -481,6 +481,13 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     seconds: dict[str, float] = {}
     say = progress or (lambda stage, s, detail: None)
     warnings: list[str] = []
+    if plan is not None:  # what the partial pack will record must be what its reader accepts
+        from instlod.runtime.pack import MAX_PARTIAL_TEXT  # noqa: PLC0415
+
+        for what, text in (("scene path", plan.scene), ("pack name", plan.pack)):
+            if not (isinstance(text, str) and 0 < len(text) <= MAX_PARTIAL_TEXT and text.isprintable()):
+                raise InputError(f"{src}: cannot bake for the scene: its {what} {text!r} must be printable and "
+                                 f"1 to {MAX_PARTIAL_TEXT} characters long (a partial pack records it)")
 
     t = time.perf_counter()
     if step:

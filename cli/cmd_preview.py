@@ -97,6 +97,9 @@ def render_levels(pack, size: int) -> list[np.ndarray]:
     out = []
     with offscreen.Renderer(size, size) as r:
         for i in range(len(pack.levels)):
+            if not pack.levels[i].held:  # a partial pack: nothing to draw, the background with a label
+                out.append(np.broadcast_to(np.array(_BACKGROUND, np.uint8), (size, size, 3)).copy())
+                continue
             data, mats = level_data(pack, i)
             scene = offscreen.build_scene(data, mats, origin=pack.center)
             rgba, _ = r.render_ortho(scene, pose, half_width=half, half_height=half, znear=distance - 2 * radius,
@@ -167,6 +170,8 @@ def compose_sheet(pack, level_images: list[np.ndarray], atlases: list[np.ndarray
         x = pad + i * (size + pad)
         sheet.paste(Image.fromarray(img), (x, y))
         rel = lv.error_max / pack.radius if pack.radius > 0 else 0.0
+        if not lv.held:
+            draw.text((x + 8, y + size // 2 - 8), "not held (partial pack)", fill=_INK, font=small)
         draw.text((x, y + size + 3), f"LOD{lv.index}  {lv.triangles:,} tris", fill=_INK, font=font)
         draw.text((x, y + size + 21), f"err max {lv.error_max:.3g} ({rel:.2%} r)", fill=_INK, font=small)
         if i == 0:
