@@ -68,10 +68,12 @@ CLASS_TESTS = {
     "alpha": ["tests/test_alpha_rule.py", "tests/test_trace_alpha.py"],
     "cache": ["tests/test_cache_key.py"],
     "camera": ["tests/test_camera.py"],
+    "plan": ["tests/test_plan.py", "tests/test_plan_runtime.py"],
 }
 
 M = Mutant
 LOD, CAM, PACK, IMP = "runtime/lod.py", "runtime/camera.py", "runtime/pack.py", "runtime/imposter.py"
+PLAN = "runtime/plan.py"
 DEC, PIPE, MAT, CACHE = "bake/decimate.py", "bake/pipeline.py", "runtime/materials.py", "bake/cache.py"
 
 MUTANTS = [
@@ -373,6 +375,36 @@ MUTANTS = [
     M("C25", "camera", CAM, "def look_at(cls, position, target, up=(0.0, 0.0, 1.0), **kwargs)",
       "def look_at(cls, position, target, up=(0.0, 1.0, 0.0), **kwargs)", "look_at's default up +Y"),
     M("C23", "camera", CAM, "n = f * tan + sgn * side", "n = f * tan - sgn * side", "left and right planes swapped"),
+
+    # --- the plan (runtime/plan.py) and partial packs at run time ----------------------------------
+    M("L1", "plan", PLAN, "    reach[:, 0] = True\n", "    reach[:, :] = True\n",
+      "every level taken as a possible current level (no fixpoint: too conservative)"),
+    M("L2", "plan", PLAN, "reach[isub, got + 1] = True  # the first value", "pass  # the first value",
+      "levels strictly between an interval's ends never found"),
+    M("L3", "plan", PLAN, "    parts.append((d0, d0.copy()))\n", "",
+      "the scene's own camera left out"),
+    M("L4", "plan", PLAN, "far = np.maximum(_norm(ap), _norm(points - b))", "far = _norm(ap)",
+      "a segment's farthest point is its start"),
+    M("L5", "plan", PLAN, "far = _norm(np.maximum(np.abs(points - lo), np.abs(points - hi)))",
+      "far = _norm(points - hi)", "a box's farthest point is its max corner"),
+    M("L6", "plan", PLAN, "np.maximum(0.0, lo - margin_world - MARGIN_REL * lo)",
+      "np.maximum(0.0, lo + margin_world + MARGIN_REL * lo)", "the margin shrinks the interval"),
+    M("L7", "plan", PLAN, "need = TEXELS_PER_PX * max(float(size_px), float(imposter_px))",
+      "need = TEXELS_PER_PX * float(size_px)", "the tile below what imposter_px needs"),
+    M("L8", "plan", PLAN, "np.minimum.at(imp_near, idx[at_imp], lo[at_imp])",
+      "np.minimum.at(imp_near, idx[at_imp], hi[at_imp])", "the imposter's nearest distance from the far end"),
+    M("L9", "plan", PLAN, "reach_world = req.extent_world + float(np.max(req.scales)) * float(np.linalg.norm(center_obj))",
+      "reach_world = 0.0", "no float32 margin for a scene far from its origin"),
+    M("L10", "plan", LOD, "out[lv + 1] = finer[-1] if finer else min(avail)",
+      "out[lv + 1] = finer[0] if finer else min(avail)", "the finest held level, not the nearest finer"),
+    M("L11", "plan", LOD, "out[lv + 1] = finer[-1] if finer else min(avail)",
+      "out[lv + 1] = finer[-1] if finer else max(avail)", "the coarsest held level when none is finer"),
+    M("L12", "plan", "runtime/scene.py", "cur = g.selected if (g.selected >= 0).any() else None",
+      "cur = g.level if (g.level >= 0).any() else None", "hysteresis on the drawn level, not the selected one"),
+    M("L13", "plan", "runtime/scene.py", "            if not g.partial:\n                out.append(lv)\n                continue\n",
+      "            out.append(lv)\n            continue\n", "partial packs not mapped: unheld levels drawn"),
+    M("L14", "plan", "runtime/scene.py", "misses = sum(int(np.count_nonzero((g.selected >= 0) & (g.selected != g.level)))",
+      "misses = sum(int(np.count_nonzero((g.selected > 0) & (g.selected != g.level)))", "LOD0 misses not counted"),
 ]
 
 
@@ -525,7 +557,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     mutants = [m for m in MUTANTS if (not args.classes or m.cls in args.classes)
                and (not args.only or m.id in args.only)]
-    problems = check_snippets(MUTANTS)
+    # --check checks every mutant; a run, the mutants it runs (so one class's stale snippet does not
+    # stop another class's run).
+    problems = check_snippets(MUTANTS if args.check else mutants)
     if problems:
         print("\n".join(problems), file=sys.stderr)
         return 2

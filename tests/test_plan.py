@@ -164,6 +164,16 @@ def test_the_margin_covers_float32_distances_and_no_more():
     assert plan_of(camera_d=6.006).levels_selectable == [1]
 
 
+def test_the_margin_grows_with_the_scenes_extent_from_its_origin():
+    # The runtime rounds centres and camera to float32 relative to the scene origin: 1 km out, a camera
+    # 6 mm past LOD1's boundary (d = 6) may still be read as before it: both sides count.
+    req = request(camera_d=6.006)
+    req.extent_world = 1000.0
+    assert plan_pack(req, PACK, np.zeros(3), 1.0).levels_selectable == [0, 1]
+    req.extent_world = 10.0
+    assert plan_pack(req, PACK, np.zeros(3), 1.0).levels_selectable == [1]
+
+
 @pytest.mark.parametrize("size,imposter_px,tile", [(5.0, 16.0, 40), (17.8, 16.0, 40), (18.0, 16.0, 40),
                                                    (18.1, 16.0, 48), (0.5, 2.0, 8), (0.5, 4.0, 16),
                                                    (200.0, 16.0, 408), (62.0, 16.0, 128), (30.0, 62.0, 128),
