@@ -99,7 +99,7 @@ def bakes(scenes: dict, repeat: int) -> dict:
 
 
 FRAME_CHILD = r"""
-import json, resource, sys, numpy as np
+import json, sys, numpy as np
 from instlod.runtime import native
 from instlod.runtime.scenefile import load_scene_file
 native.available()  # the compiled tracer and Embree loaded before the baseline
@@ -111,7 +111,9 @@ sf = load_scene_file(sys.argv[1])
 res = sf.scene.render(sf.camera, lod=sf.lod, samples=1)
 st = sf.scene.stats()
 levels = sorted({n for g in sf.scene.groups for n in g.pack._reader._cache if n.startswith("levels/")})
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+# VmHWM, this process's own peak (ru_maxrss would carry over the parent's peak at fork, across exec)
+with open("/proc/self/status") as f:
+    peak = next(int(line.split()[1]) * 1024 for line in f if line.startswith("VmHWM:"))
 print(json.dumps({"rss_peak_above_start_bytes": peak - r0, "pack_bytes": st["pack_bytes"],
                   "scene_bytes": st["scene_bytes"], "level_arrays_read": levels,
                   "instances_per_level": st["instances_per_level"], "plan_misses": st["plan_misses"]}))
