@@ -377,7 +377,9 @@ class Scene:
 
     def set_levels(self, levels) -> dict:
         """Impose levels (list of (N,) int arrays per group; -1 = none) and rebuild; no camera needed
-        (imposter cards then face the last camera, or +Z of object space if there was none)."""
+        (imposter cards then face the last camera, or +Z of object space if there was none).  A partial
+        pack draws the nearest level it holds instead of one it does not (a plan miss, see
+        :meth:`stats`)."""
         self._finalize()
         lv = [np.asarray(x, dtype=np.int16) for x in levels]
         for g, x in zip(self.groups, lv):
