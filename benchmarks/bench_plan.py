@@ -128,7 +128,37 @@ def memory(scenes: dict) -> dict:
     return out
 
 
-def frames(scenes: dict, samples: int = 16) -> dict:
+def covered_area(pack_path: Path) -> float:
+    """Mean over the views of an atlas's covered area: sum of alpha x texel area, object units^2."""
+    from instlod.runtime import load_pack  # noqa: PLC0415
+
+    imp = load_pack(pack_path).imposter
+    a = imp.albedo[..., 3].astype("float64") / 255.0
+    return float((a.sum(axis=(1, 2)) * (2.0 * imp.half_extent / imp.tile) ** 2).mean())
+
+
+def tile_study(scenes: dict, tiles: list[int]) -> list[dict]:
+    import numpy as np  # noqa: PLC0415
+
+    sys.path.insert(0, str(ROOT / "assets"))
+    import make_plan_scenes as mps  # noqa: PLC0415
+
+    rows = []
+    for t in tiles:
+        out = OUT / f"tile{t}" / "tower.lodpack"
+        timed([*INSTLOD, "bake", str(TOWER), "-o", str(out), "--imposter-tile-px", str(t), "-q"])
+        doc = mps.far_towers(".")
+        doc["packs"]["tower"] = f"tile{t}/tower.lodpack"
+        scenes[f"far_tile{t}"] = OUT / f"far_tile{t}.json"
+        scenes[f"far_tile{t}"].write_text(json.dumps(doc))
+        fr = frames(scenes, other=f"far_tile{t}")
+        rows.append({"tile": t, "covered_area": covered_area(out), "coverage_error": fr["aware_mean"],
+                     "coverage_bias": float(np.mean(fr["aware_coverage_bias"])), "floor": fr["floor_mean"]})
+        say(f"  tile {t}: area {rows[-1]['covered_area']:.2f}, coverage_error {fr['aware_mean']:.4f}")
+    return rows
+
+
+def frames(scenes: dict, samples: int = 16, other: str = "far_aware") -> dict:
     import dataclasses  # noqa: PLC0415
 
     import numpy as np  # noqa: PLC0415
@@ -146,7 +176,7 @@ def frames(scenes: dict, samples: int = 16) -> dict:
     lod0 = frame(scenes["far_full"], 1, full=True)
     seeds = tuple(range(2, 10))
     full = [frame(scenes["far_full"], s) for s in seeds]
-    aware = [frame(scenes["far_aware"], s) for s in seeds]
+    aware = [frame(scenes[other], s) for s in seeds]
     fe = [coverage_error(c, r) for c in full for r in refs]
     ae = [coverage_error(c, r) for c in aware for r in refs]
     out = {"samples": samples, "seeds": list(seeds), "reference_seeds": [1, 11],
@@ -194,6 +224,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--tile-study", default="", help="also full bakes at these tiles (comma-separated), see 6.")
     a = ap.parse_args(argv)
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     with open("/proc/loadavg") as f:
@@ -207,13 +238,18 @@ def main(argv=None) -> int:
     mem = memory(scenes)
     say("plans")
     pl = plans(scenes)
+    tiles = [int(x) for x in a.tile_study.split(",") if x.strip()]
+    study = []
+    if tiles:
+        say("tile study")
+        study = tile_study(scenes, tiles)
     with open("/proc/loadavg") as f:
         load_after = f.read().split()[:3]
     d, s = b["default"], b["scene-aware"]
     bytes_ratio = b["bytes"]["scene-aware"] / b["bytes"]["default"]
     ratios = {m: s[m] / d[m] for m in ("wall_s", "cpu_s", "stage_total_s")}
     result = {"bake": b, "bytes_ratio": bytes_ratio, "bake_ratios": ratios, "frames": fr, "memory": mem,
-              "plans": pl, "load_average": {"before": load_before, "after": load_after}}
+              "plans": pl, "tile_study": study, "load_average": {"before": load_before, "after": load_after}}
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(result, indent=1, sort_keys=True))
@@ -262,6 +298,17 @@ def main(argv=None) -> int:
           f"{far['bytes_scene_aware']:,} of {far['bytes_now']:,}, bake ~{far['bake_seconds_saved_estimate']:.2f} s saved")
     print(f"far region, {pl['far_region_cameras']} random cameras with the scene-aware pack: "
           f"{pl['far_region_plan_misses']} plan misses")
+    if study:
+        print("\n| atlas of the far frame | covered area per view (mean of 16), object units^2 | "
+              "coverage_error vs default seeds 1, 11 (floor) | coverage_bias |")
+        print("|---|---|---|---|")
+        print(f"| default, 128 texels | {covered_area(OUT / 'full' / 'tower.lodpack'):.2f} | "
+              f"{fr['floor_mean']:.4f} (the floor) | {np.mean(fr['floor_coverage_bias']):+.4f} |")
+        print(f"| scene-aware, 40 texels resampled from 128 | {covered_area(OUT / 'aware' / 'tower.lodpack'):.2f} | "
+              f"{fr['aware_mean']:.4f} | {np.mean(fr['aware_coverage_bias']):+.4f} |")
+        for r in study:
+            print(f"| rendered at {r['tile']} texels | {r['covered_area']:.2f} | {r['coverage_error']:.4f} | "
+                  f"{r['coverage_bias']:+.4f} |")
     return 0
 
 

@@ -53,10 +53,11 @@ MARGIN_REL = 2.0 ** -16
 DEFAULT_TILE_PX = 128
 #: Tiles are a multiple of this many texels.
 TILE_STEP_PX = 8
-#: Texels per pixel of the largest on-screen imposter.  Stochastic alpha turns a texel's coverage
-#: (4 MSAA samples) into a pixel's; at one texel per pixel (24 px tiles for 16 px imposters) the
-#: far-tower frame of benchmarks/bench_plan.py was measurably off (4x4-block coverage error 0.209
-#: against a noise floor of 0.184, coverage +2 %); at two (40 px) it is at the floor, as 32-128 px are.
+#: Texels per pixel of the largest on-screen imposter: a margin over one texel a pixel (24 px tiles for
+#: 16 px imposters) for the detail a pixel's samples see inside a texel.  With the atlas resampled from
+#: a full-size render (bake/atlas.py) the 40 px tile keeps the far-tower frame of
+#: benchmarks/bench_plan.py at the noise floor; a chosen margin, not a measured optimum (24 px resampled
+#: tiles were not measured).
 TEXELS_PER_PX = 2
 
 
