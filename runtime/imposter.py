@@ -136,6 +136,9 @@ class Imposter:
             raise self._fail(f"alpha_bounds must be {n_views} boxes within the {tile}-texel tile")
         if depth_ref != "center_plane":
             raise self._fail(f"unknown depth_reference {depth_ref!r}")
+        rendered = e.get("rendered_tile", tile)  # format 1.3: a scene-aware tile resampled from a larger render
+        if type(rendered) is not int or not tile <= rendered <= 8192:
+            raise self._fail(f"rendered_tile must be an integer in [{tile}, 8192], not {rendered!r}")
         if not isinstance(blobs, Mapping) or not all(isinstance(blobs.get(k), str)
                                                      for k in ("albedo", "normal", "depth")):
             raise self._fail("blobs must name albedo, normal and depth")

@@ -138,3 +138,21 @@ def test_a_full_pack_has_no_misses_and_no_partial(tmp_path):
         warnings.simplefilter("error")
         sc.update(camera_at(3.0), LOD)
     assert sc.stats()["plan_misses"] == 0
+
+
+def test_an_imposter_entry_with_a_bad_rendered_tile_is_refused_in_one_line(tmp_path):
+    import json  # noqa: PLC0415
+
+    from packs import imposter_entry, make_pack, box_mesh  # noqa: PLC0415
+
+    from instlod.runtime.errors import PackFormatError  # noqa: PLC0415
+
+    for bad in (4, 8.0, "128", 10_000):
+        entry, arrays = imposter_entry((0.0, 0.5, 0.0), 0.9, np.full((8, 8), 255, np.uint8))
+        entry["rendered_tile"] = bad
+        p = make_pack(tmp_path / "r.lodpack", [box_mesh()], imposter=(entry, arrays))
+        with pytest.raises(PackFormatError, match=r"r.lodpack: imposter: rendered_tile must be an integer in "
+                                                  rf"\[8, 8192\], not {json.dumps(bad)}$".replace('"', "'")):
+            p.imposter
+    entry["rendered_tile"] = 128
+    assert make_pack(tmp_path / "ok.lodpack", [box_mesh()], imposter=(entry, arrays)).imposter.tile == 8
