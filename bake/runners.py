@@ -97,9 +97,10 @@ def _gib(n: int) -> str:
     return f"{n / (1 << 30):.3g} GiB" if n >= 1 << 30 else f"{n / (1 << 20):.0f} MiB"
 
 
-def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN, *,
+def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE_FN, plan: Any = None, *,
              limits: Limits | None = None, max_memory: int | None = None) -> dict:
-    """Bake ``src`` into the file ``partial``; never raises for a bad asset.
+    """Bake ``src`` into the file ``partial``; never raises for a bad asset.  ``plan``: a scene-aware
+    bake's :class:`~instlod.runtime.plan.PlanRequest` (passed to the bake as ``plan=``), or None.
 
     Returns {"status": "ok"|"failed", "seconds", "error", "traceback", "instlod", "toolchain",
     "warnings", "stage_seconds", "remember"}: ``warnings`` and ``stage_seconds`` from the bake's
@@ -112,7 +113,10 @@ def bake_job(src: str, partial: Path, settings: Any, bake_fn: str = DEFAULT_BAKE
                            "remember": False}
     try:
         fn = _resolve(bake_fn)
-        summary = fn(Path(src), Path(partial), settings, **({"limits": limits} if _takes_limits(fn) else {}))
+        kw = {"limits": limits} if _takes_limits(fn) else {}
+        if plan is not None:
+            kw["plan"] = plan
+        summary = fn(Path(src), Path(partial), settings, **kw)
         if isinstance(summary, dict):
             res["warnings"] = [one_line(w) for w in summary.get("warnings") or []]
             res["stage_seconds"] = {k: float(v) for k, v in (summary.get("seconds") or {}).items()}
@@ -140,7 +144,7 @@ def _child_entry(conn, job: dict) -> None:
     """Target of a local per-asset process: cap its memory, bake, send the result, exit."""
     try:
         _apply_memory_limit(job.get("max_memory"))
-        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"],
+        conn.send(bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"], job.get("plan"),
                            limits=job.get("limits"), max_memory=job.get("max_memory")))
     finally:
         conn.close()
@@ -152,7 +156,7 @@ def _child_main(argv: list[str]) -> int:
     with open(job_file, "rb") as f:
         job = pickle.load(f)  # written by our own task, in a private temporary folder
     _apply_memory_limit(job.get("max_memory"))
-    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"],
+    res = bake_job(job["src"], Path(job["partial"]), job["settings"], job["bake_fn"], job.get("plan"),
                    limits=job.get("limits"), max_memory=job.get("max_memory"))
     cache.write_atomic(Path(result_file), pickle.dumps(res))
     return 0
@@ -185,6 +189,7 @@ class Task:
     started: float = 0.0
     proc: Any = None
     conn: Any = None
+    plan: Any = None  # a scene-aware bake's PlanRequest
 
 
 def _mp_context():
@@ -213,7 +218,7 @@ def run_local(tasks: list[Task], settings: Any, *, jobs: int, bake_fn: str,
                 t = queue.pop()
                 recv, send = ctx.Pipe(duplex=False)
                 job = {"src": os.path.realpath(t.asset.src), "partial": str(t.partial), "settings": settings,
-                       "bake_fn": bake_fn, "limits": limits, "max_memory": max_memory}
+                       "bake_fn": bake_fn, "limits": limits, "max_memory": max_memory, "plan": t.plan}
                 t.proc = ctx.Process(target=_child_entry, args=(send, job), daemon=True,
                                      name=f"instlod-bake-{t.index}")
                 t.started = time.perf_counter()
@@ -326,7 +331,8 @@ def run_dask(tasks: list[Task], settings: Any, *, scheduler: str, bake_fn: str,
     try:
         for t in tasks:
             job = {"src": os.path.realpath(t.asset.src), "display": t.asset.display, "settings": settings,
-                   "bake_fn": bake_fn, "timeout_s": timeout_s or None, "limits": limits, "max_memory": max_memory}
+                   "bake_fn": bake_fn, "timeout_s": timeout_s or None, "limits": limits, "max_memory": max_memory,
+                   "plan": t.plan}
             t.started = time.perf_counter()
             # A unique key: two clients baking the same content must not share a task (paths differ).
             fut = client.submit(_dask_task, job, key=f"instlod-bake-{t.key.key[:12]}-{uuid.uuid4().hex[:12]}",

@@ -83,3 +83,15 @@ def printable(text: str, *, newlines: bool = False) -> str:
         else:
             out.append(ch)
     return "".join(out)
+class LevelNotHeldError(InstlodError, LookupError):
+    """The arrays of a level that a partial pack does not hold were asked for (the runtime never asks:
+    it draws the nearest level the pack holds instead, see ``docs/runtime.md``)."""
+
+
+class InstlodWarning(UserWarning):
+    """Root of the warnings instlod issues (the command prints each as one ``instlod: warning:`` line)."""
+
+
+class PlanMissWarning(InstlodWarning):
+    """A partial pack was asked for a level it does not hold (the camera left the region it was baked
+    for); said once per pack."""

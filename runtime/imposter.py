@@ -50,6 +50,9 @@ def _short(v: Any) -> str:
     """``repr(v)``, cut to 60 characters (a manifest value can be 4,000 digits long)."""
     text = repr(v)
     return text if len(text) <= 60 else text[:57] + "..."
+#: Texels the baker leaves empty (at least) between the bounding sphere's outline and the tile border
+#: (so a tile of T texels shows the sphere's diameter across T - 2 * MARGIN_TEXELS of them).
+MARGIN_TEXELS = 2
 
 
 def view_directions(elevations_deg, azimuths_deg) -> np.ndarray:
@@ -161,6 +164,9 @@ class Imposter:
         depth_ref = e.get("depth_reference", "center_plane")
         if depth_ref != "center_plane":
             raise self._fail(f"unknown depth_reference {_short(depth_ref)}")
+        rendered = e.get("rendered_tile", tile)  # format 1.3: a scene-aware tile resampled from a larger render
+        if type(rendered) is not int or not tile <= rendered <= MAX_TILE:
+            raise self._fail(f"rendered_tile must be an integer in [{tile}, {MAX_TILE}], not {_short(rendered)}")
         if not isinstance(blobs, Mapping) or not all(isinstance(blobs.get(k), str)
                                                      for k in ("albedo", "normal", "depth")):
             raise self._fail("blobs must name albedo, normal and depth")

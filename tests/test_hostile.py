@@ -597,7 +597,8 @@ class TestPacksAreCheckedWhenOpened:
         m["generator"] = "gen\rerase"
         text = mc.canonical(m).replace(b'"sphere_radius":0.9', b'"sphere_radius":1e999')
         assert b"1e999" in text
-        (w.inp / "odd.lodpack").write_bytes(mc.assemble(None, region, mbytes=text))
+        major, minor = (int(x) for x in m["version"].split("."))  # the header says what box_pack wrote
+        (w.inp / "odd.lodpack").write_bytes(mc.assemble(None, region, mbytes=text, major=major, minor=minor))
         r = w.run("info", "odd.lodpack", "--json")
         assert r.code == 0 and r.lines == []
         doc = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"{c} in --json"))
@@ -606,7 +607,7 @@ class TestPacksAreCheckedWhenOpened:
         assert "\x1b" not in r.stdout
         r = w.run("info", "odd.lodpack")
         assert r.code == 0 and "\x1b" not in r.stdout and "\r" not in r.stdout and "\u202e" not in r.stdout
-        assert ("odd.lodpack: instlod-pack 1.1, 0.01 MB, from \\x1b[2J\\x1b]0;owned\\x07cube\\u202e.obj "
+        assert (f"odd.lodpack: instlod-pack {major}.{minor}, 0.01 MB, from \\x1b[2J\\x1b]0;owned\\x07cube\\u202e.obj "
                 "(gen\\rerase)") in r.stdout
 
 
