@@ -2,10 +2,12 @@
 
     python benchmarks/fuzz_pack.py --seconds 60            # or --runs 100000
     python benchmarks/fuzz_pack.py --seconds 30 --save findings/
+    python benchmarks/fuzz_pack.py --seconds 60 --base meshopt   # only the format 1.3 base
 
 Each execution applies one random mutation (byte flips, truncation, header fields, manifest values /
 deletions / insertions / text edits re-checksummed, blob payloads re-checksummed: see
-``tests/corpus/make_corpus.py``), writes the file and calls ``exercise`` on it (open, every level's
+``tests/corpus/make_corpus.py``) to one of two base packs (``--base``: the raw/zlib pack, the same content
+with meshopt-encoded level arrays (format 1.3), or both in turn), writes the file and calls ``exercise`` on it (open, every level's
 arrays, groups, textures, info, imposter).  An outcome is "valid" or "rejected" (PackFormatError);
 anything else is a finding, grouped by exception type and the line that raised it.  Also reported:
 executions per second, the slowest execution and the peak resident memory (bounded time and memory).
@@ -40,6 +42,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--save", type=Path, default=None, help="write one file per distinct finding here")
     ap.add_argument("--no-imposter", action="store_true", help="do not exercise the imposter reader")
+    ap.add_argument("--base", choices=("raw", "meshopt", "both"), default="both",
+                    help="the pack mutated: raw/zlib blobs, meshopt streams (format 1.3), or both in turn [both]")
     args = ap.parse_args(argv)
 
     mc = _load_corpus_module()
@@ -50,13 +54,17 @@ def main(argv: list[str] | None = None) -> int:
     slowest = (0.0, "")
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     with tempfile.TemporaryDirectory(prefix="instlod-fuzz-") as tmp:
-        base = mc.base_pack(Path(tmp) / "base.lodpack")
+        bases = []
+        if args.base in ("raw", "both"):
+            bases.append(mc.base_pack(Path(tmp) / "base.lodpack"))
+        if args.base in ("meshopt", "both"):
+            bases.append(mc.base_pack_meshopt(Path(tmp) / "base13.lodpack"))
         path = Path(tmp) / "case.lodpack"
         t_end = time.perf_counter() + args.seconds
         n = 0
         t0 = time.perf_counter()
         while (args.runs is None or n < args.runs) and (args.runs is not None or time.perf_counter() < t_end):
-            kind, data = mc.mutate(base, rng)
+            kind, data = mc.mutate(bases[n % len(bases)], rng)
             path.write_bytes(data)
             t = time.perf_counter()
             try:
@@ -77,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         elapsed = time.perf_counter() - t0
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
-    print(f"executions: {n} in {elapsed:.1f} s ({n / elapsed:.0f}/s), seed {args.seed}")
+    print(f"executions: {n} in {elapsed:.1f} s ({n / elapsed:.0f}/s), seed {args.seed}, base {args.base}")
     print("outcomes:   " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
     print("mutations:  " + ", ".join(f"{k} {v}" for k, v in sorted(by_kind.items())))
     print(f"slowest:    {slowest[0] * 1000:.1f} ms ({slowest[1]}); peak RSS {rss1 / 1024:.0f} MiB "

@@ -39,8 +39,13 @@ import numpy as np
 from instlod.runtime.errors import PackFormatError, PackNotFoundError
 
 FORMAT_NAME = "instlod-pack"
-#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.
-FORMAT_VERSION = (1, 1)
+#: (major, minor) this module reads and writes.  1.0: levels and materials.  1.1: adds the optional
+#: imposter atlas.  1.2: an optional per-level ``coverage_loss``.  1.3: the ``meshopt`` blob encoding
+#: (:mod:`instlod.runtime.codec`).  Every 1.x file is read; the writer labels a file with the lowest
+#: version that describes it (1.3 when a blob is meshopt-encoded, else 1.1).
+FORMAT_VERSION = (1, 3)
+#: The first minor version with the ``meshopt`` encoding.
+MESHOPT_VERSION = (1, 3)
 MAGIC = b"LODPACK\x00"
 HEADER = struct.Struct("<8sHHIQ32s")  # magic, major, minor, flags, manifest length, manifest sha256
 ALIGN = 64
@@ -55,7 +60,7 @@ MAX_DIM = 1 << 31
 _NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
 _DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
            "<f8": np.float64, "<u2": np.uint16}
-_ENCODINGS = ("raw", "zlib")
+_ENCODINGS = ("raw", "zlib", "meshopt")
 
 
 def _finite(x: Any) -> bool:
@@ -111,9 +116,31 @@ def atomic_write(path: Path, chunks) -> None:
         raise
 
 
+#: ``write_pack``'s ``compress`` values: how a blob is stored.
+COMPRESSIONS = ("zlib", "meshopt", "meshopt_triangles")
+
+
+def _encode(name: str, arr: np.ndarray, how: Any) -> tuple[str, bytes, dict | None]:
+    """(encoding, stored bytes, meshopt entry or None) of one blob."""
+    if how is True:
+        how = "zlib"
+    if how in (None, False):
+        return "raw", arr.tobytes(), None
+    if how not in COMPRESSIONS:
+        raise ValueError(f"blob {name!r}: compress must be one of {', '.join(COMPRESSIONS)} or a bool, not {how!r}")
+    if how == "zlib":
+        return "zlib", zlib.compress(arr.tobytes(), 6), None
+    if arr.size == 0:  # nothing to encode: an empty array is stored as it is
+        return "raw", b"", None
+    from instlod.runtime import codec  # noqa: PLC0415 (meshoptimizer, only where streams are written)
+
+    data, entry = codec.encode_triangles(arr) if how == "meshopt_triangles" else codec.encode_vertices(arr)
+    return "meshopt", data, entry
+
+
 def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
-               arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, bool] | None = None,
-               version: tuple[int, int] = FORMAT_VERSION) -> None:
+               arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, Any] | None = None,
+               version: tuple[int, int] | None = None) -> None:
     """Write a pack atomically and deterministically.
 
     Parameters
@@ -122,7 +149,11 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
     manifest : JSON-serialisable dict (without ``format``, ``version`` and ``blobs``, which this adds).
       Blob names referenced from it must be keys of ``arrays``.
     arrays : blob name -> numpy array (C-contiguous copy made here, little endian).
-    compress : blob name -> True to store it zlib-compressed (level 6, deterministic).
+    compress : blob name -> how to store it: ``True`` or ``"zlib"`` zlib-compressed (level 6,
+      deterministic); ``"meshopt"`` a vertex array (n, k) in meshoptimizer's vertex codec, as exact
+      integers where its values allow (``docs/pack-format.md``); ``"meshopt_triangles"`` (m, 3) uint32
+      triangles in its index codec; absent or ``False``: raw.  Both meshopt encodings are lossless.
+    version : the format version written; default: 1.3 when a blob is meshopt-encoded, else 1.1.
     """
     compress = compress or {}
     blobs: dict[str, dict[str, Any]] = {}
@@ -134,15 +165,20 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
         arr = np.ascontiguousarray(arrays[name])
         code = _dtype_code(arr)
         arr = arr.astype(np.dtype(code), copy=False)
-        raw = arr.tobytes()
-        encoding = "zlib" if compress.get(name) else "raw"
-        data = zlib.compress(raw, 6) if encoding == "zlib" else raw
-        blobs[name] = {"offset": offset, "nbytes": len(data), "raw_nbytes": len(raw), "dtype": code,
+        encoding, data, mentry = _encode(name, arr, compress.get(name))
+        blobs[name] = {"offset": offset, "nbytes": len(data), "raw_nbytes": arr.nbytes, "dtype": code,
                        "shape": list(arr.shape), "encoding": encoding,
                        "sha256": hashlib.sha256(data).hexdigest()}
+        if mentry is not None:
+            blobs[name]["meshopt"] = mentry
         pad = (-len(data)) % ALIGN
         payloads.append(data + b"\x00" * pad)
         offset += len(data) + pad
+    if version is None:
+        version = MESHOPT_VERSION if any(b["encoding"] == "meshopt" for b in blobs.values()) else (1, 1)
+    elif version < MESHOPT_VERSION and any(b["encoding"] == "meshopt" for b in blobs.values()):
+        raise ValueError(f"the meshopt encoding needs format {MESHOPT_VERSION[0]}.{MESHOPT_VERSION[1]}, "
+                         f"not {version[0]}.{version[1]}")
     full = dict(manifest)
     full["format"] = FORMAT_NAME
     full["version"] = f"{version[0]}.{version[1]}"
@@ -172,6 +208,7 @@ class _BlobReader:
         self.file_size = file_size
         self.meta = blobs
         self._cache: dict[str, np.ndarray] = {}
+        self._fail = lambda problem: _fail(path, problem)
         self._lock = threading.Lock()
         self.bytes_read = 0
 
@@ -180,6 +217,16 @@ class _BlobReader:
 
     def is_loaded(self, name: str) -> bool:
         return name in self._cache
+
+    def check_declared(self, name: str, shape: tuple, dtype: str, what: str) -> None:
+        """Refuse blob ``name`` if the table declares another shape or dtype than ``what`` needs,
+        before anything is read or allocated."""
+        meta = self.meta.get(name)
+        if meta is None:
+            raise _fail(self.path, f"manifest refers to a missing blob {name!r}")
+        if tuple(meta["shape"]) != tuple(shape) or meta["dtype"] != dtype:
+            raise _fail(self.path, f"{what} must be {tuple(shape)} {np.dtype(dtype).name}, found "
+                                   f"{tuple(meta['shape'])} {np.dtype(meta['dtype']).name}")
 
     def get(self, name: str) -> np.ndarray:
         arr = self._cache.get(name)
@@ -205,6 +252,12 @@ class _BlobReader:
         self.bytes_read += len(data)
         if hashlib.sha256(data).hexdigest() != meta["sha256"]:
             raise _fail(self.path, f"blob {name!r} fails its checksum (corrupt file)")
+        if meta["encoding"] == "meshopt":
+            from instlod.runtime import codec  # noqa: PLC0415 (meshoptimizer, only for meshopt blobs)
+
+            arr = codec.decode(name, meta, data, self._fail)
+            arr.flags.writeable = False
+            return arr
         if meta["encoding"] == "zlib":
             try:
                 d = zlib.decompressobj()
@@ -222,7 +275,8 @@ class _BlobReader:
         return arr
 
 
-def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -> None:
+def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int,
+                      version: tuple[int, int] = FORMAT_VERSION) -> None:
     if not isinstance(blobs, dict):
         raise _fail(path, "manifest 'blobs' is not an object")
     if len(blobs) > MAX_BLOBS:
@@ -261,6 +315,13 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int) -
             raise _fail(path, f"blob {name!r}: raw blob with nbytes != raw_nbytes")
         if data_start + offset + nbytes > file_size:
             raise _fail(path, f"blob {name!r} lies beyond the end of the file (truncated?)")
+        if encoding == "meshopt":
+            if tuple(version) < MESHOPT_VERSION:
+                raise _fail(path, f"blob {name!r}: the meshopt encoding needs format 1.3, the pack is "
+                                  f"{version[0]}.{version[1]}")
+            from instlod.runtime import codec  # noqa: PLC0415 (numpy only until a stream is decoded)
+
+            codec.check_entry(name, m, lambda problem: _fail(path, problem))
 
 
 def _read_manifest(path: Path) -> tuple[dict, int, int, tuple[int, int]]:
@@ -381,6 +442,12 @@ class Level:
         r = self._pack._reader
         path = self._pack.path
         arrays = self._entry["arrays"]
+        # the declared shapes first: nothing is read or decoded for a level whose table disagrees
+        r.check_declared(arrays["positions"], (self.vertices, 3), "<f4", f"level {self.index}: positions")
+        r.check_declared(arrays["indices"], (self.triangles, 3), "<u4", f"level {self.index}: indices")
+        for key, width in (("normals", 3), ("uvs", 2)):
+            if arrays.get(key) is not None:
+                r.check_declared(arrays[key], (self.vertices, width), "<f4", f"level {self.index}: {key}")
         pos = r.get(arrays["positions"])
         idx = r.get(arrays["indices"])
         if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] != self.vertices:
@@ -600,7 +667,7 @@ def load_pack(path: str | os.PathLike) -> Pack:
     """
     path = Path(path)
     manifest, data_start, size, version = _read_manifest(path)
-    _check_blob_table(path, manifest.get("blobs"), data_start, size)
+    _check_blob_table(path, manifest.get("blobs"), data_start, size, version)
     try:
         _check_manifest(path, manifest)
         return Pack(path, manifest, data_start, size, version)

@@ -109,6 +109,54 @@ def test_the_writer_golden_reads_back_every_array_and_field():
     assert pack.source["name"] == "t\u00e9tra\u00e8dre.obj" and pack.imposter is None
 
 
+def test_the_writer_writes_the_golden_v1_3_bytes_today(tmp_path):
+    manifest, arrays, compress = mg.writer13_content()
+    write_pack(tmp_path / "w.lodpack", manifest, arrays, compress=compress)
+    data = (tmp_path / "w.lodpack").read_bytes()
+    assert data == (GOLDEN / "v1.3-writer.lodpack").read_bytes()
+    assert hashlib.sha256(data).hexdigest() == "909780aa0f735fa4f1f5906cffd86643edf139916ac0b23de977df1c3ffd889e"
+
+
+def test_the_v1_3_writer_golden_holds_meshopt_streams_as_documented():
+    import zlib  # noqa: PLC0415
+
+    data = (GOLDEN / "v1.3-writer.lodpack").read_bytes()
+    assert int.from_bytes(data[10:12], "little") == 3
+    mlen = int.from_bytes(data[16:24], "little")
+    manifest = json.loads(data[56:56 + mlen])
+    assert manifest["version"] == "1.3"
+    start = 56 + mlen + (-(56 + mlen)) % ALIGN
+    _, arrays, compress = mg.writer13_content()
+    for name, b in manifest["blobs"].items():
+        want = {True: "zlib", None: "raw", "meshopt": "meshopt", "meshopt_triangles": "meshopt"}[compress.get(name)]
+        assert b["encoding"] == want, name
+        if want != "meshopt":
+            continue
+        m = b["meshopt"]
+        stream = zlib.decompress(data[start + b["offset"]:start + b["offset"] + b["nbytes"]])
+        assert len(stream) == m["stream_nbytes"] and b["raw_nbytes"] == arrays[name].nbytes
+        if compress[name] == "meshopt_triangles":  # index codec, version 1
+            assert stream[0] == 0xE1 and (m["stream"], m["stride"], m["count"]) == ("index", 4, arrays[name].size)
+        else:  # vertex codec, version 0
+            assert stream[0] == 0xA0 and m["stream"] == "vertex" and m["count"] == arrays[name].shape[0]
+    q = manifest["blobs"]["levels/0/positions"]["meshopt"]["quantized"]
+    assert q == {"dtype": "<u1", "components": 4, "step": [1.0, 1.0, 1.0], "offset": [0.0, 0.0, 0.0]}
+    assert manifest["blobs"]["extra/f8"]["meshopt"]["quantized"] is None  # float64: stored as it is
+
+
+def test_the_v1_3_writer_golden_reads_back_every_array():
+    pack = load_pack(GOLDEN / "v1.3-writer.lodpack")
+    _, arrays, _ = mg.writer13_content()
+    for name, a in arrays.items():
+        got = pack.blob(name)
+        if name.endswith("/indices"):  # the index codec may rotate a triangle, never reorder or flip it
+            assert got.shape == a.shape and all(
+                any((row == np.roll(want, k)).all() for k in range(3)) for row, want in zip(got, a))
+        else:
+            assert got.dtype == a.dtype
+            np.testing.assert_array_equal(got.view(np.uint8), np.ascontiguousarray(a).view(np.uint8))
+
+
 # ----------------------------------------------------------------------------------------------
 # The golden bake
 # ----------------------------------------------------------------------------------------------

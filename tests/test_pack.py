@@ -38,7 +38,7 @@ def test_round_trip_arrays_equal_what_was_written(tmp_path):
         np.testing.assert_array_equal(lv.indices, arrays[f"levels/{i}/indices"])
         assert lv.positions.dtype == np.float32 and lv.indices.dtype == np.uint32
     assert pack.levels[1].error_max == 0.5 and pack.levels[1].error_rms == pytest.approx(0.1)
-    assert pack.version == FORMAT_VERSION
+    assert pack.version == (1, 1)  # raw and zlib blobs only: the lowest version that describes them
 
 
 def test_same_content_gives_identical_bytes(tmp_path):
@@ -53,7 +53,7 @@ def test_blobs_are_aligned_and_manifest_is_canonical(tmp_path):
     write_pack(tmp_path / "a.lodpack", m, arrays)
     data = (tmp_path / "a.lodpack").read_bytes()
     magic, major, minor, flags, mlen, digest = HEADER.unpack_from(data)
-    assert magic == MAGIC and (major, minor) == FORMAT_VERSION and flags == 0
+    assert magic == MAGIC and (major, minor) == (1, 1) and flags == 0
     manifest = json.loads(data[HEADER.size:HEADER.size + mlen])
     assert hashlib.sha256(data[HEADER.size:HEADER.size + mlen]).digest() == digest
     start = HEADER.size + mlen + (-(HEADER.size + mlen)) % ALIGN
@@ -76,14 +76,17 @@ def test_opening_reads_no_arrays_and_levels_load_on_first_use(tmp_path):
 def test_newer_major_version_is_refused(tmp_path):
     m, arrays = _manifest()
     write_pack(tmp_path / "v2.lodpack", m, arrays, version=(FORMAT_VERSION[0] + 1, 0))
-    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.1\); upgrade instlod"):
+    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.3\); upgrade instlod"):
         load_pack(tmp_path / "v2.lodpack")
 
 
-def test_older_minor_version_is_read(tmp_path):
+@pytest.mark.parametrize("minor", [0, 1, 2, 3])
+def test_every_minor_version_up_to_1_3_is_read(tmp_path, minor):
     m, arrays = _manifest()
-    write_pack(tmp_path / "v10.lodpack", m, arrays, version=(1, 0))
-    assert load_pack(tmp_path / "v10.lodpack").version == (1, 0)
+    write_pack(tmp_path / f"v1{minor}.lodpack", m, arrays, version=(1, minor))
+    pack = load_pack(tmp_path / f"v1{minor}.lodpack")
+    assert pack.version == (1, minor) and FORMAT_VERSION == (1, 3)
+    np.testing.assert_array_equal(pack.levels[0].positions, arrays["levels/0/positions"])
 
 
 def test_flipped_byte_in_a_blob_fails_its_checksum_on_use(tmp_path):

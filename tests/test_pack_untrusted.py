@@ -131,17 +131,47 @@ def test_zlib_bomb_is_refused_without_inflating_it(tmp_path):
     assert pack.loaded_bytes == 0
 
 
+def test_meshopt_base_pack_opens_and_its_arrays_equal_the_raw_ones(tmp_path):
+    mc.base_pack(tmp_path / "a.lodpack")
+    mc.base_pack_meshopt(tmp_path / "b.lodpack")
+    raw, enc = load_pack(tmp_path / "a.lodpack"), load_pack(tmp_path / "b.lodpack")
+    assert enc.version == (1, 3) and mc.exercise(tmp_path / "b.lodpack") == "valid"
+    assert {b["encoding"] for n, b in enc.manifest["blobs"].items() if n.startswith("levels/")} == {"meshopt"}
+    for a, b in zip(raw.levels, enc.levels):
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.uvs if a.uvs is not None else [], b.uvs if b.uvs is not None else [])
+
+
 @pytest.fixture(scope="module")
 def fuzz_base(tmp_path_factory) -> tuple[Path, bytes]:
     folder = tmp_path_factory.mktemp("fuzz")
     return folder, mc.base_pack(folder / "base.lodpack")
 
 
+@pytest.fixture(scope="module")
+def fuzz_base_meshopt(tmp_path_factory) -> tuple[Path, bytes]:
+    folder = tmp_path_factory.mktemp("fuzz13")
+    return folder, mc.base_pack_meshopt(folder / "base.lodpack")
+
+
 @settings(max_examples=300, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.too_slow])
 @given(kind=st.sampled_from(mc.MUTATIONS), rng=st.randoms(use_true_random=False))
 def test_fuzzed_pack_is_valid_or_a_pack_format_error(fuzz_base, kind, rng):
-    folder, base = fuzz_base
+    _fuzz_one(fuzz_base, kind, rng)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(kind=st.sampled_from(mc.MUTATIONS), rng=st.randoms(use_true_random=False))
+def test_fuzzed_meshopt_pack_is_valid_or_a_pack_format_error(fuzz_base_meshopt, kind, rng):
+    """The same mutations of a format 1.3 pack whose level arrays are meshopt streams; blob
+    mutations change the streams inside their zlib layer (``make_corpus._mutate_meshopt``)."""
+    _fuzz_one(fuzz_base_meshopt, kind, rng)
+
+
+def _fuzz_one(base_case, kind, rng):
+    folder, base = base_case
     _, data = mc.mutate(base, rng, kind)
     path = folder / "case.lodpack"
     path.write_bytes(data)

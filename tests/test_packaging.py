@@ -46,6 +46,28 @@ def test_each_part_imports_only_what_its_direction_allows():
     assert not bad, bad
 
 
+#: The third-party modules the runtime may import (its declared dependencies; docs/architecture.md).
+RUNTIME_LIBRARIES = {"numpy", "embreex", "OpenImageIO", "meshoptimizer"}
+
+
+def test_the_runtime_imports_only_its_declared_dependencies():
+    bad = []
+    for path in sorted((ROOT / "runtime").rglob("*.py")):
+        for mod in imported_modules(path):
+            top = mod.split(".")[0]
+            if top not in sys.stdlib_module_names and top != "instlod" and top not in RUNTIME_LIBRARIES:
+                bad.append(f"{path.relative_to(ROOT)} imports {mod}")
+    assert not bad, bad
+
+
+def test_the_runtime_dependencies_are_declared_in_pyproject():
+    import tomllib  # noqa: PLC0415
+
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    names = {d.split(">")[0].split("=")[0].split("<")[0].strip().lower() for d in deps}
+    assert {"numpy", "embreex", "openimageio", "meshoptimizer"} <= names
+
+
 def test_importing_the_runtime_imports_no_bake_side_library():
     mods = sorted(p.stem for p in (ROOT / "runtime").glob("*.py") if p.stem != "__init__")
     code = ("import sys, importlib\n"

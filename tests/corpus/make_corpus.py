@@ -5,7 +5,8 @@ Run ``python tests/corpus/make_corpus.py`` to (re)write ``tests/corpus/*.lodpack
 The output is deterministic: the test suite regenerates it in a temporary folder and compares bytes.
 
 Every defect starts from :func:`base_pack` (a valid two-level pack with normals, UVs and a zlib texture)
-and changes one thing.  Defects in the manifest or a blob are re-checksummed (:func:`assemble`) so the
+or, for the defects of the format 1.3 ``meshopt`` encoding (``MESHOPT_DEFECTS``), from
+:func:`base_pack_meshopt` (the same content with every level array meshopt-encoded), and changes one thing.  Defects in the manifest or a blob are re-checksummed (:func:`assemble`) so the
 reader's deeper validation, not the checksum, has to catch them.
 
 ``when`` is ``open`` (``load_pack`` must raise) or ``use`` (it may open; reading the arrays must raise).
@@ -75,6 +76,17 @@ def base_pack(path: Path) -> bytes:
     return Path(path).read_bytes()
 
 
+def base_pack_meshopt(path: Path) -> bytes:
+    """Write the base pack with every level array meshopt-encoded (format 1.3: positions and UVs as
+    exact integers, normals as floats, indices in the index codec); return its bytes."""
+    manifest, arrays, compress = base_pack_arrays()
+    for name in arrays:
+        if name.startswith("levels/"):
+            compress[name] = "meshopt_triangles" if name.endswith("/indices") else "meshopt"
+    write_pack(path, manifest, arrays, compress=compress)
+    return Path(path).read_bytes()
+
+
 def split(data: bytes) -> tuple[tuple, dict, bytes]:
     """(header fields, manifest, blob region) of a valid pack's bytes."""
     fields = HEADER.unpack_from(data, 0)
@@ -121,10 +133,10 @@ def put_blob(manifest: dict, region: bytes, name: str, data: bytes, **fields) ->
 def _edit(fn: Callable[[dict], None]) -> Callable[[bytes], bytes]:
     """A manifest edit, re-checksummed."""
     def build(base: bytes) -> bytes:
-        _, m, region = split(base)
+        fields, m, region = split(base)
         m = copy.deepcopy(m)
         fn(m)
-        return assemble(m, region)
+        return assemble(m, region, minor=fields[2])  # the base's own version
     return build
 
 
@@ -356,6 +368,163 @@ DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
 
 
 # ----------------------------------------------------------------------------------------------
+# Defects of the meshopt encoding (format 1.3): built from base_pack_meshopt
+# ----------------------------------------------------------------------------------------------
+
+def _stream(region: bytes, entry: dict) -> bytes:
+    """The meshopt stream of a blob (its stored bytes inflated)."""
+    return zlib.decompress(region[entry["offset"]:entry["offset"] + entry["nbytes"]])
+
+
+def _put_stream(m: dict, region: bytes, name: str, stream: bytes, **meshopt) -> bytes:
+    """Store ``stream`` (deflated) as meshopt blob ``name``; ``stream_nbytes`` set to match unless
+    given in ``meshopt``, whose other keys override the entry's."""
+    entry = dict(m["blobs"][name]["meshopt"], stream_nbytes=len(stream))
+    entry.update(meshopt)
+    return put_blob(m, region, name, zlib.compress(stream, 6), encoding="meshopt",
+                    raw_nbytes=m["blobs"][name]["raw_nbytes"], meshopt=entry)
+
+
+def _m_stream(name: str, make: Callable[[bytes], bytes], **meshopt) -> Callable[[bytes], bytes]:
+    """Replace a meshopt blob's stream by ``make(stream)`` (re-deflated, re-checksummed)."""
+    def build(base: bytes) -> bytes:
+        fields, m, region = split(base)
+        m = copy.deepcopy(m)
+        region = _put_stream(m, region, name, make(_stream(region, m["blobs"][name])), **meshopt)
+        return assemble(m, region, minor=fields[2])
+    return build
+
+
+def _m_encode(name: str, make: Callable[[], tuple[bytes, dict]]) -> Callable[[bytes], bytes]:
+    """Replace a meshopt blob by a valid stream of other content: ``make() -> (stream, entry fields)``."""
+    def build(base: bytes) -> bytes:
+        header, m, region = split(base)
+        m = copy.deepcopy(m)
+        stream, fields = make()
+        region = _put_stream(m, region, name, stream, **fields)
+        return assemble(m, region, minor=header[2])
+    return build
+
+
+def _m_entry(name: str, **fields) -> Callable[[dict], None]:
+    def fn(m: dict) -> None:
+        m["blobs"][name]["meshopt"].update(fields)
+    return fn
+
+
+def _m_quantized(name: str, **fields) -> Callable[[dict], None]:
+    def fn(m: dict) -> None:
+        m["blobs"][name]["meshopt"]["quantized"].update(fields)
+    return fn
+
+
+def _encoded_indices() -> tuple[bytes, dict]:
+    import meshoptimizer
+
+    idx = base_pack_arrays()[1]["levels/0/indices"]
+    idx = np.where(idx == 7, 8, idx).astype(np.uint32).reshape(-1)
+    return meshoptimizer.encode_index_buffer(idx, idx.size, 9), {}
+
+
+def _encoded_padding() -> tuple[bytes, dict]:
+    """The cube's quantized positions with a nonzero fourth (padding) component."""
+    import meshoptimizer
+
+    cube = base_pack_arrays()[1]["levels/0/positions"]
+    q = np.zeros((8, 4), np.uint8)
+    q[:, :3] = (cube + 1) / 2
+    q[:, 3] = 1
+    meshoptimizer.encode_vertex_version(0)
+    return meshoptimizer.encode_vertex_buffer(q, 8, 4), {}
+
+
+def _in_v1_1(base: bytes) -> bytes:
+    _, m, region = split(base)
+    m["version"] = "1.1"
+    return assemble(m, region, minor=1)
+
+
+def _offset_infinite(base: bytes) -> bytes:
+    _, m, region = split(base)
+    text = canonical(m).replace(b'"offset":[-1.0,-1.0,-1.0]', b'"offset":[1e999,-1.0,-1.0]', 1)
+    return assemble(None, region, mbytes=text, minor=3)
+
+
+_POS, _IDX = "levels/0/positions", "levels/0/indices"
+
+MESHOPT_DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
+    # the table (caught when the pack is opened, before any stream is read)
+    "meshopt_in_v1_1_pack": ("open", "the meshopt encoding needs format 1.3, the pack is 1.1", _in_v1_1),
+    "meshopt_entry_missing": ("open", "meshopt entry is missing", _edit(lambda m: m["blobs"][_POS].pop("meshopt"))),
+    "meshopt_unknown_stream": ("open", "stream must be 'vertex' or 'index', not 'strip'",
+                               _edit(_m_entry(_POS, stream="strip"))),
+    "meshopt_count_float": ("open", "meshopt count must be a non-negative integer",
+                            _edit(_m_entry(_POS, count=8.0))),
+    "meshopt_stride_not_multiple_of_4": ("open", "stride must be 4 to 256 bytes in multiples of 4, not 6",
+                                         _edit(_m_entry(_POS, stride=6))),
+    "meshopt_count_disagrees_with_shape": ("open", "vertex stream of 9 vertices does not match shape [8, 3]",
+                                           _edit(_m_entry(_POS, count=9))),
+    "meshopt_decodes_over_limit": ("open", "stream decodes to 2147483648 bytes (limit 1073741824)",
+                                   _edit(lambda m: (m["blobs"][_POS].update(shape=[1 << 28, 3], raw_nbytes=12 << 28),
+                                                    m["blobs"][_POS]["meshopt"].update(count=1 << 28, stride=8)))),
+    "meshopt_stream_too_short_for_count": ("open", "cannot hold 50331648 elements of 4 bytes",
+                                           _edit(lambda m: (m["blobs"][_IDX].update(shape=[1 << 24, 3], raw_nbytes=12 << 24),
+                                                            m["blobs"][_IDX]["meshopt"].update(count=3 << 24)))),
+    "meshopt_stream_over_bound": ("open", "stream of 1000000000 bytes cannot hold 8 elements",
+                                  _edit(_m_entry(_POS, stream_nbytes=10 ** 9))),
+    "meshopt_index_not_triangles": ("open", "index stream of 35 indices does not fill shape",
+                                    _edit(lambda m: (m["blobs"][_IDX].update(shape=[35], raw_nbytes=140),
+                                                     m["blobs"][_IDX]["meshopt"].update(count=35)))),
+    "meshopt_index_quantized": ("open", "index stream must decode to uint32",
+                                _edit(_m_entry(_IDX, quantized={"dtype": "<u1"}))),
+    "meshopt_quantized_not_float32": ("open", "quantized stream must decode to float32, not <f8",
+                                      _edit(lambda m: m["blobs"][_POS].update(dtype="<f8", raw_nbytes=192))),
+    "meshopt_quantized_dtype_unknown": ("open", "quantized dtype must be one of <u1, <u2, <u4, not '<f4'",
+                                        _edit(_m_quantized(_POS, dtype="<f4"))),
+    "meshopt_components_disagree": ("open", "3 components of <u1 are not 4 bytes for 3 values",
+                                    _edit(_m_quantized(_POS, components=3))),
+    "meshopt_step_not_power_of_two": ("open", "quantized steps must be positive powers of two",
+                                      _edit(_m_quantized(_POS, step=[3.0, 2.0, 2.0]))),
+    "meshopt_offset_infinite": ("open", "quantized offsets must be finite numbers", _offset_infinite),
+    # the stream (caught when the level is used)
+    "meshopt_level_shape_disagrees": ("use", "level 0: positions must be (8, 3) float32, found (9, 3) float32",
+                                      _edit(lambda m: (m["blobs"][_POS].update(shape=[9, 3], raw_nbytes=108),
+                                                       m["blobs"][_POS]["meshopt"].update(count=9)))),
+    "meshopt_not_a_stream": ("use", "is not a meshopt vertex stream (first byte 0x00)",
+                             _m_stream(_POS, lambda s: b"\x00" + s[1:])),
+    "meshopt_stream_version_newer": ("use", "meshopt vertex stream version 5 is newer than this reader",
+                                     _m_stream(_POS, lambda s: b"\xa5" + s[1:])),
+    "meshopt_index_stream_version_newer": ("use", "meshopt index stream version 2 is newer than this reader",
+                                           _m_stream(_IDX, lambda s: b"\xe2" + s[1:])),
+    "meshopt_stream_corrupt": ("use", "meshopt stream does not decode",
+                               _m_stream(_POS, lambda s: s[:1] + b"\x07" * (len(s) - 1))),
+    "meshopt_indices_out_of_range": ("use", "index 8 out of range for 8 vertices", _m_encode(_IDX, _encoded_indices)),
+    "meshopt_padding_not_zero": ("use", "meshopt padding components are not zero", _m_encode(_POS, _encoded_padding)),
+    "meshopt_dequantized_infinite": ("use", "positions are not all finite",
+                                     _edit(_m_quantized(_POS, step=[2.0 ** 127] * 3, offset=[3e38, 0.0, 0.0]))),
+}
+
+
+def _fix_stream_nbytes(builder: Callable[[bytes], bytes], name: str, delta: int) -> Callable[[bytes], bytes]:
+    """``builder`` whose blob ``name`` declares ``delta`` more stream bytes than it has (a length lie)."""
+    def build(base: bytes) -> bytes:
+        fields, m, region = split(builder(base))
+        m["blobs"][name]["meshopt"]["stream_nbytes"] += delta
+        return assemble(m, region, minor=fields[2])
+    return build
+
+
+# length lies in both directions (the stream one byte shorter than declared, or 8 bytes longer), and a
+# stream cut short with its length told truthfully
+MESHOPT_DEFECTS["meshopt_stream_truncated"] = (
+    "use", "does not decompress", _fix_stream_nbytes(_m_stream(_IDX, lambda s: s[:-1]), _IDX, 1))
+MESHOPT_DEFECTS["meshopt_zlib_length_lies"] = (
+    "use", "does not decompress", _fix_stream_nbytes(_m_stream(_POS, lambda s: s + b"\x00" * 8), _POS, -8))
+MESHOPT_DEFECTS["meshopt_stream_cut_short"] = (
+    "use", "meshopt stream does not decode", _m_stream(_IDX, lambda s: s[:-1]))
+
+
+# ----------------------------------------------------------------------------------------------
 # Mutations for the fuzzers (tests/test_pack_untrusted.py, benchmarks/fuzz_pack.py)
 # ----------------------------------------------------------------------------------------------
 
@@ -465,6 +634,8 @@ def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
         name = rng.choice(sorted(m["blobs"]))
         e = m["blobs"][name]
         raw = bytearray(region[e["offset"]:e["offset"] + e["nbytes"]])
+        if e["encoding"] == "meshopt":
+            return kind, assemble(m, _mutate_meshopt(m, region, name, bytes(raw), rng), minor=fields[2])
         if e["encoding"] == "zlib" and rng.random() < 0.5:
             raw = bytearray(zlib.decompress(bytes(raw)))
             e = dict(e, encoding="raw")
@@ -495,6 +666,49 @@ def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
         region = put_blob(m, region, name, data, **fields_)
         return kind, assemble(m, region)
     raise ValueError(f"unknown mutation {kind!r}")
+
+
+def _mutate_meshopt(m: dict, region: bytes, name: str, stored: bytes, rng) -> bytes:
+    """A meshopt blob's payload mutated (re-deflated and re-checksummed, so the stream checks run):
+    stream bytes changed, the stream cut or extended, the stored bytes themselves changed, or a valid
+    stream of hostile values (NaN, huge, out-of-range indices).  Returns the new region."""
+    e = m["blobs"][name]
+    op = rng.randrange(4)
+    if op == 3:  # the deflated bytes themselves
+        data = bytearray(stored)
+        for _ in range(rng.randint(1, 4)):
+            if data:
+                data[rng.randrange(len(data))] = rng.randrange(256)
+        return put_blob(m, region, name, bytes(data), encoding="meshopt", raw_nbytes=e["raw_nbytes"],
+                        meshopt=e["meshopt"])
+    if op == 2:  # a valid stream of hostile values
+        from instlod.runtime import codec
+
+        shape = e["shape"]
+        vals = rng.choice([[np.nan], [np.inf], [1e30], [-1.0], [8.0], [2.0 ** 31], [2.0 ** 32 - 1]])
+        with np.errstate(all="ignore"):
+            arr = np.resize(np.array(vals, np.float64), int(np.prod(shape))).astype(np.dtype(e["dtype"]))
+        try:
+            if e["meshopt"]["stream"] == "index":
+                data, entry = codec.encode_triangles(arr.reshape(-1, 3))
+            else:
+                data, entry = codec.encode_vertices(arr.reshape(shape))
+        except ValueError:
+            return region
+        return put_blob(m, region, name, data, encoding="meshopt", raw_nbytes=e["raw_nbytes"], meshopt=entry)
+    try:
+        stream = bytearray(zlib.decompress(stored))
+    except zlib.error:
+        return region
+    if op == 0 and stream:
+        for _ in range(rng.randint(1, 6)):
+            stream[rng.randrange(len(stream))] = rng.randrange(256)
+    elif op == 1:
+        stream = stream[:rng.randrange(len(stream) + 1)] if rng.random() < 0.5 else \
+            stream + bytes(rng.randrange(256) for _ in range(rng.choice([1, 4, 16])))
+    told = len(stream) if rng.random() < 0.8 else e["meshopt"]["stream_nbytes"]
+    return put_blob(m, region, name, zlib.compress(bytes(stream), 6), encoding="meshopt",
+                    raw_nbytes=e["raw_nbytes"], meshopt=dict(e["meshopt"], stream_nbytes=told))
 
 
 MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob"]
@@ -536,12 +750,15 @@ def exercise(path: Path, *, imposter: bool = True) -> str:
 
 
 def build_all() -> dict[str, tuple[str, str, bytes]]:
-    """name -> (when, expected substring, bytes), from a base pack written to a temporary file."""
+    """name -> (when, expected substring, bytes), from the base packs written to a temporary folder."""
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         base = base_pack(Path(tmp) / "base.lodpack")
-    return {name: (when, expect, build(base)) for name, (when, expect, build) in DEFECTS.items()}
+        base13 = base_pack_meshopt(Path(tmp) / "base13.lodpack")
+    out = {name: (when, expect, build(base)) for name, (when, expect, build) in DEFECTS.items()}
+    out.update({name: (when, expect, build(base13)) for name, (when, expect, build) in MESHOPT_DEFECTS.items()})
+    return out
 
 
 def write_corpus(folder: Path) -> None:
@@ -555,4 +772,4 @@ def write_corpus(folder: Path) -> None:
 
 if __name__ == "__main__":
     write_corpus(Path(sys.argv[1]) if len(sys.argv) > 1 else HERE)
-    print(f"wrote {len(DEFECTS)} files to {sys.argv[1] if len(sys.argv) > 1 else HERE}")
+    print(f"wrote {len(DEFECTS) + len(MESHOPT_DEFECTS)} files to {sys.argv[1] if len(sys.argv) > 1 else HERE}")

@@ -1,7 +1,11 @@
 """Write the golden pack of each released format version (run once per version; keep the files).
 
-    python tests/golden/make_golden.py            # both
-    python tests/golden/make_golden.py writer     # only v1.1-writer.lodpack
+    python tests/golden/make_golden.py                # the current version's: v1.3-box, v1.3-writer
+    python tests/golden/make_golden.py writer13       # only v1.3-writer.lodpack
+
+The version 1.1 files (``box``, ``writer``) were written by instlod 0.2.0 and are kept as they are:
+today's bake writes 1.3 (and records settings 0.2.0 did not have), so ``box`` would not give the same
+bytes again; ``writer`` still does (the test checks it).
 
 v1.1-box.lodpack: a 12-triangle box baked with an 16-texel imposter; the test reads it with today's
 reader and checks every field, so a reader change that breaks version 1.1 files fails the tests.
@@ -10,6 +14,13 @@ v1.1-writer.lodpack: :func:`writer_content` written by ``write_pack`` (no bake):
 and zlib blobs of 1 to 4 dimensions, a non-ASCII name.  The test writes the same content again and
 compares bytes, so any change of what the writer puts in a file (header, canonical JSON, alignment,
 blob order, compression) fails the tests; a deliberate one is a new format version.
+
+v1.3-box.lodpack: the same box baked by today's bake (default ``geometry="quantized"``: every level
+array in the meshopt encoding of format 1.3), read field by field.
+
+v1.3-writer.lodpack: :func:`writer13_content`, the writer content with its level arrays meshopt-encoded
+(positions and UVs as exact integers, normals as floats, indices in the index codec) and a float64
+array as a float vertex stream; written again and compared byte for byte.
 """
 import sys
 from pathlib import Path
@@ -54,6 +65,40 @@ def writer_content():
     return manifest, arrays, compress
 
 
+def writer13_content():
+    """(manifest, arrays, compress) of the format 1.3 writer golden: :func:`writer_content` with the
+    level arrays and ``extra/f8`` meshopt-encoded."""
+    manifest, arrays, compress = writer_content()
+    compress = dict(compress)
+    for name in arrays:
+        if name.startswith("levels/"):
+            compress[name] = "meshopt_triangles" if name.endswith("/indices") else "meshopt"
+    compress["extra/f8"] = "meshopt"
+    return manifest, arrays, compress
+
+
+def write_writer13_golden(path: Path) -> None:
+    sys.path.insert(0, str(HERE.parent))
+    from instlod.runtime.pack import write_pack
+
+    manifest, arrays, compress = writer13_content()
+    write_pack(path, manifest, arrays, compress=compress)
+
+
+def write_box13_golden(path: Path) -> None:
+    sys.path.insert(0, str(HERE.parent))
+    from meshes import box, write_obj
+
+    from instlod.bake.pipeline import BakeSettings, bake_file
+
+    v, f = box((0, 0, 0), (1, 2, 1))
+    src = write_obj(HERE / "box.obj", v, f)
+    try:
+        bake_file(src, path, BakeSettings(imposter_tile_px=16, hausdorff_samples=1000))
+    finally:
+        src.unlink()
+
+
 def write_writer_golden(path: Path) -> None:
     sys.path.insert(0, str(HERE.parent))
     from instlod.runtime.pack import write_pack
@@ -76,12 +121,16 @@ def write_box_golden(path: Path) -> None:
         src.unlink()
 
 
-def main(which=("box", "writer")):
+def main(which=("box13", "writer13")):
     if "box" in which:
         write_box_golden(HERE / "v1.1-box.lodpack")
     if "writer" in which:
         write_writer_golden(HERE / "v1.1-writer.lodpack")
+    if "box13" in which:
+        write_box13_golden(HERE / "v1.3-box.lodpack")
+    if "writer13" in which:
+        write_writer13_golden(HERE / "v1.3-writer.lodpack")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ("box", "writer"))
+    main(sys.argv[1:] or ("box13", "writer13"))

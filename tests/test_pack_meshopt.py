@@ -1,0 +1,184 @@
+"""The meshopt blob encoding of pack format 1.3 (runtime/codec.py): exact, as small as its grid allows,
+and checked before anything is allocated.  The hostile files are in tests/corpus (``meshopt_*``)."""
+from __future__ import annotations
+
+import ctypes
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from instlod.runtime import PackFormatError, load_pack
+from instlod.runtime import codec
+from instlod.runtime.pack import write_pack
+
+
+def _bits(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a).view(np.uint8)
+
+
+def _pack(path, positions, indices, *, normals=None, how="meshopt", version=None):
+    arrays = {"levels/0/positions": positions, "levels/0/indices": indices}
+    names = {"positions": "levels/0/positions", "indices": "levels/0/indices"}
+    if normals is not None:
+        arrays["levels/0/normals"] = normals
+        names["normals"] = "levels/0/normals"
+    m = {"bounds": {"center": [0, 0, 0], "radius": 1.0, "min": [-1, -1, -1], "max": [1, 1, 1]},
+         "materials": [{"name": "m", "base_color_factor": [1, 1, 1, 1], "alpha_mode": "OPAQUE",
+                        "alpha_cutoff": 0.5, "double_sided": False, "base_color_texture": None}],
+         "levels": [{"index": 0, "triangles": len(indices), "vertices": len(positions), "error_max": 0.0,
+                     "error_rms": 0.0, "arrays": names, "groups": [{"material": 0, "first": 0, "count": len(indices)}]}],
+         "imposter": None}
+    compress = {n: ("meshopt_triangles" if n.endswith("indices") else how) for n in arrays}
+    write_pack(path, m, arrays, compress=compress, version=version)
+    return load_pack(path)
+
+
+# --- what the writer chooses -----------------------------------------------------------------
+
+def test_values_on_a_power_of_two_grid_become_the_narrowest_exact_integers():
+    a = np.array([[0.0, -2.0, 0.25], [0.5, 2.0, 0.75], [1.0, 0.0, 0.5]], np.float32)
+    stored, entry = codec.encode_vertices(a)
+    assert entry["quantized"] == {"dtype": "<u1", "components": 4, "step": [0.5, 2.0, 0.25],
+                                  "offset": [0.0, -2.0, 0.25]}
+    assert (entry["stream"], entry["count"], entry["stride"]) == ("vertex", 3, 4)
+    back = codec.decode("x", {"meshopt": entry, "shape": [3, 3], "dtype": "<f4"}, stored, ValueError)
+    np.testing.assert_array_equal(_bits(back), _bits(a))
+
+
+@pytest.mark.parametrize("span, dtype, components", [(255, "<u1", 4), (256, "<u2", 4), (65535, "<u2", 4),
+                                                     (65536, "<u4", 3), (2 ** 24, "<u4", 3)])
+def test_the_integer_type_is_the_narrowest_that_holds_the_span(span, dtype, components):
+    a = np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 2.0], [float(span), 1.0, 2.0]], np.float32)  # step 1 in x
+    _, entry = codec.encode_vertices(a)
+    q = entry["quantized"]
+    assert (q["dtype"], q["components"], q["step"][0]) == (dtype, components, 1.0)
+
+
+def test_arbitrary_floats_are_stored_as_floats_bit_for_bit():
+    a = np.random.default_rng(1).normal(size=(300, 3)).astype(np.float32)
+    stored, entry = codec.encode_vertices(a)
+    assert entry["quantized"] is None and entry["stride"] == 12
+    back = codec.decode("x", {"meshopt": entry, "shape": [300, 3], "dtype": "<f4"}, stored, ValueError)
+    np.testing.assert_array_equal(_bits(back), _bits(a))
+
+
+def test_a_negative_zero_keeps_the_floats_as_they_are():
+    a = np.array([[0.0, 1.0], [-0.0, 2.0]], np.float32)
+    stored, entry = codec.encode_vertices(a)
+    assert entry["quantized"] is None  # q * step + offset cannot give -0.0
+    back = codec.decode("x", {"meshopt": entry, "shape": [2, 2], "dtype": "<f4"}, stored, ValueError)
+    assert np.signbit(back[1, 0]) and _bits(back).tolist() == _bits(a).tolist()
+
+
+def test_a_grid_that_needs_more_than_32_bits_keeps_the_floats():
+    a = np.array([[2.0 ** -30], [2.0 ** 10]], np.float32)  # lsb 2^-30, span 2^40 steps
+    assert codec.encode_vertices(a)[1]["quantized"] is None
+
+
+def test_triangles_keep_their_order_and_winding_the_codec_may_rotate_them():
+    rng = np.random.default_rng(2)
+    idx = rng.integers(0, 400, (700, 3)).astype(np.uint32)
+    stored, entry = codec.encode_triangles(idx)
+    assert (entry["stream"], entry["count"], entry["stride"], entry["quantized"]) == ("index", 2100, 4, None)
+    back = codec.decode("t", {"meshopt": entry, "shape": [700, 3], "dtype": "<u4"}, stored, ValueError)
+    rotated = np.logical_or.reduce([(back == np.roll(idx, k, axis=1)).all(axis=1) for k in range(3)])
+    assert back.shape == (700, 3) and rotated.all()
+
+
+def test_stream_bounds_are_meshoptimizers_and_real_streams_lie_within_them():
+    from meshoptimizer._loader import lib  # the package's own bound functions, to check ours against
+
+    lib.meshopt_encodeVertexBufferBound.restype = ctypes.c_size_t
+    lib.meshopt_encodeIndexBufferBound.restype = ctypes.c_size_t
+    for count in (1, 15, 16, 255, 256, 257, 10_000):
+        for stride in (4, 8, 12, 16, 64, 256):
+            assert codec.vertex_stream_bounds(count, stride)[1] == lib.meshopt_encodeVertexBufferBound(count, stride)
+        assert codec.index_stream_bounds(3 * count)[1] == lib.meshopt_encodeIndexBufferBound(3 * count, 2 ** 32)
+    rng = np.random.default_rng(3)
+    for n in (1, 17, 300, 5000):
+        for a in (np.zeros((n, 4), np.float32), rng.normal(size=(n, 3)).astype(np.float32)):
+            _, e = codec.encode_vertices(a)
+            lo, hi = codec.vertex_stream_bounds(e["count"], e["stride"])
+            assert lo <= e["stream_nbytes"] <= hi
+        _, e = codec.encode_triangles(np.zeros((n, 3), np.uint32))
+        lo, hi = codec.index_stream_bounds(e["count"])
+        assert lo <= e["stream_nbytes"] <= hi
+
+
+# --- packs ---------------------------------------------------------------------------------
+
+def test_a_meshopt_pack_is_version_1_3_and_reads_back_what_was_written(tmp_path):
+    pos = (np.round(np.random.default_rng(4).uniform(-1, 1, (500, 3)) * 2 ** 12) / 2 ** 12 + 0.0).astype(np.float32)
+    idx = np.random.default_rng(5).integers(0, 500, (800, 3)).astype(np.uint32)
+    nrm = pos / np.maximum(np.linalg.norm(pos, axis=1, keepdims=True), 1e-6)
+    pack = _pack(tmp_path / "a.lodpack", pos, idx, normals=nrm)
+    assert pack.version == (1, 3) and pack.manifest["version"] == "1.3"
+    lv = pack.levels[0]
+    assert pack.loaded_bytes == 0
+    np.testing.assert_array_equal(_bits(lv.positions), _bits(pos))
+    np.testing.assert_array_equal(_bits(lv.normals), _bits(nrm))
+    assert lv.positions.dtype == np.float32 and not lv.positions.flags.writeable
+    assert pack.loaded_bytes == pos.nbytes + idx.nbytes + nrm.nbytes  # decoded arrays, not stored bytes
+    blobs = pack.manifest["blobs"]
+    assert blobs["levels/0/positions"]["meshopt"]["quantized"]["dtype"] == "<u2"
+    assert blobs["levels/0/positions"]["nbytes"] < pos.nbytes / 2  # random 13-bit values: little to gain
+
+
+def test_the_same_content_gives_identical_meshopt_bytes(tmp_path):
+    pos = np.random.default_rng(6).normal(size=(64, 3)).astype(np.float32)
+    idx = np.arange(60, dtype=np.uint32).reshape(20, 3)
+    _pack(tmp_path / "a.lodpack", pos, idx)
+    _pack(tmp_path / "b.lodpack", pos, idx)
+    assert (tmp_path / "a.lodpack").read_bytes() == (tmp_path / "b.lodpack").read_bytes()
+
+
+def test_the_writer_refuses_meshopt_in_a_version_before_1_3(tmp_path):
+    pos = np.zeros((3, 3), np.float32)
+    with pytest.raises(ValueError, match="the meshopt encoding needs format 1.3, not 1.1"):
+        _pack(tmp_path / "a.lodpack", pos, np.array([[0, 1, 2]], np.uint32), version=(1, 1))
+
+
+def test_an_empty_array_asked_for_meshopt_is_stored_raw(tmp_path):
+    pack = _pack(tmp_path / "a.lodpack", np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint32))
+    assert {b["encoding"] for b in pack.manifest["blobs"].values()} == {"raw"} and pack.version == (1, 1)
+    assert pack.levels[0].positions.shape == (0, 3)
+
+
+def test_a_table_claiming_millions_of_triangles_is_refused_at_open_without_allocating(tmp_path):
+    """The declared decoded size is checked against the stream's length (meshopt's minimum) before a
+    byte is read: a small file cannot make the reader allocate what its table claims."""
+    import copy  # noqa: PLC0415
+    import importlib.util  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    spec = importlib.util.spec_from_file_location("mc", Path(__file__).parent / "corpus" / "make_corpus.py")
+    mc = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mc)
+    fields, m, region = mc.split(mc.base_pack_meshopt(tmp_path / "b.lodpack"))
+    m = copy.deepcopy(m)
+    n = 20_000_000
+    m["levels"][0].update(triangles=n)
+    m["levels"][0]["groups"][0]["count"] = n
+    m["levels"][1].update(triangles=4)
+    m["blobs"]["levels/0/indices"].update(shape=[n, 3], raw_nbytes=12 * n)
+    m["blobs"]["levels/0/indices"]["meshopt"].update(count=3 * n)
+    path = tmp_path / "claims.lodpack"
+    path.write_bytes(mc.assemble(m, region, minor=3))
+    tracemalloc.start()
+    try:
+        with pytest.raises(PackFormatError, match="cannot hold 60000000 elements"):
+            load_pack(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 1 << 20 and "\n" not in str(path)
+
+
+def test_a_level_whose_table_disagrees_is_refused_before_its_stream_is_decoded(tmp_path):
+    pos = np.zeros((4, 3), np.float32)
+    pack = _pack(tmp_path / "a.lodpack", pos, np.array([[0, 1, 2]], np.uint32))
+    pack.levels[0].vertices = 5  # as if the manifest said 5 vertices
+    with pytest.raises(PackFormatError, match=r"level 0: positions must be \(5, 3\) float32, found \(4, 3\)"):
+        pack.levels[0].positions
+    assert pack._reader.bytes_read == 0
