@@ -33,6 +33,31 @@ MIN_TRIANGLES = 12
 #: The levels planned when neither ``ratios`` nor ``error_max_rel`` is given: ~50 % and ~10 % of LOD0.
 DEFAULT_RATIOS = (0.5, 0.1)
 
+#: How level geometry is stored (``BakeSettings.geometry``): "quantized" snaps it to grids and stores it
+#: in meshoptimizer's codecs (format 1.3), "lossless" stores the decimator's floats in the same codecs,
+#: "raw" stores plain arrays (format 1.1, as instlod 0.2 did).
+GEOMETRY = ("quantized", "lossless", "raw")
+#: Positions are snapped to multiples of a power of two such that the largest extent of LOD0's box
+#: spans at most this many steps (16 bits; 2^16 - 2, so that the offset's rounding still fits).
+POSITION_STEPS = 65534
+#: Normal components are snapped to multiples of this (components in [-1, 1]: 12 bits; < 0.02 degrees).
+NORMAL_STEP = 2.0 ** -11
+#: Texture coordinates are snapped to multiples of this (1/8 texel of a 4096 texture).
+UV_STEP = 2.0 ** -15
+
+
+def position_step(bounds: dict) -> float:
+    """The position grid of a ``quantized`` bake: the smallest power of two with which the largest
+    extent of ``bounds`` (object units) spans at most :data:`POSITION_STEPS` steps."""
+    extent = max(hi - lo for lo, hi in zip(bounds["min"], bounds["max"]))
+    return math.ldexp(1.0, math.ceil(math.log2(extent / POSITION_STEPS))) if extent > 0 else 1.0
+
+
+def snap(values: np.ndarray, step: float) -> np.ndarray:
+    """``values`` rounded to the nearest multiples of ``step`` (a power of two), float64, with -0.0 made
+    +0.0 (the pack's exact-integer encoding cannot reproduce a negative zero)."""
+    return np.round(np.asarray(values, dtype=np.float64) / step) * step + 0.0
+
 
 @dataclass(frozen=True)
 class BakeSettings:
@@ -55,6 +80,16 @@ class BakeSettings:
     hull : add a convex-hull far level (re-unwrapped, colour baked from LOD0) when it has fewer
         triangles than the last level.
     baked_texture_px : side of the texture baked for a re-unwrapped level, texels.
+    geometry : how level geometry is stored (:data:`GEOMETRY`).  "quantized" (the default): when the
+        pack is written, positions are snapped to a grid of at most 1/65534 of LOD0's largest extent (a
+        power of two; :func:`position_step`), normals to multiples of :data:`NORMAL_STEP`, UVs of
+        :data:`UV_STEP`, then stored in meshoptimizer's vertex and index codecs (as exact integers).
+        Decimation and the measured errors use the unsnapped geometry (snapping first would merge
+        sub-grid detail into degenerate faces the decimator cannot take); no stored vertex moved more
+        than the manifest's ``quantization.max_displacement`` (object units, <= sqrt(3)/2 step), so a
+        stored level is within ``error_max + 2 max_displacement`` of the stored LOD0.  The bounds are
+        those of the stored (snapped) LOD0.  "lossless": the same codecs on the unsnapped floats
+        (about half the size of "raw").  "raw": uncompressed float32 arrays (format 1.1).
 
     Raises :class:`~instlod.runtime.errors.UsageError` for a value out of range.
     """
@@ -67,6 +102,7 @@ class BakeSettings:
     reunwrap: str = "auto"
     hull: bool = False
     baked_texture_px: int = 512
+    geometry: str = "quantized"
 
     def __post_init__(self):
         if self.ratios is None:
@@ -79,6 +115,8 @@ class BakeSettings:
         if self.error_max_rel is not None and not (0.0 < self.error_max_rel < 10.0 and math.isfinite(self.error_max_rel)):
             raise UsageError(f"--error-max-rel must be a number in (0, 10) (relative to the bounding-sphere "
                              f"radius), not {self.error_max_rel}")
+        if self.geometry not in GEOMETRY:
+            raise UsageError(f"--geometry must be one of {', '.join(GEOMETRY)}, not {self.geometry!r}")
         if self.reunwrap not in ("auto", "always", "never"):
             raise UsageError(f"--reunwrap must be auto, always or never, not {self.reunwrap!r}")
         if not (16 <= self.baked_texture_px <= 8192):
@@ -305,23 +343,33 @@ def bounds_of(positions: np.ndarray) -> dict:
             "min": [float(x) for x in lo], "max": [float(x) for x in hi]}
 
 
-def _level_arrays(i: int, lv: LevelData) -> tuple[dict, dict]:
+def _level_arrays(i: int, lv: LevelData, geometry: str = "raw", grid: float | None = None
+                  ) -> tuple[dict, dict, dict]:
+    """(array names, arrays, how each is stored) of level ``i``; ``geometry`` as in BakeSettings,
+    ``grid`` the position step of a quantized bake."""
+    quantized = geometry == "quantized"
     names = {"positions": f"levels/{i}/positions", "indices": f"levels/{i}/indices"}
-    arrays = {names["positions"]: lv.positions.astype(np.float32),
+    arrays = {names["positions"]: (snap(lv.positions, grid) if quantized else lv.positions).astype(np.float32),
               names["indices"]: lv.indices.astype(np.uint32)}
     if lv.normals is not None:
         names["normals"] = f"levels/{i}/normals"
-        arrays[names["normals"]] = lv.normals.astype(np.float32)
+        arrays[names["normals"]] = (snap(lv.normals, NORMAL_STEP) if quantized else lv.normals).astype(np.float32)
     if lv.uvs is not None:
         names["uvs"] = f"levels/{i}/uvs"
-        arrays[names["uvs"]] = lv.uvs.astype(np.float32)
-    return names, arrays
+        arrays[names["uvs"]] = (snap(lv.uvs, UV_STEP) if quantized else lv.uvs).astype(np.float32)
+    how = {} if geometry == "raw" else {
+        name: "meshopt_triangles" if key == "indices" else "meshopt" for key, name in names.items()}
+    return names, arrays, how
 
 
 def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds: dict,
                       materials: list[MaterialData], levels: list[BuiltLevel], hygiene: dict,
-                      imposter: tuple[dict, dict, dict] | None) -> int:
-    """Assemble the manifest and write the pack (atomic, deterministic).  Returns the file size."""
+                      imposter: tuple[dict, dict, dict] | None, quantization: dict | None = None) -> int:
+    """Assemble the manifest and write the pack (atomic, deterministic).  Returns the file size.
+
+    ``quantization``: the grids of a ``quantized`` bake (``position_step``, ``normal_step``,
+    ``uv_step``, object units or unitless), recorded in the manifest with ``max_displacement``, the
+    farthest any level's vertex moved when snapped (object units)."""
     arrays: dict[str, np.ndarray] = {}
     compress: dict[str, bool] = {}
     mats = []
@@ -335,9 +383,15 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
                      "alpha_mode": m.alpha_mode, "alpha_cutoff": float(m.alpha_cutoff),
                      "double_sided": bool(m.double_sided), "base_color_texture": tex})
     entries = []
+    grid = quantization["position_step"] if quantization is not None else None
+    moved = 0.0
     for i, lv in enumerate(levels):
-        names, arr = _level_arrays(i, lv.data)
+        names, arr, how = _level_arrays(i, lv.data, settings.geometry, grid)
         arrays.update(arr)
+        compress.update(how)
+        if grid is not None:
+            moved = max(moved, float(np.linalg.norm(arr[names["positions"]].astype(np.float64)
+                                                    - lv.data.positions, axis=1).max(initial=0.0)))
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                         "error_max": lv.error.max, "error_rms": lv.error.rms,
                         "error_samples": lv.error.samples, "ratio": lv.ratio,
@@ -347,6 +401,8 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
     manifest = {"generator": f"instlod {__version__}", "source": source, "settings": settings.to_json(),
                 "units": "source units (glTF: metres)", "up_axis": "+Y", "bounds": bounds,
                 "materials": mats, "levels": entries, "hygiene": hygiene, "imposter": None}
+    if quantization is not None:
+        manifest["quantization"] = dict(quantization, max_displacement=moved)
     if imposter is not None:
         entry, imp_arrays, imp_compress = imposter
         manifest["imposter"] = entry
@@ -437,6 +493,11 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     bounds = bounds_of(positions)
     if not bounds["radius"] > 0:
         raise InputError(f"{src}: all vertices coincide (zero-size mesh)")
+    quantization = None
+    if settings.geometry == "quantized":  # the bounds of LOD0 as it will be stored (snapped when written)
+        grid = position_step(bounds)
+        bounds = bounds_of(snap(positions, grid))
+        quantization = {"position_step": grid, "normal_step": NORMAL_STEP, "uv_step": UV_STEP}
 
     t = time.perf_counter()
     notes: list[str] = []
@@ -466,7 +527,7 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
-                                   levels=levels, hygiene=hygiene, imposter=imposter)
+                                   levels=levels, hygiene=hygiene, imposter=imposter, quantization=quantization)
     except OSError as err:
         raise OutputError(f"{out}: cannot write the pack ({err.strerror or err})") from err
     seconds["write"] = time.perf_counter() - t

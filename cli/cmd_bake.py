@@ -58,6 +58,11 @@ def _is_folder_output(output: str | None) -> bool:
 @click.option("--hull", is_flag=True, help="Add a convex-hull far level (colour baked from LOD0).")
 @click.option("--baked-texture-px", type=click.IntRange(16, 8192), default=512, show_default=True,
               help="Texture size for re-unwrapped levels, texels a side.")
+@click.option("--geometry", type=click.Choice(["quantized", "lossless", "raw"]), default="quantized",
+              show_default=True,
+              help="How level geometry is stored: snapped to 16-bit grids (before the error is measured) and "
+                   "meshopt-encoded (quantized), meshopt-encoded floats (lossless), or plain arrays (raw, "
+                   "format 1.1).")
 @click.option("-j", "--jobs", type=click.IntRange(min=1), default=None,
               help="Worker processes for a batch [default: the cores].")
 @click.option("--force", is_flag=True, help="Bake even when the content cache says the pack is current "
@@ -66,7 +71,7 @@ def _is_folder_output(output: str | None) -> bool:
 @options.as_json
 @options.verbosity
 def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, hausdorff_samples, reunwrap, hull,
-            baked_texture_px, jobs, force, scheduler, as_json, quiet, verbose):
+            baked_texture_px, geometry, jobs, force, scheduler, as_json, quiet, verbose):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
     rep = options.reporter(quiet, verbose)
     batch = len(inputs) > 1 or any(p.is_dir() for p in inputs) or _is_folder_output(output)
@@ -86,7 +91,7 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
 
     settings = BakeSettings(ratios=ratios, error_max_rel=error_max_rel, imposter=imposter,
                             imposter_tile_px=imposter_tile_px, hausdorff_samples=hausdorff_samples,
-                            reunwrap=reunwrap, hull=hull, baked_texture_px=baked_texture_px)
+                            reunwrap=reunwrap, hull=hull, baked_texture_px=baked_texture_px, geometry=geometry)
     if batch:
         from instlod.bake.batch import run_batch  # noqa: PLC0415
 

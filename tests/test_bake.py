@@ -9,7 +9,7 @@ from meshes import REALASSETS, box, uv_sphere, write_gltf, write_obj, write_ply,
 
 from instlod.cli.main import main
 from instlod.bake.load import load_mesh
-from instlod.bake.pipeline import BakeSettings, bake_file
+from instlod.bake.pipeline import NORMAL_STEP, BakeSettings, bake_file, position_step, snap
 from instlod.runtime import InputError, load_pack
 
 NO_IMP = BakeSettings(imposter=False, hausdorff_samples=20_000)
@@ -31,13 +31,41 @@ def sphere_pack(sphere_obj, tmp_path_factory):
 
 # --- the pack's contents --------------------------------------------------------------------
 
-def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, sphere_pack):
+def _same_triangles_up_to_rotation(a, b):
+    """The meshopt index codec keeps every triangle, in order, with its winding, but may rotate it."""
+    return a.shape == b.shape and np.logical_or.reduce([(a == np.roll(b, k, axis=1)).all(axis=1)
+                                                        for k in range(3)]).all()
+
+
+@pytest.mark.parametrize("geometry", ["raw", "lossless"])
+def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, tmp_path, geometry):
     src = load_mesh(sphere_obj).lod0
-    lv0 = load_pack(sphere_pack[0]).levels[0]
+    bake_file(sphere_obj, tmp_path / "s.lodpack", BakeSettings(imposter=False, hausdorff_samples=2000,
+                                                                ratios=(), geometry=geometry))
+    pack = load_pack(tmp_path / "s.lodpack")
+    lv0 = pack.levels[0]
     np.testing.assert_array_equal(lv0.positions, src.positions)
-    np.testing.assert_array_equal(lv0.indices, src.indices)
+    assert _same_triangles_up_to_rotation(lv0.indices, src.indices) and lv0.indices.shape == src.indices.shape
+    if geometry == "raw":
+        np.testing.assert_array_equal(lv0.indices, src.indices)
     np.testing.assert_array_equal(lv0.normals, src.normals)
     assert lv0.error_max == 0.0 and lv0.error_rms == 0.0
+    assert pack.version == ((1, 1) if geometry == "raw" else (1, 3)) and "quantization" not in pack.manifest
+
+
+def test_lod0_in_a_quantized_pack_is_the_cleaned_source_snapped_to_its_grids(sphere_obj, sphere_pack):
+    src = load_mesh(sphere_obj).lod0
+    pack = load_pack(sphere_pack[0])
+    lv0, q = pack.levels[0], pack.manifest["quantization"]
+    extent = float((src.positions.max(axis=0) - src.positions.min(axis=0)).max())  # 2: a unit sphere
+    assert q["position_step"] == position_step({"min": src.positions.min(axis=0), "max": src.positions.max(axis=0)})
+    assert q["position_step"] == 2.0 ** -14 and extent / q["position_step"] == 32768  # 2 ** -15: 65536 steps
+    np.testing.assert_array_equal(lv0.positions, snap(src.positions, q["position_step"]).astype(np.float32))
+    moved = np.linalg.norm(lv0.positions.astype(np.float64) - src.positions, axis=1).max()
+    assert 0 < moved <= q["max_displacement"] <= 3 ** 0.5 / 2 * q["position_step"]
+    np.testing.assert_array_equal(lv0.normals, snap(src.normals, NORMAL_STEP).astype(np.float32))
+    assert _same_triangles_up_to_rotation(lv0.indices, src.indices)
+    assert {pack.manifest["blobs"][n]["encoding"] for n in pack.manifest["levels"][0]["arrays"].values()} == {"meshopt"}
 
 
 def test_default_levels_are_about_50_and_10_percent(sphere_pack):
@@ -70,8 +98,11 @@ def test_measured_error_is_within_the_geometry_of_a_sphere(sphere_pack):
 
 def test_bounds_are_the_box_centre_and_farthest_vertex(sphere_pack):
     pack = load_pack(sphere_pack[0])
-    np.testing.assert_allclose(pack.center, 0, atol=1e-12)
-    assert pack.radius == pytest.approx(1.0, abs=1e-12)
+    p = pack.levels[0].positions.astype(np.float64)  # as stored (snapped to the grid)
+    np.testing.assert_array_equal(pack.bbox_min, p.min(axis=0))
+    np.testing.assert_array_equal(pack.center, (p.min(axis=0) + p.max(axis=0)) / 2)
+    assert pack.radius == np.sqrt(((p - pack.center) ** 2).sum(axis=1)).max()
+    assert pack.radius == pytest.approx(1.0, abs=pack.manifest["quantization"]["max_displacement"])
 
 
 def test_same_input_and_settings_give_byte_identical_packs(sphere_obj, sphere_pack, tmp_path):
@@ -236,7 +267,7 @@ def test_cli_bake_then_info_json(sphere_obj, tmp_path):
     r = CliRunner().invoke(main, ["info", str(out), "--json"])
     assert r.exit_code == 0, r.output
     info = json.loads(r.stdout)
-    assert info["format"] == "instlod-pack" and info["version"] == "1.1"
+    assert info["format"] == "instlod-pack" and info["version"] == "1.3"
     assert set(info["bounds"]) >= {"center", "radius"} and info["imposter"] is None
     assert [lv["triangles"] for lv in info["levels"]] == [lv["triangles"] for lv in summary["levels"]]
     assert [lv["error_max"] for lv in info["levels"]] == [lv["error_max"] for lv in summary["levels"]]

@@ -84,9 +84,13 @@ def packs(tmp_path_factory):
     v, f = mast_mesh()
     src = write_obj(d / "mast.obj", v, f)
     tri = write_obj(d / "tri.obj", [[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 1.0, 0.0]], [[0, 1, 2]])
-    bake_file(src, d / "mast.lodpack", BakeSettings(imposter=True, imposter_tile_px=64))
-    bake_file(src, d / "lod0.lodpack", BakeSettings(imposter=False, ratios=()))
-    bake_file(tri, d / "tri.lodpack", BakeSettings(imposter=True, imposter_tile_px=32))
+    # raw geometry: these cameras sit exactly on a vertex of the ball and look through the opposite one;
+    # snapped to the quantized grid those vertices become exact grid points, and Embree (not in its
+    # robust mode) may let a ray through a vertex pass between the triangles that share it
+    raw = {"geometry": "raw"}
+    bake_file(src, d / "mast.lodpack", BakeSettings(imposter=True, imposter_tile_px=64, **raw))
+    bake_file(src, d / "lod0.lodpack", BakeSettings(imposter=False, ratios=(), **raw))
+    bake_file(tri, d / "tri.lodpack", BakeSettings(imposter=True, imposter_tile_px=32, **raw))
     return {"mast": load_pack(d / "mast.lodpack"), "lod0": load_pack(d / "lod0.lodpack"),
             "tri": load_pack(d / "tri.lodpack")}
 
