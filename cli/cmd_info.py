@@ -10,7 +10,7 @@ from instlod.cli import options
 @click.argument("pack", type=click.Path(dir_okay=False, path_type=str))
 @options.as_json
 def command(pack: str, as_json: bool):
-    """Show a pack's format, bounds, levels (triangles, measured error) and imposter."""
+    """Show a pack's format, bounds, levels (triangles, measured error), bytes per part and imposter."""
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
     info = load_pack(pack).info()
@@ -29,6 +29,9 @@ def command(pack: str, as_json: bool):
         click.echo(f"{lv['index']:>5} {lv['triangles']:>10} {lv['vertices']:>10} {lv['error_max']:>11.4g} "
                    f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%} "
                    f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}")
+    click.echo(f"{'part':<9} {'bytes':>12} {'decoded':>12}  encoding")
+    for name, part in info["parts"].items():
+        click.echo(f"{name:<9} {part['bytes']:>12,} {part['decoded_bytes']:>12,}  {', '.join(part['encodings']) or '-'}")
     imp = info["imposter"]
     if imp is None:
         click.echo("imposter: none")

@@ -573,6 +573,32 @@ class Pack:
                         "ratio_achieved": lv.triangles / n0 if n0 > 0 else 0.0})
         return out
 
+    #: The parts of a pack :meth:`parts` counts, by blob name prefix.
+    PARTS = (("levels", "levels/"), ("textures", "textures/"), ("atlas", "imposter/"))
+
+    def parts(self) -> dict:
+        """Bytes per part of the file, from the blob table (nothing read): ``manifest`` (the header, the
+        manifest and its padding), ``levels`` (every level's arrays), ``textures`` (material textures),
+        ``atlas`` (the imposter's), ``other`` (blobs of no known part), ``padding`` (the zero bytes that
+        align blobs).  Each is ``{"bytes": stored, "decoded_bytes": the arrays it decodes to,
+        "encodings": sorted list}``; the ``bytes`` add up to the file size."""
+        out = {"manifest": {"bytes": self._reader.data_start, "decoded_bytes": self._reader.data_start,
+                            "encodings": []}}
+        for part, _ in self.PARTS + (("other", None),):
+            out[part] = {"bytes": 0, "decoded_bytes": 0, "encodings": set()}
+        used = 0
+        for name, b in self.manifest["blobs"].items():
+            part = next((p for p, prefix in self.PARTS if name.startswith(prefix)), "other")
+            out[part]["bytes"] += b["nbytes"]
+            out[part]["decoded_bytes"] += b["raw_nbytes"]
+            out[part]["encodings"].add(b["encoding"])
+            used += b["nbytes"]
+        for part in out.values():
+            part["encodings"] = sorted(part["encodings"])
+        pad = self._reader.file_size - self._reader.data_start - used
+        out["padding"] = {"bytes": pad, "decoded_bytes": 0, "encodings": []}
+        return out
+
     def info(self) -> dict:
         """The summary that ``instlod info --json`` prints."""
         imp = self.manifest.get("imposter")
@@ -590,6 +616,7 @@ class Pack:
             "levels": self.level_summaries(),
             "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
             "file_bytes": self._reader.file_size,
+            "parts": self.parts(),
         }
 
     def __repr__(self) -> str:

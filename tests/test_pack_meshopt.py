@@ -182,3 +182,52 @@ def test_a_level_whose_table_disagrees_is_refused_before_its_stream_is_decoded(t
     with pytest.raises(PackFormatError, match=r"level 0: positions must be \(5, 3\) float32, found \(4, 3\)"):
         pack.levels[0].positions
     assert pack._reader.bytes_read == 0
+
+
+# --- bytes per part (instlod info) ------------------------------------------------------------
+
+def test_parts_count_every_byte_of_the_file_once(tmp_path):
+    from instlod.runtime.pack import ALIGN, HEADER  # noqa: PLC0415
+
+    pos = np.zeros((40, 3), np.float32)
+    idx = np.zeros((10, 3), np.uint32)
+    arrays = {"levels/0/positions": pos, "levels/0/indices": idx, "textures/0": np.zeros((2, 2, 4), np.uint8),
+              "imposter/depth": np.zeros((3, 5), np.float32), "extra/x": np.zeros(7, np.uint8)}
+    m = {"bounds": {"center": [0, 0, 0], "radius": 1.0, "min": [-1, -1, -1], "max": [1, 1, 1]},
+         "materials": [{"name": "m", "base_color_factor": [1, 1, 1, 1], "alpha_mode": "OPAQUE", "alpha_cutoff": 0.5,
+                        "double_sided": False, "base_color_texture": "textures/0"}],
+         "levels": [{"index": 0, "triangles": 10, "vertices": 40, "error_max": 0.0, "error_rms": 0.0,
+                     "arrays": {"positions": "levels/0/positions", "indices": "levels/0/indices"},
+                     "groups": [{"material": 0, "first": 0, "count": 10}]}], "imposter": None}
+    write_pack(tmp_path / "p.lodpack", m, arrays,
+               compress={"levels/0/positions": "meshopt", "levels/0/indices": "meshopt_triangles",
+                         "textures/0": True})
+    pack = load_pack(tmp_path / "p.lodpack")
+    parts = pack.parts()
+    blobs = pack.manifest["blobs"]
+    mlen = HEADER.unpack_from((tmp_path / "p.lodpack").read_bytes())[4]
+    assert parts["manifest"]["bytes"] == HEADER.size + mlen + (-(HEADER.size + mlen)) % ALIGN
+    assert parts["levels"] == {"bytes": blobs["levels/0/positions"]["nbytes"] + blobs["levels/0/indices"]["nbytes"],
+                               "decoded_bytes": 40 * 12 + 10 * 12, "encodings": ["meshopt"]}
+    assert parts["textures"] == {"bytes": blobs["textures/0"]["nbytes"], "decoded_bytes": 16, "encodings": ["zlib"]}
+    assert parts["atlas"] == {"bytes": 60, "decoded_bytes": 60, "encodings": ["raw"]}
+    assert parts["other"] == {"bytes": 7, "decoded_bytes": 7, "encodings": ["raw"]}
+    assert sum(p["bytes"] for p in parts.values()) == (tmp_path / "p.lodpack").stat().st_size
+    assert pack.info()["parts"] == parts
+
+
+def test_info_shows_bytes_per_part_in_its_table(tmp_path):
+    from click.testing import CliRunner  # noqa: PLC0415
+
+    from instlod.cli.main import main  # noqa: PLC0415
+
+    _pack(tmp_path / "a.lodpack", np.zeros((4, 3), np.float32), np.array([[0, 1, 2]], np.uint32))
+    r = CliRunner().invoke(main, ["info", str(tmp_path / "a.lodpack")])
+    assert r.exit_code == 0, r.output
+    lines = r.stdout.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.split()[:3] == ["part", "bytes", "decoded"])
+    rows = {line.split()[0]: line.split() for line in lines[head + 1:head + 7]}
+    assert list(rows) == ["manifest", "levels", "textures", "atlas", "other", "padding"]
+    parts = load_pack(tmp_path / "a.lodpack").parts()
+    assert rows["levels"][1:] == [f"{parts['levels']['bytes']:,}", "60", "meshopt"]
+    assert rows["atlas"][1:] == ["0", "0", "-"]
