@@ -8,10 +8,14 @@ PY      = $(VENV)/bin/python
 INSTLOD = $(VENV)/bin/instlod
 STAMP   = $(VENV)/.instlod-setup
 OUT    ?= out
+# The Khronos glTF-Validator (npm, Apache-2.0), pinned: the export tests validate every glTF with it.
+TOOLS  ?= .tools
+GLTF_VALIDATOR_VERSION = 2.0.0-dev.3.10
+VALIDATOR = $(TOOLS)/node_modules/gltf-validator/package.json
 
 .PHONY: setup demo test bench assets bake-assets clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(VALIDATOR)
 
 # System library: software OpenGL (OSMesa) for headless imposter rendering; libGL for pymeshlab.
 # Python: a virtual environment with the runtime, the bake extra, the tests and the benchmarks.
@@ -26,6 +30,18 @@ $(STAMP): pyproject.toml setup.py runtime/native/*.cpp runtime/native/*.h
 	$(PY) -m pip install -q -e ".[bake,test,benchmarks]"
 	@touch $(STAMP)
 
+# Installed once into $(TOOLS) (not the repository's node_modules); an installed validator is never
+# fetched again, so setup works offline once it has run. Without npm, or offline on the first run, setup
+# goes on with a warning and `make test` (INSTLOD_REQUIRE_VALIDATOR=1) stops at the export tests.
+$(VALIDATOR):
+	@if command -v npm >/dev/null 2>&1; then \
+	  echo "installing gltf-validator $(GLTF_VALIDATOR_VERSION) into $(TOOLS)"; \
+	  npm install --prefix $(TOOLS) --no-audit --no-fund --loglevel=error gltf-validator@$(GLTF_VALIDATOR_VERSION) >/dev/null \
+	    || echo "instlod: warning: could not install gltf-validator (offline?); the export tests need it"; \
+	else \
+	  echo "instlod: warning: npm not found: gltf-validator not installed; the export tests need it (Node 18+)"; \
+	fi
+
 # Everything lands in out/ (assets/demo_scene.json points at ../out/*.lodpack); build/ is setuptools'.
 demo: setup
 	$(INSTLOD) bake assets/tower.glb -o out/tower.lodpack
@@ -36,9 +52,10 @@ demo: setup
 	$(INSTLOD) render assets/demo_scene.json -o out/demo.png --lod-colors-out out/demo-lod.png --json
 	@echo "contact sheet: out/tower-sheet.png; frame: out/demo.png; LOD colours: out/demo-lod.png"
 
-# INSTLOD_REQUIRE_NATIVE=1: the tests stop at once if the compiled tracer was not built.
+# INSTLOD_REQUIRE_NATIVE=1: the tests stop at once if the compiled tracer was not built;
+# INSTLOD_REQUIRE_VALIDATOR=1: the export tests fail (instead of skipping) without gltf-validator.
 test: setup
-	INSTLOD_REQUIRE_NATIVE=1 $(PY) -m pytest -q
+	INSTLOD_REQUIRE_NATIVE=1 INSTLOD_REQUIRE_VALIDATOR=1 $(PY) -m pytest -q
 
 bench: setup
 	$(PY) benchmarks/bench_bake.py

@@ -47,7 +47,7 @@ def _register():
     main.add_command(cmd_info.command)
     import importlib  # noqa: PLC0415
 
-    for name in ("cmd_preview", "cmd_render", "cmd_bench"):
+    for name in ("cmd_preview", "cmd_render", "cmd_bench", "cmd_export"):
         try:
             mod = importlib.import_module(f"instlod.cli.{name}")
         except ModuleNotFoundError as err:

@@ -1,5 +1,6 @@
-"""The four parts and their direction: the runtime stands alone, the bake and the harness never import
-the command, the harness never imports the bake; a regular install holds every part."""
+"""The five parts and their direction: the runtime stands alone, the bake and the harness never import
+the command, the harness never imports the bake, the export imports the runtime alone; a regular
+install holds every part."""
 import ast
 import subprocess
 import sys
@@ -13,6 +14,7 @@ FORBIDDEN = {
     "runtime": ["instlod.bake", "instlod.cli", "instlod.harness"] + BAKE_SIDE,
     "bake": ["instlod.cli", "instlod.harness"],
     "harness": ["instlod.bake", "instlod.cli", "pymeshlab", "pyrender", "xatlas"],
+    "export": ["instlod.bake", "instlod.cli", "instlod.harness"] + BAKE_SIDE,
 }
 
 
@@ -93,9 +95,9 @@ importlib.util.find_spec = lambda name, package=None: (None if name.split('.')[0
 """
 
 
-def test_a_runtime_only_install_runs_info_render_and_bench(tmp_path):
-    """With every bake-side library (and matplotlib) unimportable, ``info``, ``render`` and ``bench``
-    still run; ``bake`` says in one line which extra it needs."""
+def test_a_runtime_only_install_runs_info_render_bench_and_export(tmp_path):
+    """With every bake-side library (and matplotlib) unimportable, ``info``, ``render``, ``bench`` and
+    ``export`` still run; ``bake`` says in one line which extra it needs."""
     from packs import box_scene_file  # noqa: PLC0415
 
     scene = box_scene_file(tmp_path)
@@ -106,7 +108,9 @@ r = CliRunner()
 for args in (["info", {str(tmp_path / 'box.lodpack')!r}],
              ["render", {str(scene)!r}, "-o", {str(tmp_path / 'f.png')!r}],
              ["bench", {str(scene)!r}, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height", "8",
-              "--frames", "1", "--accuracy-frames", "1", "--no-isolate", "-o", {str(tmp_path / 'b')!r}]):
+              "--frames", "1", "--accuracy-frames", "1", "--no-isolate", "-o", {str(tmp_path / 'b')!r}],
+             ["export", {str(tmp_path / 'box.lodpack')!r}, "-o", {str(tmp_path / 'box.glb')!r}, "--compress"],
+             ["export", {str(scene)!r}, "-o", {str(tmp_path / 'scene.gltf')!r}]):
     res = r.invoke(main, args)
     assert res.exit_code == 0, (args[0], res.output, res.exception)
 res = r.invoke(main, ["bake", "x.obj"])
@@ -134,9 +138,10 @@ def test_regular_wheel_holds_every_part_and_imports_from_its_install(tmp_path):
     wheel = next(tmp_path.glob("instlod-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     assert {"instlod/__init__.py", "instlod/runtime/pack.py", "instlod/runtime/__init__.py",
-            "instlod/cli/main.py", "instlod/cli/options.py", "instlod/harness/tradeoff.py",
-            "instlod/bake/pipeline.py"} <= names
-    assert not any(n.startswith(("bake/", "runtime/", "cli/", "harness/", "tests/")) for n in names)
+            "instlod/runtime/codec.py", "instlod/cli/main.py", "instlod/cli/options.py", "instlod/cli/cmd_export.py",
+            "instlod/harness/tradeoff.py", "instlod/bake/pipeline.py", "instlod/export/__init__.py",
+            "instlod/export/gltf.py"} <= names
+    assert not any(n.startswith(("bake/", "runtime/", "cli/", "harness/", "export/", "tests/")) for n in names)
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--target", str(target),
                     str(wheel)], check=True)
