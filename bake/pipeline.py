@@ -40,8 +40,9 @@ GEOMETRY = ("quantized", "lossless", "raw")
 #: Positions are snapped to multiples of a power of two such that the largest extent of LOD0's box
 #: spans at most this many steps (16 bits; 2^16 - 2, so that the offset's rounding still fits).
 POSITION_STEPS = 65534
-#: Normal components are snapped to multiples of this (components in [-1, 1]: 12 bits; < 0.02 degrees).
-NORMAL_STEP = 2.0 ** -11
+#: Normal components are snapped to multiples of this (components in [-1, 1]: 10 bits; a normal turns by
+#: less than 0.12 degrees).
+NORMAL_STEP = 2.0 ** -9
 #: Texture coordinates are snapped to multiples of this (1/8 texel of a 4096 texture).
 UV_STEP = 2.0 ** -15
 
@@ -81,7 +82,8 @@ class BakeSettings:
         triangles than the last level.
     baked_texture_px : side of the texture baked for a re-unwrapped level, texels.
     geometry : how level geometry is stored (:data:`GEOMETRY`).  "quantized" (the default): when the
-        pack is written, positions are snapped to a grid of at most 1/65534 of LOD0's largest extent (a
+        pack is written, each level is put in :func:`stream_order` (same triangles and groups, the
+        order the codecs compress best), positions are snapped to a grid of at most 1/65534 of LOD0's largest extent (a
         power of two; :func:`position_step`), normals to multiples of :data:`NORMAL_STEP`, UVs of
         :data:`UV_STEP`, then stored in meshoptimizer's vertex and index codecs (as exact integers).
         Decimation and the measured errors use the unsnapped geometry (snapping first would merge
@@ -89,7 +91,7 @@ class BakeSettings:
         than the manifest's ``quantization.max_displacement`` (object units, <= sqrt(3)/2 step), so a
         stored level is within ``error_max + 2 max_displacement`` of the stored LOD0.  The bounds are
         those of the stored (snapped) LOD0.  "lossless": the same codecs on the unsnapped floats
-        (about half the size of "raw").  "raw": uncompressed float32 arrays (format 1.1).
+        (about half the size of "raw"), also in :func:`stream_order`.  "raw": uncompressed float32 arrays (format 1.1).
 
     Raises :class:`~instlod.runtime.errors.UsageError` for a value out of range.
     """
@@ -343,23 +345,58 @@ def bounds_of(positions: np.ndarray) -> dict:
             "min": [float(x) for x in lo], "max": [float(x) for x in hi]}
 
 
+def stream_order(lv: LevelData) -> tuple[np.ndarray, np.ndarray]:
+    """The order a meshopt-encoded level is stored in: (``new_index`` (n,) uint32, the position of each
+    vertex in the stored arrays; ``indices`` (m, 3) uint32, the level's triangles in meshoptimizer's
+    vertex-cache order within each material group, in the new vertex numbering).  Same triangles, same
+    groups, same winding; what changes is the order, which the vertex and index codecs compress far
+    better (the vertex-fetch order puts vertices in first-use order; vertices no triangle uses last)."""
+    import meshoptimizer as mo  # noqa: PLC0415 (a runtime dependency; the codecs' companion optimizers)
+
+    idx = lv.indices.astype(np.uint32)
+    cache = np.empty_like(idx)
+    for _, first, count in lv.groups:
+        if count:
+            dest = np.zeros(3 * count, np.uint32)
+            mo.optimize_vertex_cache(dest, np.ascontiguousarray(idx[first:first + count]).reshape(-1),
+                                     3 * count, lv.vertices)
+            cache[first:first + count] = dest.reshape(-1, 3)
+    new = np.arange(lv.vertices, dtype=np.uint32)
+    if cache.size:
+        mo.optimize_vertex_fetch_remap(new, np.ascontiguousarray(cache).reshape(-1), cache.size, lv.vertices)
+        unused = new == np.uint32(0xFFFFFFFF)
+        first_unused = lv.vertices - int(unused.sum())
+        new[unused] = np.arange(first_unused, lv.vertices, dtype=np.uint32)
+    return new, new[cache]
+
+
 def _level_arrays(i: int, lv: LevelData, geometry: str = "raw", grid: float | None = None
-                  ) -> tuple[dict, dict, dict]:
-    """(array names, arrays, how each is stored) of level ``i``; ``geometry`` as in BakeSettings,
-    ``grid`` the position step of a quantized bake."""
+                  ) -> tuple[dict, dict, dict, np.ndarray]:
+    """(array names, arrays, how each is stored, ``order``: the index in ``lv`` of each stored vertex)
+    of level ``i``; ``geometry`` as in BakeSettings, ``grid`` the position step of a quantized bake.
+    meshopt-encoded levels are stored in :func:`stream_order`."""
     quantized = geometry == "quantized"
+    order = np.arange(lv.vertices)
+    indices = lv.indices.astype(np.uint32)
+    if geometry != "raw":
+        new, indices = stream_order(lv)
+        order = np.empty_like(new)
+        order[new] = np.arange(lv.vertices, dtype=np.uint32)
     names = {"positions": f"levels/{i}/positions", "indices": f"levels/{i}/indices"}
-    arrays = {names["positions"]: (snap(lv.positions, grid) if quantized else lv.positions).astype(np.float32),
-              names["indices"]: lv.indices.astype(np.uint32)}
+    pos = lv.positions[order]
+    arrays = {names["positions"]: (snap(pos, grid) if quantized else pos).astype(np.float32),
+              names["indices"]: indices}
     if lv.normals is not None:
         names["normals"] = f"levels/{i}/normals"
-        arrays[names["normals"]] = (snap(lv.normals, NORMAL_STEP) if quantized else lv.normals).astype(np.float32)
+        n = lv.normals[order]
+        arrays[names["normals"]] = (snap(n, NORMAL_STEP) if quantized else n).astype(np.float32)
     if lv.uvs is not None:
         names["uvs"] = f"levels/{i}/uvs"
-        arrays[names["uvs"]] = (snap(lv.uvs, UV_STEP) if quantized else lv.uvs).astype(np.float32)
+        uv = lv.uvs[order]
+        arrays[names["uvs"]] = (snap(uv, UV_STEP) if quantized else uv).astype(np.float32)
     how = {} if geometry == "raw" else {
         name: "meshopt_triangles" if key == "indices" else "meshopt" for key, name in names.items()}
-    return names, arrays, how
+    return names, arrays, how, order
 
 
 def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds: dict,
@@ -386,12 +423,12 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
     grid = quantization["position_step"] if quantization is not None else None
     moved = 0.0
     for i, lv in enumerate(levels):
-        names, arr, how = _level_arrays(i, lv.data, settings.geometry, grid)
+        names, arr, how, order = _level_arrays(i, lv.data, settings.geometry, grid)
         arrays.update(arr)
         compress.update(how)
         if grid is not None:
             moved = max(moved, float(np.linalg.norm(arr[names["positions"]].astype(np.float64)
-                                                    - lv.data.positions, axis=1).max(initial=0.0)))
+                                                    - lv.data.positions[order], axis=1).max(initial=0.0)))
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                         "error_max": lv.error.max, "error_rms": lv.error.rms,
                         "error_samples": lv.error.samples, "ratio": lv.ratio,

@@ -29,6 +29,8 @@ REPEAT, CLAMP_TO_EDGE = 10497, 33071
 LINEAR, LINEAR_MIPMAP_LINEAR = 9729, 9987
 
 MESHOPT = "EXT_meshopt_compression"
+#: EXT_meshopt_compression specifies version 0 of the vertex codec (header byte 0xa0).
+GLTF_VERTEX_VERSION = 0
 
 
 def _align(n: int, to: int = 4) -> int:
@@ -116,10 +118,8 @@ class Document:
         stride = 4 * k
         vertex = target is not None
         if self.compress:
-            from instlod.runtime.codec import WRITE_VERTEX_VERSION  # noqa: PLC0415
-
             mo = _meshoptimizer()
-            mo.encode_vertex_version(WRITE_VERTEX_VERSION)  # 0: what EXT_meshopt_compression specifies
+            mo.encode_vertex_version(GLTF_VERTEX_VERSION)
             stream = mo.encode_vertex_buffer(a, n, stride)
             view = self._meshopt_view(stream, a.nbytes, mode="ATTRIBUTES", count=n, stride=stride,
                                       target=target, view_stride=vertex)

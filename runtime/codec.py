@@ -6,29 +6,30 @@ opened, :func:`decode` when a blob is first used).  The codecs are meshoptimizer
 (``meshopt_encodeVertexBuffer`` / ``meshopt_encodeIndexBuffer``, MIT), through the ``meshoptimizer``
 package, imported only when a stream is encoded or decoded.
 
-A ``meshopt`` blob stores ``zlib(stream)``: ``stream`` is one meshopt stream (its first byte names the
-codec and its version) of ``count`` elements of ``stride`` bytes.
+A ``meshopt`` blob's stored bytes are one meshopt stream (its first byte names the codec and its
+version) of ``count`` elements of ``stride`` bytes; no second compression layer (a zlib layer made
+the real meshes' geometry 5-15 % smaller again but cost more to inflate than reading raw arrays).
 
 * ``"stream": "index"``: the (m, 3) uint32 triangles of a level, ``count = 3 m``, ``stride = 4``.
 * ``"stream": "vertex"``: an (n, k) array, ``count = n``.  Without ``quantized`` the stream holds the
   array's own bytes (``stride = k * itemsize``).  With ``quantized`` it holds integers ``q`` of
   ``quantized.dtype``, ``components >= k`` of them a vertex (the ones past ``k`` are zero padding, so
-  that ``stride`` is a multiple of 4), and the array is ``float32(q[:, j] * step[j] + offset[j])``,
-  computed in float64.  The writer picks the narrowest integer type that reproduces the float32 array
-  *bit for bit* (every ``step`` a power of two, every value a multiple of it) and verifies it by
-  decoding; where none does (arbitrary floats, ``-0.0``) it stores the floats themselves.  So the
+  that ``stride`` is a multiple of 4), and the array is ``float32(q[:, j] * step[j] + offset[j])``: for
+  a file the writer made, that value is exactly a float32 (so float32 arithmetic gives it for u1 and u2,
+  float64 for u4, :func:`dequantize`).  The writer picks the narrowest integer type that reproduces the
+  float32 array *bit for bit* (every ``step`` a power of two, every value a multiple of it) and verifies
+  it by decoding; where none does (arbitrary floats, ``-0.0``) it stores the floats themselves.  So the
   encoding is lossless: what a bake snapped to a grid is what makes it small
   (:mod:`instlod.bake.pipeline`, ``BakeSettings.geometry``).
 
 The reader treats the entry as hostile: every count, stride and size is checked against the blob's
-declared shape, the limits and meshoptimizer's bounds **before** anything is allocated, the zlib layer
-inflates at most the declared stream length, the stream's codec version must be one this reader
-decodes, and every failure is one :class:`~instlod.runtime.errors.PackFormatError` line.
+declared shape, the limits and meshoptimizer's bounds **before** anything is allocated, the stream's
+codec version must be one this reader decodes, and every failure is one
+:class:`~instlod.runtime.errors.PackFormatError` line.
 """
 from __future__ import annotations
 
 import math
-import zlib
 from typing import Any, Callable, Mapping
 
 import numpy as np
@@ -37,15 +38,17 @@ import numpy as np
 VERTEX_CODEC, INDEX_CODEC = 0xA0, 0xE0
 #: The stream versions this reader decodes (meshoptimizer 0.22+ decodes vertex 0-1, index 0-1).
 VERTEX_VERSIONS, INDEX_VERSIONS = (0, 1), (0, 1)
-#: The versions the writer produces: vertex 0 (what glTF's EXT_meshopt_compression specifies and every
-#: decoder reads), index 1.
-WRITE_VERTEX_VERSION, WRITE_INDEX_VERSION = 0, 1
+#: The versions the writer produces: vertex 1 (a few per cent smaller than 0; meshoptimizer 0.22+
+#: decodes it), index 1.  glTF's EXT_meshopt_compression specifies vertex version 0: the glTF
+#: export (``instlod.export.gltf``) writes that.
+WRITE_VERTEX_VERSION, WRITE_INDEX_VERSION = 1, 1
 #: Decoded bytes of one stream at most (the meshoptimizer package refuses larger allocations).
 MAX_DECODED_BYTES = 1 << 30
 #: Integer types a quantized vertex stream may hold.
 QUANTIZED_DTYPES = {"<u1": np.uint8, "<u2": np.uint16, "<u4": np.uint32}
-#: zlib level of the stored stream (deterministic).
-ZLIB_LEVEL = 6
+_ITEMSIZE = {"<f4": 4, "<u4": 4, "<u1": 1, "<f2": 2, "<i4": 4, "<f8": 8, "<u2": 2}
+#: The largest finite float32: a quantized column must stay below it whatever its integers.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 Fail = Callable[[str], Exception]
 
@@ -84,6 +87,29 @@ def index_stream_bounds(count: int) -> tuple[int, int]:
 # ----------------------------------------------------------------------------------------------
 # Writing
 # ----------------------------------------------------------------------------------------------
+
+_C_DECODERS: list = []
+
+
+def _c_decoders():
+    """(meshopt_decodeVertexBuffer, meshopt_decodeIndexBuffer) of the library the meshoptimizer package
+    loaded, with prototypes of our own, or None when that package keeps it elsewhere (then its public
+    ``decode_*`` functions are used).  Every argument is checked before they are called."""
+    if not _C_DECODERS:
+        fns = None
+        try:
+            import ctypes  # noqa: PLC0415
+
+            from meshoptimizer._loader import lib  # noqa: PLC0415 (the package's handle on its own library)
+
+            proto = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_size_t,
+                                     ctypes.c_void_p, ctypes.c_size_t)
+            fns = (proto(("meshopt_decodeVertexBuffer", lib)), proto(("meshopt_decodeIndexBuffer", lib)))
+        except (ImportError, AttributeError, OSError):
+            fns = None
+        _C_DECODERS.append(fns)
+    return _C_DECODERS[0]
+
 
 def _meshoptimizer():
     try:
@@ -145,16 +171,36 @@ def _quantize(arr: np.ndarray) -> tuple[np.ndarray, dict] | None:
 
 
 def dequantize(q: np.ndarray, meta: Mapping[str, Any], k: int) -> np.ndarray:
-    """(n, k) float32 ``q[:, j] * step[j] + offset[j]``, computed in float64 (exact for the writer's
-    values) and rounded to float32."""
+    """(n, k) float32 ``q[:, j] * step[j] + offset[j]``.  For the writer's files the value is exactly a
+    float32; u1 and u2 integers (< 2^24) get it in float32 arithmetic, u4 ones in float64, rounded.
+    With a padding component (positions: 3 values in 4 u2), one float32 matrix product; otherwise
+    column by column (numpy is several times faster along a column than across a row of 3).  No column
+    can overflow: :func:`check_entry` keeps ``|offset| + step * max(q)`` within float32."""
+    steps, offsets = meta["step"], meta["offset"]
+    if q.dtype.itemsize < 4 and q.shape[1] > k and min(steps) >= 2.0 ** -100 and all(
+            o == 0 or abs(o) >= 2.0 ** -100 for o in offsets):
+        # One matrix product over the padded integers, the padding column set to 1:
+        # x_j = q_j * step_j + 1 * offset_j.  Every product and partial sum is a float32 exactly (no
+        # subnormals: steps and offsets >= 2^-100), so any summation order or FMA gives the exact value.
+        f = q.astype(np.float32)
+        f[:, k] = 1.0
+        m = np.zeros((q.shape[1], k), np.float32)
+        m[np.arange(k), np.arange(k)] = steps
+        m[k] = offsets
+        return f @ m
     out = np.empty((q.shape[0], k), np.float32)
-    with np.errstate(over="ignore"):  # a hostile step overflows to inf: the level's finiteness check refuses it
-        for j in range(k):
-            out[:, j] = q[:, j].astype(np.float64) * float(meta["step"][j]) + float(meta["offset"][j])
+    wide = q.dtype.itemsize >= 4
+    for j in range(k):
+        col = out[:, j]
+        if wide:
+            col[...] = q[:, j].astype(np.float64) * float(meta["step"][j]) + float(meta["offset"][j])
+        else:
+            np.multiply(q[:, j], np.float32(meta["step"][j]), out=col, dtype=np.float32)
+            col += np.float32(meta["offset"][j])
     return out
 
 
-def encode_vertices(arr: np.ndarray) -> tuple[bytes, dict]:
+def encode_vertices(arr: np.ndarray, *, version: int = WRITE_VERTEX_VERSION) -> tuple[bytes, dict]:
     """(stored bytes, ``meshopt`` entry) of a vertex array (n, k): exact integers where the values
     allow it, else its own bytes (``k * itemsize`` must then be a multiple of 4, at most 256)."""
     mo = _meshoptimizer()
@@ -169,11 +215,9 @@ def encode_vertices(arr: np.ndarray) -> tuple[bytes, dict]:
     stride = data.shape[1] * data.dtype.itemsize
     if stride % 4 or stride > 256:
         raise ValueError(f"a meshopt vertex stream needs 4 to 256 bytes a vertex in multiples of 4, not {stride}")
-    mo.encode_vertex_version(WRITE_VERTEX_VERSION)
+    mo.encode_vertex_version(version)
     stream = mo.encode_vertex_buffer(np.ascontiguousarray(data), data.shape[0], stride)
-    entry = {"stream": "vertex", "count": int(data.shape[0]), "stride": stride, "stream_nbytes": len(stream),
-             "quantized": quant}
-    return zlib.compress(stream, ZLIB_LEVEL), entry
+    return stream, {"stream": "vertex", "count": int(data.shape[0]), "stride": stride, "quantized": quant}
 
 
 def encode_triangles(arr: np.ndarray) -> tuple[bytes, dict]:
@@ -185,9 +229,7 @@ def encode_triangles(arr: np.ndarray) -> tuple[bytes, dict]:
     flat = arr.reshape(-1)
     mo.encode_index_version(WRITE_INDEX_VERSION)
     stream = mo.encode_index_buffer(flat, flat.size, int(flat.max()) + 1)
-    entry = {"stream": "index", "count": int(flat.size), "stride": 4, "stream_nbytes": len(stream),
-             "quantized": None}
-    return zlib.compress(stream, ZLIB_LEVEL), entry
+    return stream, {"stream": "index", "count": int(flat.size), "stride": 4, "quantized": None}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,18 +250,19 @@ def check_entry(name: str, blob: Mapping[str, Any], fail: Fail) -> None:
     where = f"blob {name!r}: meshopt"
     if not isinstance(m, dict):
         raise fail(f"{where} entry is missing or not an object")
-    stream, count, stride, snbytes = (m.get(k) for k in ("stream", "count", "stride", "stream_nbytes"))
-    quant = m.get("quantized")
-    for key, v in (("count", count), ("stride", stride), ("stream_nbytes", snbytes)):
-        if type(v) is not int or v < 0:
-            raise fail(f"{where} {key} must be a non-negative integer, not {v!r}")
+    stream, count, stride, quant = m.get("stream"), m.get("count"), m.get("stride"), m.get("quantized")
+    snbytes = blob["nbytes"]
+    if type(count) is not int or count < 0:
+        raise fail(f"{where} count must be a non-negative integer, not {count!r}")
+    if type(stride) is not int or stride < 0:
+        raise fail(f"{where} stride must be a non-negative integer, not {stride!r}")
     shape, dtype = blob["shape"], blob["dtype"]
     if count * stride > MAX_DECODED_BYTES:
         raise fail(f"{where} stream decodes to {count * stride} bytes (limit {MAX_DECODED_BYTES})")
     if stream == "index":
         if dtype != "<u4" or stride != 4 or quant is not None:
             raise fail(f"{where} index stream must decode to uint32 (stride 4, not quantized)")
-        if count % 3 or count != int(np.prod(shape, dtype=np.int64)):
+        if count % 3 or count != math.prod(shape):
             raise fail(f"{where} index stream of {count} indices does not fill shape {shape} in triangles")
         least, most = index_stream_bounds(count)
     elif stream == "vertex":
@@ -228,8 +271,8 @@ def check_entry(name: str, blob: Mapping[str, Any], fail: Fail) -> None:
         if stride % 4 or not 4 <= stride <= 256:
             raise fail(f"{where} stride must be 4 to 256 bytes in multiples of 4, not {stride}")
         if quant is None:
-            if stride != shape[1] * np.dtype(dtype).itemsize:
-                raise fail(f"{where} stride {stride} is not {shape[1]} x {np.dtype(dtype).itemsize} bytes")
+            if stride != shape[1] * _ITEMSIZE[dtype]:
+                raise fail(f"{where} stride {stride} is not {shape[1]} x {_ITEMSIZE[dtype]} bytes")
         else:
             _check_quantized(where, quant, shape, dtype, stride, fail)
         least, most = vertex_stream_bounds(count, stride)
@@ -243,36 +286,34 @@ def check_entry(name: str, blob: Mapping[str, Any], fail: Fail) -> None:
 def _check_quantized(where: str, q: Any, shape, dtype: str, stride: int, fail: Fail) -> None:
     if not isinstance(q, dict):
         raise fail(f"{where} quantized must be an object or null")
-    code, comps, step, offset = (q.get(k) for k in ("dtype", "components", "step", "offset"))
+    code, comps, step, offset = q.get("dtype"), q.get("components"), q.get("step"), q.get("offset")
     if dtype != "<f4":
         raise fail(f"{where} quantized stream must decode to float32, not {dtype}")
     if code not in QUANTIZED_DTYPES:
         raise fail(f"{where} quantized dtype must be one of {', '.join(QUANTIZED_DTYPES)}, not {code!r}")
     k = shape[1]
-    if type(comps) is not int or not k <= comps <= 64 or comps * np.dtype(code).itemsize != stride:
+    if type(comps) is not int or not k <= comps <= 64 or comps * _ITEMSIZE[code] != stride:
         raise fail(f"{where} quantized: {comps!r} components of {code} are not {stride} bytes for {k} values")
-    for key, v in (("step", step), ("offset", offset)):
-        if not isinstance(v, list) or len(v) != k:
-            raise fail(f"{where} quantized {key} must list {k} numbers")
-    if not all(_is_power_of_two(s) for s in step):
-        raise fail(f"{where} quantized steps must be positive powers of two, not {step}")
-    if not all(type(o) in (int, float) and math.isfinite(o) for o in offset):
-        raise fail(f"{where} quantized offsets must be finite numbers")
+    if not isinstance(step, list) or len(step) != k:
+        raise fail(f"{where} quantized step must list {k} numbers")
+    if not isinstance(offset, list) or len(offset) != k:
+        raise fail(f"{where} quantized offset must list {k} numbers")
+    top = float(2 ** (8 * _ITEMSIZE[code]) - 1)
+    for st, o in zip(step, offset):
+        if not _is_power_of_two(st) or not 2.0 ** -149 <= st <= 2.0 ** 127:
+            raise fail(f"{where} quantized steps must be powers of two a float32 holds (2^-149 to 2^127), "
+                       f"not {step}")
+        if type(o) not in (int, float) or not math.isfinite(o):
+            raise fail(f"{where} quantized offsets must be finite numbers")
+        if abs(o) + st * top > FLOAT32_MAX:
+            raise fail(f"{where} quantized values would exceed float32 (offset {offset}, step {step})")
 
 
-def decode(name: str, blob: Mapping[str, Any], stored: bytes, fail: Fail) -> np.ndarray:
-    """The array of a ``meshopt`` blob from its stored bytes (checksum already verified): inflate at
-    most ``stream_nbytes``, check the codec byte, decode, dequantize.  Shaped and typed as the blob
-    declares."""
+def decode(name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.ndarray:
+    """The array of a ``meshopt`` blob from its stored bytes, the stream (checksum already verified):
+    check the codec byte, decode, dequantize.  Shaped and typed as the blob declares."""
     m = blob["meshopt"]
-    count, stride, snbytes = m["count"], m["stride"], m["stream_nbytes"]
-    try:
-        d = zlib.decompressobj()
-        stream = d.decompress(stored, snbytes)
-        if d.unconsumed_tail or not d.eof or len(stream) != snbytes:
-            raise zlib.error(f"inflates to other than the declared {snbytes} bytes")
-    except zlib.error as err:
-        raise fail(f"blob {name!r} does not decompress ({err})") from err
+    count, stride = m["count"], m["stride"]
     codec, versions = (INDEX_CODEC, INDEX_VERSIONS) if m["stream"] == "index" else (VERTEX_CODEC, VERTEX_VERSIONS)
     head = stream[0]
     if head & 0xF0 != codec:
@@ -280,15 +321,27 @@ def decode(name: str, blob: Mapping[str, Any], stored: bytes, fail: Fail) -> np.
     if head & 0x0F not in versions:
         raise fail(f"blob {name!r}: meshopt {m['stream']} stream version {head & 0x0F} is newer than this "
                    f"reader ({max(versions)}); upgrade instlod")
-    mo = _meshoptimizer()
-    try:
-        if m["stream"] == "index":
-            out = mo.decode_index_buffer(count, 4, stream).astype(np.uint32, copy=False)
+    index = m["stream"] == "index"
+    c = _c_decoders()
+    if c is not None:  # the library's decoders called directly: the binding's wrappers cost ~50 us a call
+        out = np.empty(count if index else count * stride, np.uint32 if index else np.uint8)
+        src = np.frombuffer(stream, np.uint8)
+        rc = (c[1](out.ctypes.data, count, 4, src.ctypes.data, src.size) if index else
+              c[0](out.ctypes.data, count, stride, src.ctypes.data, src.size))
+        if rc != 0:
+            raise fail(f"blob {name!r}: meshopt stream does not decode (error code {rc})")
+        if index:
             return out.reshape(blob["shape"])
-        raw = mo.decode_vertex_buffer(count, stride, stream)
-    except (RuntimeError, ValueError) as err:
-        raise fail(f"blob {name!r}: meshopt stream does not decode ({err})") from err
-    raw = np.ascontiguousarray(raw).view(np.uint8).reshape(count, stride)
+        raw = out.reshape(count, stride)
+    else:
+        mo = _meshoptimizer()
+        try:
+            if index:
+                return mo.decode_index_buffer(count, 4, stream).astype(np.uint32, copy=False).reshape(blob["shape"])
+            raw = mo.decode_vertex_buffer(count, stride, stream)
+        except (RuntimeError, ValueError) as err:
+            raise fail(f"blob {name!r}: meshopt stream does not decode ({err})") from err
+        raw = np.ascontiguousarray(raw).view(np.uint8).reshape(count, stride)
     quant = m.get("quantized")
     if quant is None:
         return raw.view(np.dtype(blob["dtype"])).reshape(blob["shape"])

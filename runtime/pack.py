@@ -445,9 +445,9 @@ class Level:
         # the declared shapes first: nothing is read or decoded for a level whose table disagrees
         r.check_declared(arrays["positions"], (self.vertices, 3), "<f4", f"level {self.index}: positions")
         r.check_declared(arrays["indices"], (self.triangles, 3), "<u4", f"level {self.index}: indices")
-        for key, width in (("normals", 3), ("uvs", 2)):
-            if arrays.get(key) is not None:
-                r.check_declared(arrays[key], (self.vertices, width), "<f4", f"level {self.index}: {key}")
+        for role, columns in (("normals", 3), ("uvs", 2)):
+            if arrays.get(role) is not None:
+                r.check_declared(arrays[role], (self.vertices, columns), "<f4", f"level {self.index}: {role}")
         pos = r.get(arrays["positions"])
         idx = r.get(arrays["indices"])
         if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] != self.vertices:

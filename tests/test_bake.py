@@ -37,6 +37,22 @@ def _same_triangles_up_to_rotation(a, b):
                                                         for k in range(3)]).all()
 
 
+def _triangles_per_group(positions, normals, indices, groups):
+    """Per group, the sorted list of its triangles as corner tuples (position and normal of each corner),
+    each rotated to start at its smallest corner: equal for the same triangles with the same winding,
+    whatever the order of the vertices, of the triangles within a group, or of a triangle's corners."""
+    corners = np.concatenate([positions, normals], axis=1)
+    out = []
+    for _, first, count in groups:
+        tris = []
+        for t in indices[first:first + count]:
+            c = [tuple(corners[i].tolist()) for i in t]
+            k = c.index(min(c))
+            tris.append(tuple(c[k:] + c[:k]))
+        out.append(sorted(tris))
+    return out
+
+
 @pytest.mark.parametrize("geometry", ["raw", "lossless"])
 def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, tmp_path, geometry):
     src = load_mesh(sphere_obj).lod0
@@ -44,11 +60,15 @@ def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, tmp_path, geomet
                                                                 ratios=(), geometry=geometry))
     pack = load_pack(tmp_path / "s.lodpack")
     lv0 = pack.levels[0]
-    np.testing.assert_array_equal(lv0.positions, src.positions)
-    assert _same_triangles_up_to_rotation(lv0.indices, src.indices) and lv0.indices.shape == src.indices.shape
-    if geometry == "raw":
+    if geometry == "raw":  # as it is, in its order
+        np.testing.assert_array_equal(lv0.positions, src.positions)
         np.testing.assert_array_equal(lv0.indices, src.indices)
-    np.testing.assert_array_equal(lv0.normals, src.normals)
+        np.testing.assert_array_equal(lv0.normals, src.normals)
+    else:  # the same triangles of the same vertices, in the order the codecs compress best
+        assert lv0.groups == src.groups and lv0.indices.shape == src.indices.shape
+        assert sorted(map(tuple, lv0.positions.tolist())) == sorted(map(tuple, src.positions.tolist()))
+        assert _triangles_per_group(lv0.positions, lv0.normals, lv0.indices, lv0.groups) == \
+            _triangles_per_group(src.positions, src.normals, src.indices, src.groups)
     assert lv0.error_max == 0.0 and lv0.error_rms == 0.0
     assert pack.version == ((1, 1) if geometry == "raw" else (1, 3)) and "quantization" not in pack.manifest
 
@@ -60,11 +80,14 @@ def test_lod0_in_a_quantized_pack_is_the_cleaned_source_snapped_to_its_grids(sph
     extent = float((src.positions.max(axis=0) - src.positions.min(axis=0)).max())  # 2: a unit sphere
     assert q["position_step"] == position_step({"min": src.positions.min(axis=0), "max": src.positions.max(axis=0)})
     assert q["position_step"] == 2.0 ** -14 and extent / q["position_step"] == 32768  # 2 ** -15: 65536 steps
-    np.testing.assert_array_equal(lv0.positions, snap(src.positions, q["position_step"]).astype(np.float32))
-    moved = np.linalg.norm(lv0.positions.astype(np.float64) - src.positions, axis=1).max()
+    snapped = snap(src.positions, q["position_step"]).astype(np.float32)
+    normals = snap(src.normals, NORMAL_STEP).astype(np.float32)
+    assert _triangles_per_group(lv0.positions, lv0.normals, lv0.indices, lv0.groups) == \
+        _triangles_per_group(snapped, normals, src.indices, src.groups)
+    moved = np.linalg.norm(snapped.astype(np.float64) - src.positions, axis=1).max()
     assert 0 < moved <= q["max_displacement"] <= 3 ** 0.5 / 2 * q["position_step"]
-    np.testing.assert_array_equal(lv0.normals, snap(src.normals, NORMAL_STEP).astype(np.float32))
-    assert _same_triangles_up_to_rotation(lv0.indices, src.indices)
+    assert not (lv0.positions % np.float32(q["position_step"])).any()  # every coordinate on the grid
+    assert NORMAL_STEP == 2.0 ** -9 and not (lv0.normals % np.float32(NORMAL_STEP)).any()
     assert {pack.manifest["blobs"][n]["encoding"] for n in pack.manifest["levels"][0]["arrays"].values()} == {"meshopt"}
 
 
@@ -341,3 +364,28 @@ def test_bake_without_the_bake_extra_is_one_line(monkeypatch, sphere_obj, tmp_pa
     assert r.stderr.strip() == ('instlod: error: instlod bake needs the bake extra (pip install "instlod[bake]"); '
                                 "missing: pymeshlab")
     assert not (tmp_path / "o.lodpack").exists()
+
+
+def test_stream_order_keeps_groups_and_triangles_and_numbers_vertices_by_first_use():
+    """meshopt-encoded levels are stored in meshoptimizer's order: each group's triangles in vertex-cache
+    order, vertices renumbered in the order the triangles first use them, unused ones last."""
+    from instlod.bake.mesh import LevelData  # noqa: PLC0415
+    from instlod.bake.pipeline import stream_order  # noqa: PLC0415
+
+    rng = np.random.default_rng(7)
+    pos = rng.normal(size=(40, 3))
+    idx = np.concatenate([rng.permutation(36).reshape(12, 3), rng.integers(0, 36, (9, 3))]).astype(np.uint32)
+    lv = LevelData(positions=pos, indices=idx, groups=[(0, 0, 12), (1, 12, 9)])  # vertices 36..39 unused
+    new, tris = stream_order(lv)
+    assert sorted(new.tolist()) == list(range(40)) and set(new[36:].tolist()) == {36, 37, 38, 39}
+    first_use = []
+    for i in tris.reshape(-1).tolist():
+        if i not in first_use:
+            first_use.append(i)
+    assert first_use == list(range(36))
+    old_of = np.argsort(new)
+    for first, count in ((0, 12), (12, 9)):  # the same triangles, winding kept, in each group
+        def canon(t):
+            return min(tuple(np.roll(t, -k).tolist()) for k in range(3))
+        assert sorted(canon(old_of[t]) for t in tris[first:first + count]) == \
+            sorted(canon(t) for t in idx[first:first + count])

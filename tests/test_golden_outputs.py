@@ -114,12 +114,10 @@ def test_the_writer_writes_the_golden_v1_3_bytes_today(tmp_path):
     write_pack(tmp_path / "w.lodpack", manifest, arrays, compress=compress)
     data = (tmp_path / "w.lodpack").read_bytes()
     assert data == (GOLDEN / "v1.3-writer.lodpack").read_bytes()
-    assert hashlib.sha256(data).hexdigest() == "909780aa0f735fa4f1f5906cffd86643edf139916ac0b23de977df1c3ffd889e"
+    assert hashlib.sha256(data).hexdigest() == "0e3d865064ed89c08f7f2d4d0d1ce84c1b43e13baf1dbd1c61d5c6829e2f5dd4"
 
 
 def test_the_v1_3_writer_golden_holds_meshopt_streams_as_documented():
-    import zlib  # noqa: PLC0415
-
     data = (GOLDEN / "v1.3-writer.lodpack").read_bytes()
     assert int.from_bytes(data[10:12], "little") == 3
     mlen = int.from_bytes(data[16:24], "little")
@@ -133,12 +131,12 @@ def test_the_v1_3_writer_golden_holds_meshopt_streams_as_documented():
         if want != "meshopt":
             continue
         m = b["meshopt"]
-        stream = zlib.decompress(data[start + b["offset"]:start + b["offset"] + b["nbytes"]])
-        assert len(stream) == m["stream_nbytes"] and b["raw_nbytes"] == arrays[name].nbytes
+        stream = data[start + b["offset"]:start + b["offset"] + b["nbytes"]]  # the stream itself, no other layer
+        assert b["raw_nbytes"] == arrays[name].nbytes and set(m) == {"stream", "count", "stride", "quantized"}
         if compress[name] == "meshopt_triangles":  # index codec, version 1
             assert stream[0] == 0xE1 and (m["stream"], m["stride"], m["count"]) == ("index", 4, arrays[name].size)
-        else:  # vertex codec, version 0
-            assert stream[0] == 0xA0 and m["stream"] == "vertex" and m["count"] == arrays[name].shape[0]
+        else:  # vertex codec, version 1
+            assert stream[0] == 0xA1 and m["stream"] == "vertex" and m["count"] == arrays[name].shape[0]
     q = manifest["blobs"]["levels/0/positions"]["meshopt"]["quantized"]
     assert q == {"dtype": "<u1", "components": 4, "step": [1.0, 1.0, 1.0], "offset": [0.0, 0.0, 0.0]}
     assert manifest["blobs"]["extra/f8"]["meshopt"]["quantized"] is None  # float64: stored as it is

@@ -98,12 +98,13 @@ def test_stream_bounds_are_meshoptimizers_and_real_streams_lie_within_them():
     rng = np.random.default_rng(3)
     for n in (1, 17, 300, 5000):
         for a in (np.zeros((n, 4), np.float32), rng.normal(size=(n, 3)).astype(np.float32)):
-            _, e = codec.encode_vertices(a)
-            lo, hi = codec.vertex_stream_bounds(e["count"], e["stride"])
-            assert lo <= e["stream_nbytes"] <= hi
-        _, e = codec.encode_triangles(np.zeros((n, 3), np.uint32))
+            for version in (0, 1):
+                stream, e = codec.encode_vertices(a, version=version)
+                lo, hi = codec.vertex_stream_bounds(e["count"], e["stride"])
+                assert lo <= len(stream) <= hi and stream[0] == 0xA0 | version
+        stream, e = codec.encode_triangles(np.zeros((n, 3), np.uint32))
         lo, hi = codec.index_stream_bounds(e["count"])
-        assert lo <= e["stream_nbytes"] <= hi
+        assert lo <= len(stream) <= hi and stream[0] == 0xE1
 
 
 # --- packs ---------------------------------------------------------------------------------
@@ -122,7 +123,7 @@ def test_a_meshopt_pack_is_version_1_3_and_reads_back_what_was_written(tmp_path)
     assert pack.loaded_bytes == pos.nbytes + idx.nbytes + nrm.nbytes  # decoded arrays, not stored bytes
     blobs = pack.manifest["blobs"]
     assert blobs["levels/0/positions"]["meshopt"]["quantized"]["dtype"] == "<u2"
-    assert blobs["levels/0/positions"]["nbytes"] < pos.nbytes / 2  # random 13-bit values: little to gain
+    assert blobs["levels/0/positions"]["nbytes"] < 0.6 * pos.nbytes  # random 13-bit values: little to gain
 
 
 def test_the_same_content_gives_identical_meshopt_bytes(tmp_path):

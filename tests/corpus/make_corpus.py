@@ -372,21 +372,20 @@ DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
 # ----------------------------------------------------------------------------------------------
 
 def _stream(region: bytes, entry: dict) -> bytes:
-    """The meshopt stream of a blob (its stored bytes inflated)."""
-    return zlib.decompress(region[entry["offset"]:entry["offset"] + entry["nbytes"]])
+    """The meshopt stream of a blob (its stored bytes)."""
+    return region[entry["offset"]:entry["offset"] + entry["nbytes"]]
 
 
 def _put_stream(m: dict, region: bytes, name: str, stream: bytes, **meshopt) -> bytes:
-    """Store ``stream`` (deflated) as meshopt blob ``name``; ``stream_nbytes`` set to match unless
-    given in ``meshopt``, whose other keys override the entry's."""
-    entry = dict(m["blobs"][name]["meshopt"], stream_nbytes=len(stream))
+    """Store ``stream`` as meshopt blob ``name``; ``meshopt`` overrides keys of its entry."""
+    entry = dict(m["blobs"][name]["meshopt"])
     entry.update(meshopt)
-    return put_blob(m, region, name, zlib.compress(stream, 6), encoding="meshopt",
-                    raw_nbytes=m["blobs"][name]["raw_nbytes"], meshopt=entry)
+    return put_blob(m, region, name, stream, encoding="meshopt", raw_nbytes=m["blobs"][name]["raw_nbytes"],
+                    meshopt=entry)
 
 
 def _m_stream(name: str, make: Callable[[bytes], bytes], **meshopt) -> Callable[[bytes], bytes]:
-    """Replace a meshopt blob's stream by ``make(stream)`` (re-deflated, re-checksummed)."""
+    """Replace a meshopt blob's stream by ``make(stream)`` (re-checksummed)."""
     def build(base: bytes) -> bytes:
         fields, m, region = split(base)
         m = copy.deepcopy(m)
@@ -470,8 +469,8 @@ MESHOPT_DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     "meshopt_stream_too_short_for_count": ("open", "cannot hold 50331648 elements of 4 bytes",
                                            _edit(lambda m: (m["blobs"][_IDX].update(shape=[1 << 24, 3], raw_nbytes=12 << 24),
                                                             m["blobs"][_IDX]["meshopt"].update(count=3 << 24)))),
-    "meshopt_stream_over_bound": ("open", "stream of 1000000000 bytes cannot hold 8 elements",
-                                  _edit(_m_entry(_POS, stream_nbytes=10 ** 9))),
+    "meshopt_stream_over_bound": ("open", "stream of 2044 bytes cannot hold 8 elements of 4 bytes",
+                                  _m_stream(_POS, lambda s: s + b"\x00" * 2000)),
     "meshopt_index_not_triangles": ("open", "index stream of 35 indices does not fill shape",
                                     _edit(lambda m: (m["blobs"][_IDX].update(shape=[35], raw_nbytes=140),
                                                      m["blobs"][_IDX]["meshopt"].update(count=35)))),
@@ -483,9 +482,11 @@ MESHOPT_DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
                                         _edit(_m_quantized(_POS, dtype="<f4"))),
     "meshopt_components_disagree": ("open", "3 components of <u1 are not 4 bytes for 3 values",
                                     _edit(_m_quantized(_POS, components=3))),
-    "meshopt_step_not_power_of_two": ("open", "quantized steps must be positive powers of two",
+    "meshopt_step_not_power_of_two": ("open", "quantized steps must be powers of two a float32 holds",
                                       _edit(_m_quantized(_POS, step=[3.0, 2.0, 2.0]))),
     "meshopt_offset_infinite": ("open", "quantized offsets must be finite numbers", _offset_infinite),
+    "meshopt_step_below_float32": ("open", "quantized steps must be powers of two a float32 holds",
+                                   _edit(_m_quantized(_POS, step=[2.0 ** -160, 2.0, 2.0]))),
     # the stream (caught when the level is used)
     "meshopt_level_shape_disagrees": ("use", "level 0: positions must be (8, 3) float32, found (9, 3) float32",
                                       _edit(lambda m: (m["blobs"][_POS].update(shape=[9, 3], raw_nbytes=108),
@@ -497,31 +498,15 @@ MESHOPT_DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     "meshopt_index_stream_version_newer": ("use", "meshopt index stream version 2 is newer than this reader",
                                            _m_stream(_IDX, lambda s: b"\xe2" + s[1:])),
     "meshopt_stream_corrupt": ("use", "meshopt stream does not decode",
-                               _m_stream(_POS, lambda s: s[:1] + b"\x07" * (len(s) - 1))),
+                               _m_stream(_IDX, lambda s: s[:1] + b"\xff" * (len(s) - 1))),
     "meshopt_indices_out_of_range": ("use", "index 8 out of range for 8 vertices", _m_encode(_IDX, _encoded_indices)),
     "meshopt_padding_not_zero": ("use", "meshopt padding components are not zero", _m_encode(_POS, _encoded_padding)),
-    "meshopt_dequantized_infinite": ("use", "positions are not all finite",
+    "meshopt_dequantized_infinite": ("open", "quantized values would exceed float32",
                                      _edit(_m_quantized(_POS, step=[2.0 ** 127] * 3, offset=[3e38, 0.0, 0.0]))),
+    "meshopt_stream_cut_short": ("use", "meshopt stream does not decode", _m_stream(_IDX, lambda s: s[:-1])),
+    "meshopt_stream_one_byte_long": ("use", "meshopt stream does not decode",
+                                     _m_stream(_POS, lambda s: s + b"\x00")),
 }
-
-
-def _fix_stream_nbytes(builder: Callable[[bytes], bytes], name: str, delta: int) -> Callable[[bytes], bytes]:
-    """``builder`` whose blob ``name`` declares ``delta`` more stream bytes than it has (a length lie)."""
-    def build(base: bytes) -> bytes:
-        fields, m, region = split(builder(base))
-        m["blobs"][name]["meshopt"]["stream_nbytes"] += delta
-        return assemble(m, region, minor=fields[2])
-    return build
-
-
-# length lies in both directions (the stream one byte shorter than declared, or 8 bytes longer), and a
-# stream cut short with its length told truthfully
-MESHOPT_DEFECTS["meshopt_stream_truncated"] = (
-    "use", "does not decompress", _fix_stream_nbytes(_m_stream(_IDX, lambda s: s[:-1]), _IDX, 1))
-MESHOPT_DEFECTS["meshopt_zlib_length_lies"] = (
-    "use", "does not decompress", _fix_stream_nbytes(_m_stream(_POS, lambda s: s + b"\x00" * 8), _POS, -8))
-MESHOPT_DEFECTS["meshopt_stream_cut_short"] = (
-    "use", "meshopt stream does not decode", _m_stream(_IDX, lambda s: s[:-1]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -669,18 +654,11 @@ def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
 
 
 def _mutate_meshopt(m: dict, region: bytes, name: str, stored: bytes, rng) -> bytes:
-    """A meshopt blob's payload mutated (re-deflated and re-checksummed, so the stream checks run):
-    stream bytes changed, the stream cut or extended, the stored bytes themselves changed, or a valid
-    stream of hostile values (NaN, huge, out-of-range indices).  Returns the new region."""
+    """A meshopt blob's stream mutated (re-checksummed, so the stream checks run): bytes changed (often
+    the codec byte), the stream cut or extended, or replaced by a valid stream of hostile values (NaN,
+    huge, out-of-range indices).  Returns the new region."""
     e = m["blobs"][name]
-    op = rng.randrange(4)
-    if op == 3:  # the deflated bytes themselves
-        data = bytearray(stored)
-        for _ in range(rng.randint(1, 4)):
-            if data:
-                data[rng.randrange(len(data))] = rng.randrange(256)
-        return put_blob(m, region, name, bytes(data), encoding="meshopt", raw_nbytes=e["raw_nbytes"],
-                        meshopt=e["meshopt"])
+    op = rng.randrange(3)
     if op == 2:  # a valid stream of hostile values
         from instlod.runtime import codec
 
@@ -696,19 +674,15 @@ def _mutate_meshopt(m: dict, region: bytes, name: str, stored: bytes, rng) -> by
         except ValueError:
             return region
         return put_blob(m, region, name, data, encoding="meshopt", raw_nbytes=e["raw_nbytes"], meshopt=entry)
-    try:
-        stream = bytearray(zlib.decompress(stored))
-    except zlib.error:
-        return region
+    stream = bytearray(stored)
     if op == 0 and stream:
         for _ in range(rng.randint(1, 6)):
-            stream[rng.randrange(len(stream))] = rng.randrange(256)
+            stream[0 if rng.random() < 0.15 else rng.randrange(len(stream))] = rng.randrange(256)
     elif op == 1:
         stream = stream[:rng.randrange(len(stream) + 1)] if rng.random() < 0.5 else \
             stream + bytes(rng.randrange(256) for _ in range(rng.choice([1, 4, 16])))
-    told = len(stream) if rng.random() < 0.8 else e["meshopt"]["stream_nbytes"]
-    return put_blob(m, region, name, zlib.compress(bytes(stream), 6), encoding="meshopt",
-                    raw_nbytes=e["raw_nbytes"], meshopt=dict(e["meshopt"], stream_nbytes=told))
+    return put_blob(m, region, name, bytes(stream), encoding="meshopt", raw_nbytes=e["raw_nbytes"],
+                    meshopt=e["meshopt"])
 
 
 MUTATIONS = ["flip", "truncate", "extend", "header", "set", "delete", "insert", "text", "blob"]
