@@ -81,7 +81,7 @@ def _real(name):
 @pytest.mark.parametrize("name", ALL)
 def test_every_export_passes_the_khronos_validator_with_no_error(reports, name):
     rep = reports[name]
-    assert gt.errors_of(rep) == [] and rep["issues"]["numErrors"] == 0
+    assert gt.errors_of(rep) == [] and rep["issues"]["numErrors"] == 0 and rep["issues"]["numWarnings"] == 0
     assert rep["info"]["version"] == "2.0"
     # all that is left: what the validator cannot check (MSFT_lod) or calls a hint
     assert {m["code"] for m in rep["issues"]["messages"]} <= {
@@ -284,7 +284,8 @@ def test_a_gltf_output_writes_its_bin_and_images_beside_it_and_validates(packs, 
     assert sorted(p.name for p in out.parent.iterdir()) == sorted(names)
     doc = json.loads(out.read_text())
     assert {im["uri"] for im in doc["images"]} == {n for n in names if n.endswith(".png")}
-    assert gt.errors_of(gt.validate(out)[0]) == []
+    rep = gt.validate(out)[0]
+    assert gt.errors_of(rep) == [] and rep["issues"]["numWarnings"] == 0
     pack = load_pack(packs["house"])
     assert _trimesh_triangles(out) == {**{f"house_LOD{i}": lv.triangles for i, lv in enumerate(pack.levels)},
                                        "house_imposter": 2}
@@ -296,7 +297,8 @@ def test_compressed_exports_validate_and_decode_to_the_same_geometry(packs, expo
     figures = export_pack(packs[name], out, compress=True)
     doc, bufs = gt.read(out)
     assert "EXT_meshopt_compression" in doc["extensionsRequired"]
-    assert gt.errors_of(gt.validate(out)[0]) == []
+    rep = gt.validate(out)[0]
+    assert gt.errors_of(rep) == [] and rep["issues"]["numWarnings"] == 0
     plain, pbufs = gt.read(exported[name][0])
     assert len(doc["accessors"]) == len(plain["accessors"])
     for i, (a, b) in enumerate(zip(doc["accessors"], plain["accessors"])):
@@ -348,7 +350,8 @@ def test_scene_export_holds_the_instances_render_json_counts_per_level(demo_scen
             for p, c in figures["instances_per_pack_level"].items() for lv, n in enumerate(c) if n}
     assert counted == want
     assert ("EXT_mesh_gpu_instancing" in doc.get("extensionsRequired", [])) == instancing
-    assert gt.errors_of(gt.validate(out)[0]) == []
+    rep = gt.validate(out)[0]
+    assert gt.errors_of(rep) == [] and rep["issues"]["numWarnings"] == 0
 
 
 def test_scene_instances_stand_where_the_runtime_places_them(tmp_path):
@@ -515,3 +518,13 @@ def test_an_imposter_of_a_written_pack_is_its_quad(tmp_path):
     assert doc["meshes"][quad["mesh"]]["name"] == "t_imposter"
     extra = root["extras"]["instlod"]["imposter"]
     assert extra["quad"]["crop"] == [2, 3, 6, 5]
+
+
+def test_a_version_1_1_pack_exports_as_well(tmp_path):
+    """The v1.1 golden pack (raw arrays, an imposter) exports and validates like a 1.3 one."""
+    src = ROOT / "tests" / "golden" / "v1.1-box.lodpack"
+    out = tmp_path / "box.glb"
+    figures = export_pack(src, out)
+    assert figures["levels"] == [12, 2] and load_pack(src).version == (1, 1)
+    assert gt.errors_of(gt.validate(out)[0]) == []
+    assert _trimesh_triangles(out) == {"v1.1-box_LOD0": 12, "v1.1-box_imposter": 2}
