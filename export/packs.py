@@ -16,7 +16,6 @@ about +Y shows it from every side).
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Callable
 

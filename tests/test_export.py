@@ -359,7 +359,6 @@ def test_scene_instances_stand_where_the_runtime_places_them(tmp_path):
     imposter quads turned to face the camera."""
     from instlod.runtime.lod import up_rotation  # noqa: PLC0415
     from instlod.runtime.scenefile import load_scene_file  # noqa: PLC0415
-    from instlod.export.scenes import quaternions  # noqa: PLC0415, F401
 
     scene = box_scene_file(tmp_path)
     out = tmp_path / "s.glb"
