@@ -36,6 +36,32 @@ MIN_TRIANGLES = 12
 #: The levels planned when neither ``ratios`` nor ``error_max_rel`` is given: ~50 % and ~10 % of LOD0.
 DEFAULT_RATIOS = (0.5, 0.1)
 
+#: How level geometry is stored (``BakeSettings.geometry``): "quantized" snaps it to grids and stores it
+#: in meshoptimizer's codecs (format 1.4), "lossless" stores the decimator's floats in the same codecs,
+#: "raw" stores plain arrays (format 1.1 as instlod 0.2 did, 1.3 for a partial pack).
+GEOMETRY = ("quantized", "lossless", "raw")
+#: Positions are snapped to multiples of a power of two such that the largest extent of LOD0's box
+#: spans at most this many steps (16 bits; 2^16 - 2, so that the offset's rounding still fits).
+POSITION_STEPS = 65534
+#: Normal components are snapped to multiples of this (components in [-1, 1]: 10 bits; a normal turns by
+#: less than 0.12 degrees).
+NORMAL_STEP = 2.0 ** -9
+#: Texture coordinates are snapped to multiples of this (1/8 texel of a 4096 texture).
+UV_STEP = 2.0 ** -15
+
+
+def position_step(bounds: dict) -> float:
+    """The position grid of a ``quantized`` bake: the smallest power of two with which the largest
+    extent of ``bounds`` (object units) spans at most :data:`POSITION_STEPS` steps."""
+    extent = max(hi - lo for lo, hi in zip(bounds["min"], bounds["max"]))
+    return math.ldexp(1.0, math.ceil(math.log2(extent / POSITION_STEPS))) if extent > 0 else 1.0
+
+
+def snap(values: np.ndarray, step: float) -> np.ndarray:
+    """``values`` rounded to the nearest multiples of ``step`` (a power of two), float64, with -0.0 made
+    +0.0 (the pack's exact-integer encoding cannot reproduce a negative zero)."""
+    return np.round(np.asarray(values, dtype=np.float64) / step) * step + 0.0
+
 
 @dataclass(frozen=True)
 class BakeSettings:
@@ -58,6 +84,17 @@ class BakeSettings:
     hull : add a convex-hull far level (re-unwrapped, colour baked from LOD0) when it has fewer
         triangles than the last level.
     baked_texture_px : side of the texture baked for a re-unwrapped level, texels.
+    geometry : how level geometry is stored (:data:`GEOMETRY`).  "quantized" (the default): when the
+        pack is written, each level is put in :func:`stream_order` (same triangles and groups, the
+        order the codecs compress best), positions are snapped to a grid of at most 1/65534 of LOD0's largest extent (a
+        power of two; :func:`position_step`), normals to multiples of :data:`NORMAL_STEP`, UVs of
+        :data:`UV_STEP`, then stored in meshoptimizer's vertex and index codecs (as exact integers).
+        Decimation and the measured errors use the unsnapped geometry (snapping first would merge
+        sub-grid detail into degenerate faces the decimator cannot take); no stored vertex moved more
+        than the manifest's ``quantization.max_displacement`` (object units, <= sqrt(3)/2 step), so a
+        stored level is within ``error_max + 2 max_displacement`` of the stored LOD0.  The bounds are
+        those of the stored (snapped) LOD0.  "lossless": the same codecs on the unsnapped floats
+        (about half the size of "raw"), also in :func:`stream_order`.  "raw": uncompressed float32 arrays (no format 1.4 encoding).
 
     Raises :class:`~instlod.runtime.errors.UsageError` for a value out of range.
     """
@@ -70,6 +107,7 @@ class BakeSettings:
     reunwrap: str = "auto"
     hull: bool = False
     baked_texture_px: int = 512
+    geometry: str = "quantized"
 
     def __post_init__(self):
         if self.ratios is None:
@@ -82,6 +120,8 @@ class BakeSettings:
         if self.error_max_rel is not None and not (0.0 < self.error_max_rel < 10.0 and math.isfinite(self.error_max_rel)):
             raise UsageError(f"--error-max-rel must be a number in (0, 10) (relative to the bounding-sphere "
                              f"radius), not {self.error_max_rel}")
+        if self.geometry not in GEOMETRY:
+            raise UsageError(f"--geometry must be one of {', '.join(GEOMETRY)}, not {self.geometry!r}")
         if self.reunwrap not in ("auto", "always", "never"):
             raise UsageError(f"--reunwrap must be auto, always or never, not {self.reunwrap!r}")
         if not (16 <= self.baked_texture_px <= 8192):
@@ -347,26 +387,71 @@ def bounds_of(positions: np.ndarray) -> dict:
             "min": [float(x) for x in lo], "max": [float(x) for x in hi]}
 
 
-def _level_arrays(i: int, lv: LevelData) -> tuple[dict, dict]:
+def stream_order(lv: LevelData) -> tuple[np.ndarray, np.ndarray]:
+    """The order a meshopt-encoded level is stored in: (``new_index`` (n,) uint32, the position of each
+    vertex in the stored arrays; ``indices`` (m, 3) uint32, the level's triangles in meshoptimizer's
+    vertex-cache order within each material group, in the new vertex numbering).  Same triangles, same
+    groups, same winding; what changes is the order, which the vertex and index codecs compress far
+    better (the vertex-fetch order puts vertices in first-use order; vertices no triangle uses last)."""
+    import meshoptimizer as mo  # noqa: PLC0415 (a runtime dependency; the codecs' companion optimizers)
+
+    idx = lv.indices.astype(np.uint32)
+    cache = np.empty_like(idx)
+    for _, first, count in lv.groups:
+        if count:
+            dest = np.zeros(3 * count, np.uint32)
+            mo.optimize_vertex_cache(dest, np.ascontiguousarray(idx[first:first + count]).reshape(-1),
+                                     3 * count, lv.vertices)
+            cache[first:first + count] = dest.reshape(-1, 3)
+    new = np.arange(lv.vertices, dtype=np.uint32)
+    if cache.size:
+        mo.optimize_vertex_fetch_remap(new, np.ascontiguousarray(cache).reshape(-1), cache.size, lv.vertices)
+        unused = new == np.uint32(0xFFFFFFFF)
+        first_unused = lv.vertices - int(unused.sum())
+        new[unused] = np.arange(first_unused, lv.vertices, dtype=np.uint32)
+    return new, new[cache]
+
+
+def _level_arrays(i: int, lv: LevelData, geometry: str = "raw", grid: float | None = None
+                  ) -> tuple[dict, dict, dict, np.ndarray]:
+    """(array names, arrays, how each is stored, ``order``: the index in ``lv`` of each stored vertex)
+    of level ``i``; ``geometry`` as in BakeSettings, ``grid`` the position step of a quantized bake.
+    meshopt-encoded levels are stored in :func:`stream_order`."""
+    quantized = geometry == "quantized"
+    order = np.arange(lv.vertices)
+    indices = lv.indices.astype(np.uint32)
+    if geometry != "raw":
+        new, indices = stream_order(lv)
+        order = np.empty_like(new)
+        order[new] = np.arange(lv.vertices, dtype=np.uint32)
     names = {"positions": f"levels/{i}/positions", "indices": f"levels/{i}/indices"}
-    arrays = {names["positions"]: lv.positions.astype(np.float32),
-              names["indices"]: lv.indices.astype(np.uint32)}
+    pos = lv.positions[order]
+    arrays = {names["positions"]: (snap(pos, grid) if quantized else pos).astype(np.float32),
+              names["indices"]: indices}
     if lv.normals is not None:
         names["normals"] = f"levels/{i}/normals"
-        arrays[names["normals"]] = lv.normals.astype(np.float32)
+        n = lv.normals[order]
+        arrays[names["normals"]] = (snap(n, NORMAL_STEP) if quantized else n).astype(np.float32)
     if lv.uvs is not None:
         names["uvs"] = f"levels/{i}/uvs"
-        arrays[names["uvs"]] = lv.uvs.astype(np.float32)
-    return names, arrays
+        uv = lv.uvs[order]
+        arrays[names["uvs"]] = (snap(uv, UV_STEP) if quantized else uv).astype(np.float32)
+    how = {} if geometry == "raw" else {
+        name: "meshopt_triangles" if key == "indices" else "meshopt" for key, name in names.items()}
+    return names, arrays, how, order
 
 
 def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds: dict,
                       materials: list[MaterialData], levels: list[BuiltLevel], hygiene: dict,
-                      imposter: tuple[dict, dict, dict] | None, partial: dict | None = None) -> int:
+                      imposter: tuple[dict, dict, dict] | None, partial: dict | None = None,
+                      quantization: dict | None = None) -> int:
     """Assemble the manifest and write the pack (atomic, deterministic).  Returns the file size.
 
     ``partial`` (a scene-aware bake): the manifest's ``partial`` entry; only the levels its
-    ``levels_held`` lists get arrays, and only the textures of materials those levels use are stored."""
+    ``levels_held`` lists get arrays, and only the textures of materials those levels use are stored.
+    ``quantization``: the grids of a ``quantized`` bake (``position_step``, ``normal_step``,
+    ``uv_step``, object units or unitless), recorded in the manifest with ``max_displacement``, the
+    farthest any stored level's vertex moved when snapped (object units)."""
     arrays: dict[str, np.ndarray] = {}
     compress: dict[str, bool] = {}
     held = None if partial is None else set(partial["levels_held"])
@@ -382,10 +467,16 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
                      "alpha_mode": m.alpha_mode, "alpha_cutoff": float(m.alpha_cutoff),
                      "double_sided": bool(m.double_sided), "base_color_texture": tex})
     entries = []
+    grid = quantization["position_step"] if quantization is not None else None
+    moved = 0.0
     for i, lv in enumerate(levels):
         if held is None or i in held:
-            names, arr = _level_arrays(i, lv.data)
+            names, arr, how, order = _level_arrays(i, lv.data, settings.geometry, grid)
             arrays.update(arr)
+            compress.update(how)
+            if grid is not None:
+                moved = max(moved, float(np.linalg.norm(arr[names["positions"]].astype(np.float64)
+                                                        - lv.data.positions[order], axis=1).max(initial=0.0)))
         else:
             names = None  # not held: counts, groups and measured error only
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
@@ -397,6 +488,8 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
     manifest = {"generator": f"instlod {__version__}", "source": source, "settings": settings.to_json(),
                 "units": "source units (glTF: metres)", "up_axis": "+Y", "bounds": bounds,
                 "materials": mats, "levels": entries, "hygiene": hygiene, "imposter": None}
+    if quantization is not None:
+        manifest["quantization"] = dict(quantization, max_displacement=moved)
     if imposter is not None:
         entry, imp_arrays, imp_compress = imposter
         manifest["imposter"] = entry
@@ -542,6 +635,11 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
     bounds = bounds_of(positions)
     if not bounds["radius"] > 0:
         raise InputError(f"{src}: all vertices coincide (zero-size mesh)")
+    quantization = None
+    if settings.geometry == "quantized":  # the bounds of LOD0 as it will be stored (snapped when written)
+        grid = position_step(bounds)
+        bounds = bounds_of(snap(positions, grid))
+        quantization = {"position_step": grid, "normal_step": NORMAL_STEP, "uv_step": UV_STEP}
 
     t = time.perf_counter()
     notes: list[str] = []
@@ -595,7 +693,8 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
-                                   levels=levels, hygiene=hygiene, imposter=imposter, partial=partial)
+                                   levels=levels, hygiene=hygiene, imposter=imposter, partial=partial,
+                                   quantization=quantization)
     except OSError as err:
         raise OutputError(f"{out}: cannot write the pack ({os_reason(err)})") from err
     seconds["write"] = time.perf_counter() - t

@@ -11,7 +11,7 @@ from instlod.cli import options
 @options.limit
 @options.as_json
 def command(pack: str, limits, as_json: bool):
-    """Show a pack's format, bounds, levels (triangles, measured error) and imposter."""
+    """Show a pack's format, bounds, levels (triangles, measured error), bytes per part and imposter."""
     from instlod.cli.progress import printable  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
@@ -35,6 +35,9 @@ def command(pack: str, limits, as_json: bool):
                    f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%} "
                    f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}"
                    + ("" if held is None or lv["index"] in held else "  (not held)"))
+    click.echo(f"{'part':<9} {'bytes':>12} {'decoded':>12}  encoding")
+    for name, part in info["parts"].items():
+        click.echo(f"{name:<9} {part['bytes']:>12,} {part['decoded_bytes']:>12,}  {', '.join(part['encodings']) or '-'}")
     imp = info["imposter"]
     if imp is None:
         click.echo("imposter: none")

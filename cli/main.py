@@ -65,7 +65,7 @@ def _register():
     main.add_command(cmd_info.command)
     import importlib  # noqa: PLC0415
 
-    for name in ("cmd_preview", "cmd_render", "cmd_bench", "cmd_plan"):
+    for name in ("cmd_preview", "cmd_render", "cmd_bench", "cmd_plan", "cmd_export"):
         try:
             mod = importlib.import_module(f"instlod.cli.{name}")
         except ModuleNotFoundError as err:

@@ -42,12 +42,23 @@ from instlod.runtime.errors import LevelNotHeldError, OutputError, PackFormatErr
 from instlod.runtime.limits import Limits
 
 FORMAT_NAME = "instlod-pack"
-#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.  1.2: taken by
-#: another change (per-level ``coverage_loss``).  1.3: adds the optional ``partial`` key: a pack baked
-#: for one scene, holding only the levels that scene's camera can select (``docs/pack-format.md``).
-FORMAT_VERSION = (1, 3)
+#: (major, minor) this module reads and writes.  1.0: levels and materials.  1.1: adds the optional
+#: imposter atlas.  1.2: optional per-level ``coverage_loss`` and ``projected_area``.  1.3: adds the
+#: optional ``partial`` key: a pack baked for one scene, holding only the levels that scene's camera can
+#: select.  1.4: the ``meshopt`` blob encoding (:mod:`instlod.runtime.codec`).  Every 1.x file up to
+#: this one is read; the writer labels a file with the lowest version that describes it
+#: (:func:`lowest_version`; ``docs/pack-format.md``).
+FORMAT_VERSION = (1, 4)
+#: The first version with per-level ``coverage_loss`` / ``projected_area`` keys.
+LEVEL_AREA_VERSION = (1, 2)
 #: The first version whose packs may be partial.
 PARTIAL_VERSION = (1, 3)
+#: The first minor version with the ``meshopt`` encoding.
+MESHOPT_VERSION = (1, 4)
+#: The version of a pack that uses none of the above (the optional imposter atlas is 1.1's).
+BASE_VERSION = (1, 1)
+#: The per-level keys that make a pack 1.2.
+LEVEL_AREA_KEYS = ("coverage_loss", "projected_area")
 MAGIC = b"LODPACK\x00"
 HEADER = struct.Struct("<8sHHIQ32s")  # magic, major, minor, flags, manifest length, manifest sha256
 ALIGN = 64
@@ -64,7 +75,7 @@ MAX_PARTIAL_TEXT = 4096
 _NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
 _DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
            "<f8": np.float64, "<u2": np.uint16}
-_ENCODINGS = ("raw", "zlib")
+_ENCODINGS = ("raw", "zlib", "meshopt")
 
 
 def _finite(x: Any) -> bool:
@@ -168,9 +179,48 @@ def check_writable(path: str | os.PathLike, what: str = "pack") -> None:
         raise OutputError(f"{p}: cannot write the {what} ({why})") from err
 
 
+#: ``write_pack``'s ``compress`` values: how a blob is stored.
+COMPRESSIONS = ("zlib", "meshopt", "meshopt_triangles")
+
+
+def _encode(name: str, arr: np.ndarray, how: Any) -> tuple[str, bytes, dict | None]:
+    """(encoding, stored bytes, meshopt entry or None) of one blob."""
+    if how is True:
+        how = "zlib"
+    if how in (None, False):
+        return "raw", arr.tobytes(), None
+    if how not in COMPRESSIONS:
+        raise ValueError(f"blob {name!r}: compress must be one of {', '.join(COMPRESSIONS)} or a bool, not {how!r}")
+    if how == "zlib":
+        return "zlib", zlib.compress(arr.tobytes(), 6), None
+    if arr.size == 0:  # nothing to encode: an empty array is stored as it is
+        return "raw", b"", None
+    from instlod.runtime import codec  # noqa: PLC0415 (meshoptimizer, only where streams are written)
+
+    data, entry = codec.encode_triangles(arr) if how == "meshopt_triangles" else codec.encode_vertices(arr)
+    return "meshopt", data, entry
+
+
+def lowest_version(manifest: Mapping[str, Any], blobs: Mapping[str, Mapping[str, Any]]) -> tuple[tuple[int, int], str]:
+    """(the lowest format version that describes a pack, what needs it): 1.4 if any blob is
+    meshopt-encoded, else 1.3 if the manifest has a ``partial`` entry, else 1.2 if any level entry has a
+    ``coverage_loss`` or ``projected_area`` key, else 1.1."""
+    meshopt = sorted(name for name, b in blobs.items() if b.get("encoding") == "meshopt")
+    if meshopt:
+        return MESHOPT_VERSION, f"the meshopt encoding (blob {meshopt[0]!r})"
+    if manifest.get("partial") is not None:
+        return PARTIAL_VERSION, "manifest key 'partial'"
+    levels = manifest.get("levels")
+    for i, lv in enumerate(levels if isinstance(levels, (list, tuple)) else ()):
+        keys = [k for k in LEVEL_AREA_KEYS if isinstance(lv, Mapping) and k in lv]
+        if keys:
+            return LEVEL_AREA_VERSION, f"level {i}'s {keys[0]!r}"
+    return BASE_VERSION, "a pack"
+
+
 def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
-               arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, bool] | None = None,
-               version: tuple[int, int] = FORMAT_VERSION) -> None:
+               arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, Any] | None = None,
+               version: tuple[int, int] | None = None) -> None:
     """Write a pack atomically and deterministically.
 
     Parameters
@@ -179,7 +229,13 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
     manifest : JSON-serialisable dict (without ``format``, ``version`` and ``blobs``, which this adds).
       Blob names referenced from it must be keys of ``arrays``.
     arrays : blob name -> numpy array (C-contiguous copy made here, little endian).
-    compress : blob name -> True to store it zlib-compressed (level 6, deterministic).
+    compress : blob name -> how to store it: ``True`` or ``"zlib"`` zlib-compressed (level 6,
+      deterministic); ``"meshopt"`` a vertex array (n, k) in meshoptimizer's vertex codec, as exact
+      integers where its values allow (``docs/pack-format.md``); ``"meshopt_triangles"`` (m, 3) uint32
+      triangles in its index codec; absent or ``False``: raw.  Both meshopt encodings are lossless.
+    version : the format version written; default: the lowest that describes the file
+      (:func:`lowest_version`).  A version below one a feature needs (meshopt, ``partial``, a level's
+      ``coverage_loss``/``projected_area``) is a ``ValueError``; 1.0 and 1.1 are the caller's choice.
     """
     compress = compress or {}
     blobs: dict[str, dict[str, Any]] = {}
@@ -191,15 +247,20 @@ def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
         arr = np.ascontiguousarray(arrays[name])
         code = _dtype_code(arr)
         arr = arr.astype(np.dtype(code), copy=False)
-        raw = arr.tobytes()
-        encoding = "zlib" if compress.get(name) else "raw"
-        data = zlib.compress(raw, 6) if encoding == "zlib" else raw
-        blobs[name] = {"offset": offset, "nbytes": len(data), "raw_nbytes": len(raw), "dtype": code,
+        encoding, data, mentry = _encode(name, arr, compress.get(name))
+        blobs[name] = {"offset": offset, "nbytes": len(data), "raw_nbytes": arr.nbytes, "dtype": code,
                        "shape": list(arr.shape), "encoding": encoding,
                        "sha256": hashlib.sha256(data).hexdigest()}
+        if mentry is not None:
+            blobs[name]["meshopt"] = mentry
         pad = (-len(data)) % ALIGN
         payloads.append(data + b"\x00" * pad)
         offset += len(data) + pad
+    needed, why = lowest_version(manifest, blobs)
+    if version is None:
+        version = needed
+    elif tuple(version) < needed and needed > BASE_VERSION:  # a version the file's content contradicts
+        raise ValueError(f"{why} needs format {needed[0]}.{needed[1]}, not {version[0]}.{version[1]}")
     full = dict(manifest)
     full["format"] = FORMAT_NAME
     full["version"] = f"{version[0]}.{version[1]}"
@@ -239,6 +300,7 @@ class _BlobReader:
         self.file_size = file_size
         self.meta = blobs
         self._cache: dict[str, np.ndarray] = {}
+        self._fail = lambda problem: _fail(path, problem)
         self._lock = threading.Lock()
         self.bytes_read = 0
 
@@ -247,6 +309,16 @@ class _BlobReader:
 
     def is_loaded(self, name: str) -> bool:
         return name in self._cache
+
+    def check_declared(self, name: str, shape: tuple, dtype: str, what: str) -> None:
+        """Refuse blob ``name`` if the table declares another shape or dtype than ``what`` needs,
+        before anything is read or allocated."""
+        meta = self.meta.get(name)
+        if meta is None:
+            raise _fail(self.path, f"manifest refers to a missing blob {name!r}")
+        if tuple(meta["shape"]) != tuple(shape) or meta["dtype"] != dtype:
+            raise _fail(self.path, f"{what} must be {tuple(shape)} {np.dtype(dtype).name}, found "
+                                   f"{tuple(meta['shape'])} {np.dtype(meta['dtype']).name}")
 
     def get(self, name: str) -> np.ndarray:
         arr = self._cache.get(name)
@@ -275,6 +347,12 @@ class _BlobReader:
         self.bytes_read += len(data)
         if hashlib.sha256(data).hexdigest() != meta["sha256"]:
             raise _fail(self.path, f"blob {name!r} fails its checksum (corrupt file)")
+        if meta["encoding"] == "meshopt":
+            from instlod.runtime import codec  # noqa: PLC0415 (meshoptimizer, only for meshopt blobs)
+
+            arr = codec.decode(name, meta, data, self._fail)
+            arr.flags.writeable = False
+            return arr
         if meta["encoding"] == "zlib":
             try:
                 d = zlib.decompressobj()
@@ -292,9 +370,12 @@ class _BlobReader:
         return arr
 
 
-def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int, limits: Limits) -> None:
+def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int, limits: Limits,
+                      version: tuple[int, int] = FORMAT_VERSION) -> None:
     """Every blob entry well-formed, inside the file, and within ``limits`` once inflated (from the
-    declared sizes: nothing is read or inflated here)."""
+    declared sizes: nothing is read or inflated here); a meshopt entry's counts, strides and stream
+    lengths checked against its shape (:func:`instlod.runtime.codec.check_entry`), and only in a pack
+    of format 1.4 or later."""
     if not isinstance(blobs, dict):
         raise _fail(path, "manifest 'blobs' is not an object")
     if len(blobs) > MAX_BLOBS:
@@ -334,6 +415,14 @@ def _check_blob_table(path: Path, blobs: Any, data_start: int, file_size: int, l
             raise _fail(path, f"blob {name!r}: raw blob with nbytes != raw_nbytes")
         if data_start + offset + nbytes > file_size:
             raise _fail(path, f"blob {name!r} lies beyond the end of the file (truncated?)")
+        if encoding == "meshopt":
+            if tuple(version) < MESHOPT_VERSION:
+                raise _fail(path, f"blob {name!r}: the meshopt encoding needs format "
+                                  f"{MESHOPT_VERSION[0]}.{MESHOPT_VERSION[1]}, the pack says "
+                                  f"{version[0]}.{version[1]}")
+            from instlod.runtime import codec  # noqa: PLC0415 (numpy only until a stream is decoded)
+
+            codec.check_entry(name, m, lambda problem: _fail(path, problem), limits.blob_bytes)
     total = sum(m["raw_nbytes"] for m in blobs.values())
     if total > limits.pack_bytes:
         raise _fail(path, f"its blobs exceed the limit of one pack: they inflate to "
@@ -465,6 +554,12 @@ class Level:
         r = self._pack._reader
         path = self._pack.path
         arrays = self._entry["arrays"]
+        # the declared shapes first: nothing is read or decoded for a level whose table disagrees
+        r.check_declared(arrays["positions"], (self.vertices, 3), "<f4", f"level {self.index}: positions")
+        r.check_declared(arrays["indices"], (self.triangles, 3), "<u4", f"level {self.index}: indices")
+        for role, columns in (("normals", 3), ("uvs", 2)):
+            if arrays.get(role) is not None:
+                r.check_declared(arrays[role], (self.vertices, columns), "<f4", f"level {self.index}: {role}")
         pos = r.get(arrays["positions"])
         idx = r.get(arrays["indices"])
         if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] != self.vertices:
@@ -602,6 +697,32 @@ class Pack:
                         "ratio_achieved": lv.triangles / n0 if n0 > 0 else 0.0})
         return out
 
+    #: The parts of a pack :meth:`parts` counts, by blob name prefix.
+    PARTS = (("levels", "levels/"), ("textures", "textures/"), ("atlas", "imposter/"))
+
+    def parts(self) -> dict:
+        """Bytes per part of the file, from the blob table (nothing read): ``manifest`` (the header, the
+        manifest and its padding), ``levels`` (every level's arrays), ``textures`` (material textures),
+        ``atlas`` (the imposter's), ``other`` (blobs of no known part), ``padding`` (the zero bytes that
+        align blobs).  Each is ``{"bytes": stored, "decoded_bytes": the arrays it decodes to,
+        "encodings": sorted list}``; the ``bytes`` add up to the file size."""
+        out = {"manifest": {"bytes": self._reader.data_start, "decoded_bytes": self._reader.data_start,
+                            "encodings": []}}
+        for part, _ in self.PARTS + (("other", None),):
+            out[part] = {"bytes": 0, "decoded_bytes": 0, "encodings": set()}
+        used = 0
+        for name, b in self.manifest["blobs"].items():
+            part = next((p for p, prefix in self.PARTS if name.startswith(prefix)), "other")
+            out[part]["bytes"] += b["nbytes"]
+            out[part]["decoded_bytes"] += b["raw_nbytes"]
+            out[part]["encodings"].add(b["encoding"])
+            used += b["nbytes"]
+        for part in out.values():
+            part["encodings"] = sorted(part["encodings"])
+        pad = self._reader.file_size - self._reader.data_start - used
+        out["padding"] = {"bytes": pad, "decoded_bytes": 0, "encodings": []}
+        return out
+
     def info(self) -> dict:
         """The summary that ``instlod info --json`` prints: valid JSON whatever the manifest holds
         (a non-finite number in a key nothing checks is None)."""
@@ -621,6 +742,7 @@ class Pack:
             "imposter": None if imp is None else {k: v for k, v in imp.items() if k != "blobs"},
             "partial": None if self.partial is None else dict(self.partial),
             "file_bytes": self._reader.file_size,
+            "parts": self.parts(),
         })
 
     def __repr__(self) -> str:
@@ -769,7 +891,7 @@ def load_pack(path: str | os.PathLike, *, limits: Limits | None = None) -> Pack:
     """
     path = Path(path)
     manifest, data_start, size, version = _read_manifest(path)
-    _check_blob_table(path, manifest.get("blobs"), data_start, size, limits or _limits.DEFAULT)
+    _check_blob_table(path, manifest.get("blobs"), data_start, size, limits or _limits.DEFAULT, version)
     try:
         _check_manifest(path, manifest, version)
         return Pack(path, manifest, data_start, size, version)

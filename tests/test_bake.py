@@ -9,7 +9,7 @@ from meshes import REALASSETS, box, uv_sphere, write_gltf, write_obj, write_ply,
 
 from instlod.cli.main import main
 from instlod.bake.load import load_mesh
-from instlod.bake.pipeline import BakeSettings, bake_file
+from instlod.bake.pipeline import NORMAL_STEP, BakeSettings, bake_file, position_step, snap
 from instlod.runtime import InputError, load_pack
 
 NO_IMP = BakeSettings(imposter=False, hausdorff_samples=20_000)
@@ -31,13 +31,64 @@ def sphere_pack(sphere_obj, tmp_path_factory):
 
 # --- the pack's contents --------------------------------------------------------------------
 
-def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, sphere_pack):
+def _same_triangles_up_to_rotation(a, b):
+    """The meshopt index codec keeps every triangle, in order, with its winding, but may rotate it."""
+    return a.shape == b.shape and np.logical_or.reduce([(a == np.roll(b, k, axis=1)).all(axis=1)
+                                                        for k in range(3)]).all()
+
+
+def _triangles_per_group(positions, normals, indices, groups):
+    """Per group, the sorted list of its triangles as corner tuples (position and normal of each corner),
+    each rotated to start at its smallest corner: equal for the same triangles with the same winding,
+    whatever the order of the vertices, of the triangles within a group, or of a triangle's corners."""
+    corners = np.concatenate([positions, normals], axis=1)
+    out = []
+    for _, first, count in groups:
+        tris = []
+        for t in indices[first:first + count]:
+            c = [tuple(corners[i].tolist()) for i in t]
+            k = c.index(min(c))
+            tris.append(tuple(c[k:] + c[:k]))
+        out.append(sorted(tris))
+    return out
+
+
+@pytest.mark.parametrize("geometry", ["raw", "lossless"])
+def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, tmp_path, geometry):
     src = load_mesh(sphere_obj).lod0
-    lv0 = load_pack(sphere_pack[0]).levels[0]
-    np.testing.assert_array_equal(lv0.positions, src.positions)
-    np.testing.assert_array_equal(lv0.indices, src.indices)
-    np.testing.assert_array_equal(lv0.normals, src.normals)
+    bake_file(sphere_obj, tmp_path / "s.lodpack", BakeSettings(imposter=False, hausdorff_samples=2000,
+                                                                ratios=(), geometry=geometry))
+    pack = load_pack(tmp_path / "s.lodpack")
+    lv0 = pack.levels[0]
+    if geometry == "raw":  # as it is, in its order
+        np.testing.assert_array_equal(lv0.positions, src.positions)
+        np.testing.assert_array_equal(lv0.indices, src.indices)
+        np.testing.assert_array_equal(lv0.normals, src.normals)
+    else:  # the same triangles of the same vertices, in the order the codecs compress best
+        assert lv0.groups == src.groups and lv0.indices.shape == src.indices.shape
+        assert sorted(map(tuple, lv0.positions.tolist())) == sorted(map(tuple, src.positions.tolist()))
+        assert _triangles_per_group(lv0.positions, lv0.normals, lv0.indices, lv0.groups) == \
+            _triangles_per_group(src.positions, src.normals, src.indices, src.groups)
     assert lv0.error_max == 0.0 and lv0.error_rms == 0.0
+    assert pack.version == ((1, 1) if geometry == "raw" else (1, 4)) and "quantization" not in pack.manifest
+
+
+def test_lod0_in_a_quantized_pack_is_the_cleaned_source_snapped_to_its_grids(sphere_obj, sphere_pack):
+    src = load_mesh(sphere_obj).lod0
+    pack = load_pack(sphere_pack[0])
+    lv0, q = pack.levels[0], pack.manifest["quantization"]
+    extent = float((src.positions.max(axis=0) - src.positions.min(axis=0)).max())  # 2: a unit sphere
+    assert q["position_step"] == position_step({"min": src.positions.min(axis=0), "max": src.positions.max(axis=0)})
+    assert q["position_step"] == 2.0 ** -14 and extent / q["position_step"] == 32768  # 2 ** -15: 65536 steps
+    snapped = snap(src.positions, q["position_step"]).astype(np.float32)
+    normals = snap(src.normals, NORMAL_STEP).astype(np.float32)
+    assert _triangles_per_group(lv0.positions, lv0.normals, lv0.indices, lv0.groups) == \
+        _triangles_per_group(snapped, normals, src.indices, src.groups)
+    moved = np.linalg.norm(snapped.astype(np.float64) - src.positions, axis=1).max()
+    assert 0 < moved <= q["max_displacement"] <= 3 ** 0.5 / 2 * q["position_step"]
+    assert not (lv0.positions % np.float32(q["position_step"])).any()  # every coordinate on the grid
+    assert NORMAL_STEP == 2.0 ** -9 and not (lv0.normals % np.float32(NORMAL_STEP)).any()
+    assert {pack.manifest["blobs"][n]["encoding"] for n in pack.manifest["levels"][0]["arrays"].values()} == {"meshopt"}
 
 
 def test_default_levels_are_about_50_and_10_percent(sphere_pack):
@@ -70,8 +121,11 @@ def test_measured_error_is_within_the_geometry_of_a_sphere(sphere_pack):
 
 def test_bounds_are_the_box_centre_and_farthest_vertex(sphere_pack):
     pack = load_pack(sphere_pack[0])
-    np.testing.assert_allclose(pack.center, 0, atol=1e-12)
-    assert pack.radius == pytest.approx(1.0, abs=1e-12)
+    p = pack.levels[0].positions.astype(np.float64)  # as stored (snapped to the grid)
+    np.testing.assert_array_equal(pack.bbox_min, p.min(axis=0))
+    np.testing.assert_array_equal(pack.center, (p.min(axis=0) + p.max(axis=0)) / 2)
+    assert pack.radius == np.sqrt(((p - pack.center) ** 2).sum(axis=1)).max()
+    assert pack.radius == pytest.approx(1.0, abs=pack.manifest["quantization"]["max_displacement"])
 
 
 def test_same_input_and_settings_give_byte_identical_packs(sphere_obj, sphere_pack, tmp_path):
@@ -236,7 +290,7 @@ def test_cli_bake_then_info_json(sphere_obj, tmp_path):
     r = CliRunner().invoke(main, ["info", str(out), "--json"])
     assert r.exit_code == 0, r.output
     info = json.loads(r.stdout)
-    assert info["format"] == "instlod-pack" and info["version"] == "1.3"
+    assert info["format"] == "instlod-pack" and info["version"] == "1.4"
     assert set(info["bounds"]) >= {"center", "radius"} and info["imposter"] is None
     assert [lv["triangles"] for lv in info["levels"]] == [lv["triangles"] for lv in summary["levels"]]
     assert [lv["error_max"] for lv in info["levels"]] == [lv["error_max"] for lv in summary["levels"]]
@@ -310,3 +364,28 @@ def test_bake_without_the_bake_extra_is_one_line(monkeypatch, sphere_obj, tmp_pa
     assert r.stderr.strip() == ('instlod: error: instlod bake needs the bake extra (pip install "instlod[bake]"); '
                                 "missing: pymeshlab")
     assert not (tmp_path / "o.lodpack").exists()
+
+
+def test_stream_order_keeps_groups_and_triangles_and_numbers_vertices_by_first_use():
+    """meshopt-encoded levels are stored in meshoptimizer's order: each group's triangles in vertex-cache
+    order, vertices renumbered in the order the triangles first use them, unused ones last."""
+    from instlod.bake.mesh import LevelData  # noqa: PLC0415
+    from instlod.bake.pipeline import stream_order  # noqa: PLC0415
+
+    rng = np.random.default_rng(7)
+    pos = rng.normal(size=(40, 3))
+    idx = np.concatenate([rng.permutation(36).reshape(12, 3), rng.integers(0, 36, (9, 3))]).astype(np.uint32)
+    lv = LevelData(positions=pos, indices=idx, groups=[(0, 0, 12), (1, 12, 9)])  # vertices 36..39 unused
+    new, tris = stream_order(lv)
+    assert sorted(new.tolist()) == list(range(40)) and set(new[36:].tolist()) == {36, 37, 38, 39}
+    first_use = []
+    for i in tris.reshape(-1).tolist():
+        if i not in first_use:
+            first_use.append(i)
+    assert first_use == list(range(36))
+    old_of = np.argsort(new)
+    for first, count in ((0, 12), (12, 9)):  # the same triangles, winding kept, in each group
+        def canon(t):
+            return min(tuple(np.roll(t, -k).tolist()) for k in range(3))
+        assert sorted(canon(old_of[t]) for t in tris[first:first + count]) == \
+            sorted(canon(t) for t in idx[first:first + count])

@@ -55,7 +55,7 @@ def test_the_writer_writes_the_golden_bytes_today(tmp_path):
 
 def test_the_writer_writes_the_partial_golden_bytes_today(tmp_path):
     manifest, arrays, compress = mg.partial_content()
-    write_pack(tmp_path / "p.lodpack", manifest, arrays, compress=compress)  # today's version: 1.3
+    write_pack(tmp_path / "p.lodpack", manifest, arrays, compress=compress)  # the lowest version with `partial`: 1.3
     assert (tmp_path / "p.lodpack").read_bytes() == (GOLDEN / "v1.3-partial.lodpack").read_bytes()
 
 
@@ -136,6 +136,52 @@ def test_the_writer_golden_reads_back_every_array_and_field():
     assert [m.name for m in pack.materials] == ["opaque", "leaf"] and pack.materials[1].alpha_cutoff == 0.2
     assert pack.materials[1].base_color_texture.shape == (2, 3, 4)
     assert pack.source["name"] == "t\u00e9tra\u00e8dre.obj" and pack.imposter is None
+
+
+def test_the_writer_writes_the_golden_v1_4_bytes_today(tmp_path):
+    manifest, arrays, compress = mg.writer14_content()
+    write_pack(tmp_path / "w.lodpack", manifest, arrays, compress=compress)
+    data = (tmp_path / "w.lodpack").read_bytes()
+    assert data == (GOLDEN / "v1.4-writer.lodpack").read_bytes()
+    assert hashlib.sha256(data).hexdigest() == "d43da30dadb5dd9f4bd9fd5891cdc9772c3f071c39cc59b8eab82f83b0b5d7e4"
+
+
+def test_the_v1_4_writer_golden_holds_meshopt_streams_as_documented():
+    data = (GOLDEN / "v1.4-writer.lodpack").read_bytes()
+    assert int.from_bytes(data[10:12], "little") == 4
+    mlen = int.from_bytes(data[16:24], "little")
+    manifest = json.loads(data[56:56 + mlen])
+    assert manifest["version"] == "1.4"
+    start = 56 + mlen + (-(56 + mlen)) % ALIGN
+    _, arrays, compress = mg.writer14_content()
+    for name, b in manifest["blobs"].items():
+        want = {True: "zlib", None: "raw", "meshopt": "meshopt", "meshopt_triangles": "meshopt"}[compress.get(name)]
+        assert b["encoding"] == want, name
+        if want != "meshopt":
+            continue
+        m = b["meshopt"]
+        stream = data[start + b["offset"]:start + b["offset"] + b["nbytes"]]  # the stream itself, no other layer
+        assert b["raw_nbytes"] == arrays[name].nbytes and set(m) == {"stream", "count", "stride", "quantized"}
+        if compress[name] == "meshopt_triangles":  # index codec, version 1
+            assert stream[0] == 0xE1 and (m["stream"], m["stride"], m["count"]) == ("index", 4, arrays[name].size)
+        else:  # vertex codec, version 1
+            assert stream[0] == 0xA1 and m["stream"] == "vertex" and m["count"] == arrays[name].shape[0]
+    q = manifest["blobs"]["levels/0/positions"]["meshopt"]["quantized"]
+    assert q == {"dtype": "<u1", "components": 4, "step": [1.0, 1.0, 1.0], "offset": [0.0, 0.0, 0.0]}
+    assert manifest["blobs"]["extra/f8"]["meshopt"]["quantized"] is None  # float64: stored as it is
+
+
+def test_the_v1_4_writer_golden_reads_back_every_array():
+    pack = load_pack(GOLDEN / "v1.4-writer.lodpack")
+    _, arrays, _ = mg.writer14_content()
+    for name, a in arrays.items():
+        got = pack.blob(name)
+        if name.endswith("/indices"):  # the index codec may rotate a triangle, never reorder or flip it
+            assert got.shape == a.shape and all(
+                any((row == np.roll(want, k)).all() for k in range(3)) for row, want in zip(got, a))
+        else:
+            assert got.dtype == a.dtype
+            np.testing.assert_array_equal(got.view(np.uint8), np.ascontiguousarray(a).view(np.uint8))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -38,7 +38,7 @@ def test_round_trip_arrays_equal_what_was_written(tmp_path):
         np.testing.assert_array_equal(lv.indices, arrays[f"levels/{i}/indices"])
         assert lv.positions.dtype == np.float32 and lv.indices.dtype == np.uint32
     assert pack.levels[1].error_max == 0.5 and pack.levels[1].error_rms == pytest.approx(0.1)
-    assert pack.version == FORMAT_VERSION
+    assert pack.version == (1, 1)  # raw and zlib blobs only: the lowest version that describes them
 
 
 def test_same_content_gives_identical_bytes(tmp_path):
@@ -53,7 +53,7 @@ def test_blobs_are_aligned_and_manifest_is_canonical(tmp_path):
     write_pack(tmp_path / "a.lodpack", m, arrays)
     data = (tmp_path / "a.lodpack").read_bytes()
     magic, major, minor, flags, mlen, digest = HEADER.unpack_from(data)
-    assert magic == MAGIC and (major, minor) == FORMAT_VERSION and flags == 0
+    assert magic == MAGIC and (major, minor) == (1, 1) and flags == 0
     manifest = json.loads(data[HEADER.size:HEADER.size + mlen])
     assert hashlib.sha256(data[HEADER.size:HEADER.size + mlen]).digest() == digest
     start = HEADER.size + mlen + (-(HEADER.size + mlen)) % ALIGN
@@ -76,14 +76,108 @@ def test_opening_reads_no_arrays_and_levels_load_on_first_use(tmp_path):
 def test_newer_major_version_is_refused(tmp_path):
     m, arrays = _manifest()
     write_pack(tmp_path / "v2.lodpack", m, arrays, version=(FORMAT_VERSION[0] + 1, 0))
-    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.3\); upgrade instlod"):
+    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.4\); upgrade instlod"):
         load_pack(tmp_path / "v2.lodpack")
 
 
-def test_older_minor_version_is_read(tmp_path):
+@pytest.mark.parametrize("minor", [0, 1, 2, 3, 4])
+def test_every_minor_version_up_to_1_4_is_read(tmp_path, minor):
     m, arrays = _manifest()
-    write_pack(tmp_path / "v10.lodpack", m, arrays, version=(1, 0))
-    assert load_pack(tmp_path / "v10.lodpack").version == (1, 0)
+    write_pack(tmp_path / f"v1{minor}.lodpack", m, arrays, version=(1, minor))
+    pack = load_pack(tmp_path / f"v1{minor}.lodpack")
+    assert pack.version == (1, minor) and FORMAT_VERSION == (1, 4)
+    np.testing.assert_array_equal(pack.levels[0].positions, arrays["levels/0/positions"])
+
+
+def _header_version(path):
+    magic, major, minor = HEADER.unpack_from(path.read_bytes(), 0)[:3]
+    return major, minor
+
+
+_PARTIAL = {"scene": "far.json", "scene_sha256": "a" * 64, "pack": "p", "inputs_sha256": "b" * 64,
+            "levels_held": [1]}
+
+
+def _make_partial(m, arrays):
+    m["partial"] = dict(_PARTIAL)
+    m["levels"][0]["arrays"] = None
+    for key in ("positions", "indices"):
+        arrays.pop(f"levels/0/{key}")
+
+
+@pytest.mark.parametrize("key", ["coverage_loss", "projected_area"])
+def test_a_level_with_coverage_loss_or_projected_area_is_written_as_1_2(tmp_path, key):
+    """Format 1.2's optional per-level keys: the writer labels the file 1.2 (the lowest version that
+    describes it) and today's reader opens it, the key kept in the level's manifest entry."""
+    m, arrays = _manifest()
+    m["levels"][1][key] = 0.125
+    write_pack(tmp_path / "a.lodpack", m, arrays)
+    assert _header_version(tmp_path / "a.lodpack") == (1, 2)
+    pack = load_pack(tmp_path / "a.lodpack")
+    assert pack.version == (1, 2) and pack.manifest["version"] == "1.2"
+    assert pack.manifest["levels"][1][key] == 0.125
+    np.testing.assert_array_equal(pack.levels[1].positions, arrays["levels/1/positions"])
+
+
+def test_the_writer_labels_a_file_with_the_lowest_version_that_describes_it(tmp_path):
+    m, arrays = _manifest()
+    write_pack(tmp_path / "plain.lodpack", m, arrays, compress={"levels/1/positions": True})
+    assert _header_version(tmp_path / "plain.lodpack") == (1, 1)  # nothing newer than the imposter's 1.1
+    m12 = json.loads(json.dumps(m))
+    m12["levels"][0]["coverage_loss"] = 0.0
+    m13, a13 = json.loads(json.dumps(m12)), dict(arrays)
+    _make_partial(m13, a13)  # partial outranks coverage_loss
+    write_pack(tmp_path / "partial.lodpack", m13, a13)
+    assert _header_version(tmp_path / "partial.lodpack") == (1, 3)
+    assert load_pack(tmp_path / "partial.lodpack").held_levels == [1]
+    m14, a14 = json.loads(json.dumps(m13)), dict(a13)
+    write_pack(tmp_path / "meshopt.lodpack", m14, a14, compress={"levels/1/positions": "meshopt"})
+    assert _header_version(tmp_path / "meshopt.lodpack") == (1, 4)  # meshopt outranks partial
+    pack = load_pack(tmp_path / "meshopt.lodpack")
+    assert pack.version == (1, 4) and pack.partial is not None
+    np.testing.assert_array_equal(pack.levels[1].positions, arrays["levels/1/positions"])
+    # "partial": null is a full pack: nothing newer
+    write_pack(tmp_path / "null.lodpack", dict(m, partial=None), arrays)
+    assert _header_version(tmp_path / "null.lodpack") == (1, 1)
+
+
+def test_the_writer_refuses_a_version_below_what_the_content_needs(tmp_path):
+    m, arrays = _manifest()
+    m["levels"][0]["projected_area"] = 2.0
+    with pytest.raises(ValueError, match=r"level 0's 'projected_area' needs format 1.2, not 1.1"):
+        write_pack(tmp_path / "a.lodpack", m, arrays, version=(1, 1))
+    _make_partial(m, arrays)
+    with pytest.raises(ValueError, match=r"manifest key 'partial' needs format 1.3, not 1.2"):
+        write_pack(tmp_path / "a.lodpack", m, arrays, version=(1, 2))
+    assert not list(tmp_path.iterdir())  # refused before anything was written
+    write_pack(tmp_path / "a.lodpack", m, arrays, version=(1, 4))  # a newer version than needed is allowed
+    assert load_pack(tmp_path / "a.lodpack").version == (1, 4)
+
+
+def _relabelled(path, minor):
+    """The pack at ``path`` with header and manifest saying 1.``minor`` (re-checksummed)."""
+    data = path.read_bytes()
+    mlen = HEADER.unpack_from(data, 0)[4]
+    manifest = json.loads(data[HEADER.size:HEADER.size + mlen])
+    start = HEADER.size + mlen + (-(HEADER.size + mlen)) % ALIGN
+    manifest["version"] = f"1.{minor}"
+    mbytes = json.dumps(manifest, sort_keys=True, separators=(",", ":")).encode()
+    head = HEADER.pack(MAGIC, 1, minor, 0, len(mbytes), hashlib.sha256(mbytes).digest()) + mbytes
+    path.write_bytes(head + b"\x00" * ((-len(head)) % ALIGN) + data[start:])
+
+
+def test_the_reader_refuses_partial_below_1_3_and_meshopt_below_1_4_in_one_line(tmp_path):
+    m, arrays = _manifest()
+    _make_partial(m, arrays)
+    write_pack(tmp_path / "meshopt.lodpack", m, arrays, compress={"levels/1/positions": "meshopt"})
+    write_pack(tmp_path / "raw.lodpack", m, arrays)
+    _relabelled(tmp_path / "meshopt.lodpack", 3)
+    _relabelled(tmp_path / "raw.lodpack", 2)
+    for name, what in (("meshopt", "blob 'levels/1/positions': the meshopt encoding needs format 1.4, the pack says 1.3"),
+                       ("raw", "manifest key 'partial' needs format 1.3, the pack says 1.2")):
+        with pytest.raises(PackFormatError) as err:
+            load_pack(tmp_path / f"{name}.lodpack")
+        assert str(err.value) == f"{tmp_path / name}.lodpack: {what}"
 
 
 def test_flipped_byte_in_a_blob_fails_its_checksum_on_use(tmp_path):

@@ -1,8 +1,14 @@
 """Write the golden pack of each released format version (run once per version; keep the files).
 
-    python tests/golden/make_golden.py            # all
-    python tests/golden/make_golden.py writer     # only v1.1-writer.lodpack
-    python tests/golden/make_golden.py partial    # only v1.3-partial.lodpack
+    python tests/golden/make_golden.py               # the current version's: v1.4-box, v1.4-writer
+    python tests/golden/make_golden.py writer14      # only v1.4-writer.lodpack
+    python tests/golden/make_golden.py writer        # only v1.1-writer.lodpack (the same bytes again)
+    python tests/golden/make_golden.py partial       # only v1.3-partial.lodpack (the same bytes again)
+
+The version 1.1 box was written by instlod 0.2.0 and is kept as it is: today's bake writes 1.4 (and
+records settings 0.2.0 did not have), so a bake would not give the same bytes again; ``writer`` and
+``partial`` still do (the tests check it).  Likewise ``box14`` is a bake: regenerate it only for a new
+format version (a change of the bake alone is seen by ``make_golden_outputs.py``).
 
 v1.1-box.lodpack: a 12-triangle box baked with an 16-texel imposter; the test reads it with today's
 reader and checks every field, so a reader change that breaks version 1.1 files fails the tests.
@@ -15,6 +21,13 @@ blob order, compression) fails the tests; a deliberate one is a new format versi
 v1.3-partial.lodpack: :func:`partial_content` (the writer's content made a partial pack of format 1.3:
 LOD0 not held, an imposter of 8-texel tiles) written by ``write_pack``; read field by field and written
 again byte for byte, like the writer's golden.
+
+v1.4-box.lodpack: the same box baked by today's bake (default ``geometry="quantized"``: every level
+array in the meshopt encoding of format 1.4), read field by field.
+
+v1.4-writer.lodpack: :func:`writer14_content`, the writer content with its level arrays meshopt-encoded
+(positions and UVs as exact integers, normals as floats, indices in the index codec) and a float64
+array as a float vertex stream; written again and compared byte for byte.
 """
 import sys
 from pathlib import Path
@@ -88,15 +101,27 @@ def write_partial_golden(path: Path) -> None:
     write_pack(path, manifest, arrays, compress=compress, version=(1, 3))
 
 
-def write_writer_golden(path: Path) -> None:
+def writer14_content():
+    """(manifest, arrays, compress) of the format 1.4 writer golden: :func:`writer_content` with the
+    level arrays and ``extra/f8`` meshopt-encoded."""
+    manifest, arrays, compress = writer_content()
+    compress = dict(compress)
+    for name in arrays:
+        if name.startswith("levels/"):
+            compress[name] = "meshopt_triangles" if name.endswith("/indices") else "meshopt"
+    compress["extra/f8"] = "meshopt"
+    return manifest, arrays, compress
+
+
+def write_writer14_golden(path: Path) -> None:
     sys.path.insert(0, str(HERE.parent))
     from instlod.runtime.pack import write_pack
 
-    manifest, arrays, compress = writer_content()
-    write_pack(path, manifest, arrays, compress=compress, version=(1, 1))
+    manifest, arrays, compress = writer14_content()
+    write_pack(path, manifest, arrays, compress=compress)
 
 
-def write_box_golden(path: Path) -> None:
+def write_box14_golden(path: Path) -> None:
     sys.path.insert(0, str(HERE.parent))
     from meshes import box, write_obj
 
@@ -110,14 +135,24 @@ def write_box_golden(path: Path) -> None:
         src.unlink()
 
 
-def main(which=("box", "writer", "partial")):
-    if "box" in which:
-        write_box_golden(HERE / "v1.1-box.lodpack")
+def write_writer_golden(path: Path) -> None:
+    sys.path.insert(0, str(HERE.parent))
+    from instlod.runtime.pack import write_pack
+
+    manifest, arrays, compress = writer_content()
+    write_pack(path, manifest, arrays, compress=compress, version=(1, 1))
+
+
+def main(which=("box14", "writer14")):
     if "writer" in which:
         write_writer_golden(HERE / "v1.1-writer.lodpack")
     if "partial" in which:
         write_partial_golden(HERE / "v1.3-partial.lodpack")
+    if "box14" in which:
+        write_box14_golden(HERE / "v1.4-box.lodpack")
+    if "writer14" in which:
+        write_writer14_golden(HERE / "v1.4-writer.lodpack")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:] or ("box", "writer", "partial"))
+    main(sys.argv[1:] or ("box14", "writer14"))
