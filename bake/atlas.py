@@ -5,8 +5,10 @@ for the reader in :mod:`instlod.runtime.imposter` (whose functions this module u
 reader cannot disagree).  Stages, called in order by :func:`bake_imposter`:
 
 1. :func:`frame` -- the orthographic half-extent that holds the bounding sphere plus a margin;
-2. :func:`render_views` -- three pyrender passes per view through :mod:`instlod.bake.offscreen`:
-   albedo and normal with 4x MSAA (premultiplied RGBA), depth single-sampled at texel centres;
+2. :func:`render_views` -- three pyrender passes per view through :mod:`instlod.bake.offscreen`, at
+   :data:`SUPERSAMPLE` x the tile's resolution: albedo and normal with 4x MSAA (premultiplied RGBA),
+   box-filtered down (alpha = the texel's covered fraction), depth the nearest of the texel's
+   sub-texel centres;
 3. :func:`straighten` -- premultiplied -> straight colour and unit normals, eye depth -> depth from
    the centre plane (+inf where alpha == 0);
 4. :func:`dilate` -- push colour and normals into transparent texels (4 exact rings, then
@@ -56,33 +58,62 @@ def frame(positions: np.ndarray, center: np.ndarray, radius: float, tile: int) -
     return sphere, sphere * tile / (tile - 2 * MARGIN_TEXELS)
 
 
+#: Sub-texels a side the colour and normal passes render per texel (then box-filtered): with the
+#: renderer's 4x MSAA, 64 samples a texel, so a texel's alpha is the fraction of it the surface covers
+#: (struts thinner than a texel included) rather than a 4-sample guess.  The depth pass takes the
+#: nearest of the texel's sub-texel centres.
+SUPERSAMPLE = 4
+#: ... but no render larger than this many pixels a side (big tiles are fine-grained already).
+MAX_RENDER_PX = 2048
+
+
+def supersampling(tile: int) -> int:
+    """Sub-texels a side for a tile of ``tile`` texels: :data:`SUPERSAMPLE`, or 1 for big tiles."""
+    return SUPERSAMPLE if tile * SUPERSAMPLE <= MAX_RENDER_PX else 1
+
+
+def _box(a: np.ndarray, s: int) -> np.ndarray:
+    """(sT, sT, C) uint8 -> (T, T, C) uint8: the mean of each s x s block, rounded."""
+    if s == 1:
+        return a
+    t = a.shape[0] // s
+    m = a.reshape(t, s, t, s, a.shape[-1]).astype(np.float32).mean(axis=(1, 3))
+    return np.round(m).astype(np.uint8)
+
+
 def render_views(lod0: LevelData, materials: Sequence[MaterialData], views: np.ndarray, *,
                  center: np.ndarray, sphere: float, half_extent: float, tile: int,
                  step: Callable[[int, int], None] | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render every view.  Returns premultiplied albedo (V, T, T, 4) uint8 and premultiplied encoded
-    normals (V, T, T, 4) uint8 (4x MSAA), and the depth from the centre plane along f at each texel
-    centre (V, T, T) float64 (+inf where the centre sees nothing).  ``step(done, total)`` is called
+    normals (V, T, T, 4) uint8 (rendered :func:`supersampling` x larger with 4x MSAA, box-filtered: the
+    alpha is the texel's covered fraction), and the depth from the centre plane along f of the nearest
+    surface at the texel's sub-texel centres (V, T, T) float64 (+inf where none sees anything).  ``step(done, total)`` is called
     before each view (for a progress bar)."""
     from instlod.bake import offscreen  # noqa: PLC0415 (pyrender/OpenGL: imported only when baking)
 
     distance = 3.0 * sphere
     znear, zfar = distance - 2.0 * sphere, distance + 2.0 * sphere
     n = len(views)
+    ss = supersampling(tile)
     albedo = np.empty((n, tile, tile, 4), np.uint8)
     normal = np.empty((n, tile, tile, 4), np.uint8)
     depth = np.empty((n, tile, tile), np.float64)
-    with offscreen.Renderer(tile, tile) as r:
+    with offscreen.Renderer(tile * ss, tile * ss) as r:
         scene = offscreen.build_scene(lod0, materials, origin=center)
         for k, v in enumerate(views):
             if step is not None:
                 step(k, n)
             pose = offscreen.camera_pose(v, distance)
             kw = dict(half_width=half_extent, half_height=half_extent, znear=znear, zfar=zfar)
-            albedo[k], _ = r.render_ortho(scene, pose, mode=offscreen.MODE_ALBEDO, **kw)
-            normal[k], _ = r.render_ortho(scene, pose, mode=offscreen.MODE_NORMAL, **kw)
+            a, _ = r.render_ortho(scene, pose, mode=offscreen.MODE_ALBEDO, **kw)
+            albedo[k] = _box(a, ss)
+            nm, _ = r.render_ortho(scene, pose, mode=offscreen.MODE_NORMAL, **kw)
+            normal[k] = _box(nm, ss)
             _, eye = r.render_ortho(scene, pose, mode=offscreen.MODE_ALBEDO, multisample=False, **kw)
-            depth[k] = eye - distance
+            # The nearest surface anywhere in the texel (its ss x ss sub-texel centres): a strut
+            # thinner than a texel has a depth wherever it has alpha (the relief intersection needs it).
+            depth[k] = eye.reshape(tile, ss, tile, ss).min(axis=(1, 3)) - distance
     return albedo, normal, depth
 
 
@@ -278,6 +309,52 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
         "blobs": dict(BLOB_NAMES),
     }
     return entry, arrays, {name: True for name in arrays}
+
+
+# ----------------------------------------------------------------------------------------------
+# What each level covers
+# ----------------------------------------------------------------------------------------------
+
+#: Texels a side of the views :func:`projected_areas` renders (an unbiased area estimate: the covered
+#: fraction of 4 MSAA samples a texel, summed; thin struts included).
+AREA_TILE = 96
+
+
+def projected_areas(levels: Sequence[tuple[LevelData, Sequence[MaterialData]]], *, center: np.ndarray,
+                    radius: float, tile: int = AREA_TILE) -> np.ndarray:
+    """(L, V) float64: the area each level covers in each of the 16 imposter views, object units
+    squared (orthographic: the area of its silhouette, alpha cut-outs and blending honoured).
+
+    The difference to LOD0's is what a level loses (or adds) on screen where its Hausdorff error does
+    not show it: thin parts collapsed onto a line keep their distance to LOD0 small and lose their area.
+    """
+    from instlod.bake import offscreen  # noqa: PLC0415 (pyrender/OpenGL)
+
+    views = view_directions(ELEVATIONS_DEG, AZIMUTHS_DEG)
+    center = np.asarray(center, dtype=np.float64)
+    sphere, half_extent = frame(levels[0][0].positions, center, radius, tile)
+    distance = 3.0 * sphere
+    kw = dict(half_width=half_extent, half_height=half_extent, znear=distance - 2.0 * sphere,
+              zfar=distance + 2.0 * sphere)
+    texel_area = (2.0 * half_extent / tile) ** 2
+    out = np.zeros((len(levels), len(views)))
+    with offscreen.Renderer(tile, tile) as r:
+        for li, (data, mats) in enumerate(levels):
+            if data.triangles == 0:
+                continue
+            scene = offscreen.build_scene(data, list(mats), origin=center)
+            for k, v in enumerate(views):
+                rgba, _ = r.render_ortho(scene, offscreen.camera_pose(v, distance), mode=offscreen.MODE_ALBEDO, **kw)
+                out[li, k] = rgba[..., 3].astype(np.float64).sum() / 255.0 * texel_area
+    return out
+
+
+def coverage_losses(areas: np.ndarray) -> np.ndarray:
+    """(L,) float64 object units: per level ``sqrt(max over views |A_level - A_LOD0|)``, the side of the
+    square of area the level loses (or adds) in its worst view: a length, so that selection can hold it
+    to the same pixel budget as the measured error (``docs/runtime.md``).  0 for LOD0."""
+    a = np.asarray(areas, dtype=np.float64)
+    return np.sqrt(np.abs(a - a[:1]).max(axis=1))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -108,6 +108,8 @@ class BuiltLevel:
     area_ratio: float = 1.0  # surface area / LOD0's
     seconds_reunwrap: float = 0.0
     rebake: bool | None = None  # appearance deferred (build_levels(appearance=False)): the re-bake flag
+    coverage_loss: float = 0.0  # sqrt of the area it loses or adds in its worst view, object units
+    projected_area: list | None = None  # (16,) its silhouette's area in each imposter view
 
 
 #: ``progress(stage, seconds, detail)``: called once at the end of each stage (load, LOD1, ...,
@@ -391,7 +393,8 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                         "error_max": lv.error.max, "error_rms": lv.error.rms,
                         "error_samples": lv.error.samples, "ratio": lv.ratio,
-                        "area_ratio": lv.area_ratio,
+                        "area_ratio": lv.area_ratio, "coverage_loss": lv.coverage_loss,
+                        "projected_area": lv.projected_area,
                         "uv_source": lv.data.uv_source, "arrays": names,
                         "groups": [{"material": m, "first": f, "count": c} for m, f, c in lv.data.groups]})
     manifest = {"generator": f"instlod {__version__}", "source": source, "settings": settings.to_json(),
@@ -479,7 +482,7 @@ def bake_file(src: str | Path, out: str | Path, settings: BakeSettings = BakeSet
 
     ``plan`` (an :class:`instlod.runtime.plan.PlanRequest`): a **scene-aware** bake.  Every level is
     still decimated from LOD0 and measured (selection needs every level's error), then the plan is
-    computed from those errors (:func:`instlod.runtime.plan.plan_pack`), and the pack holds only what it
+    computed from those errors and coverage losses (:func:`instlod.runtime.plan.plan_pack`), and the pack holds only what it
     asks for: the selectable levels' arrays (re-unwrapped if need be; the others are not), an imposter
     atlas with the plan's tile, or none when no instance can be an imposter (``docs/pack-format.md``).
 
@@ -547,17 +550,6 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
     notes: list[str] = []
     levels = build_levels(groups, settings, bounds["radius"], progress, materials, notes=notes, step=step,
                           appearance=plan is None)
-    pack_plan = partial = None
-    if plan is not None:
-        from instlod.runtime.lod import PackLevels  # noqa: PLC0415
-        from instlod.runtime.plan import plan_pack  # noqa: PLC0415
-
-        measured = PackLevels(np.array([lv.error.max for lv in levels]), float(bounds["radius"]),
-                              settings.imposter, np.array([lv.data.triangles for lv in levels], np.int64))
-        pack_plan = plan_pack(plan, measured, np.asarray(bounds["center"]), float(bounds["radius"]))
-        partial = {"scene": plan.scene, "scene_sha256": plan.scene_sha256, "pack": plan.pack,
-                   "inputs_sha256": plan.inputs_sha256(), "levels_held": list(pack_plan.levels_held)}
-        finish_appearance(levels, set(pack_plan.levels_held), materials, settings, bounds["radius"], step)
     area0 = surface_area(levels[0].data)
     for lv in levels:
         lv.area_ratio = surface_area(lv.data) / area0
@@ -565,6 +557,34 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
     seconds["measure"] = sum(lv.seconds_measure for lv in levels)
     seconds["reunwrap"] = sum(lv.seconds_reunwrap for lv in levels)
     seconds["levels"] = time.perf_counter() - t
+
+    # What each level covers on screen (the Hausdorff error does not see collapsed thin parts); LOD0
+    # alone loses nothing (and needs no renderer).
+    if len(levels) > 1:
+        from instlod.bake.atlas import coverage_losses, projected_areas  # noqa: PLC0415 (pyrender/OSMesa)
+
+        t = time.perf_counter()
+        areas = projected_areas([(lv.data, materials) for lv in levels], center=np.asarray(bounds["center"]),
+                                radius=bounds["radius"])
+        for lv, a, loss in zip(levels, areas, coverage_losses(areas)):
+            lv.projected_area = [float(x) for x in a]
+            lv.coverage_loss = float(loss)
+        seconds["coverage"] = time.perf_counter() - t
+        say("coverage", seconds["coverage"], f"projected area of {len(levels)} levels in 16 views")
+
+    pack_plan = partial = None
+    if plan is not None:  # from every level's measured error and coverage loss, as the runtime selects
+        from instlod.runtime.lod import PackLevels  # noqa: PLC0415
+        from instlod.runtime.plan import plan_pack  # noqa: PLC0415
+
+        t = time.perf_counter()
+        measured = PackLevels.measured([lv.error.max for lv in levels], [lv.coverage_loss for lv in levels],
+                                       bounds["radius"], settings.imposter, [lv.data.triangles for lv in levels])
+        pack_plan = plan_pack(plan, measured, np.asarray(bounds["center"]), float(bounds["radius"]))
+        partial = {"scene": plan.scene, "scene_sha256": plan.scene_sha256, "pack": plan.pack,
+                   "inputs_sha256": plan.inputs_sha256(), "levels_held": list(pack_plan.levels_held)}
+        finish_appearance(levels, set(pack_plan.levels_held), materials, settings, bounds["radius"], step)
+        seconds["levels"] += time.perf_counter() - t
     warnings += [f"{src}: {n}" for n in notes] + level_warnings(src, levels)
 
     imposter = None
@@ -600,7 +620,7 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
         raise OutputError(f"{out}: cannot write the pack ({os_reason(err)})") from err
     seconds["write"] = time.perf_counter() - t
     say("write", seconds["write"], f"{out} ({nbytes / 1e6:.2f} MB)")
-    seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "imposter", "write"))
+    seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "coverage", "imposter", "write"))
 
     result = BakeResult(source=str(src), output=str(out), levels=load_pack(out, limits=limits).level_summaries(),
                         imposter=imposter is not None, bytes=nbytes,

@@ -15,8 +15,12 @@ passed through (``--no-cull`` to hit them).  Textures are sampled nearest at ful
 * IoU.5: alpha >= 0.5 against centre-ray opacity >= 0.5;
 * covIoU: alpha >= 0.5 against coverage >= 0.5, coverage = mean opacity of 4 x 4 rays spread over
   the texel: the same definition on both sides, fair to geometry thinner than a texel;
-* soft: sum(min(alpha, coverage)) / sum(max(alpha, coverage)), the IoU of fractional coverage (the
-  fair measure for lattices and foliage); area: sum(alpha) / sum(coverage) over all views;
+* soft64: sum(min(alpha, coverage)) / sum(max(alpha, coverage)), the IoU of fractional coverage (the
+  fair measure for lattices and foliage), against the coverage of 8 x 8 rays a texel; soft16: the same
+  against 4 x 4 rays; ceil16: the 4 x 4-ray coverage against the 8 x 8-ray one.  16 rays are a noisy
+  estimate of a thin strut's coverage (the tower's ceil16 is ~0.81: no imposter, however exact, scores
+  above the reference's own noise), so the targets are read on soft64; area: sum(alpha) /
+  sum(64-ray coverage) over all views;
 * depth err/R: median |imposter depth - centre-ray depth| / radius on texels both see.
 
 Cost: the imposter stage (``bake_imposter``, tile 128, renderer created per call as in the pipeline),
@@ -185,6 +189,11 @@ def ray_silhouettes(caster, imp, supersample=4):
     return centre, depth, cover
 
 
+def soft_iou(a, b):
+    """(V,) sum(min(a, b)) / sum(max(a, b)) per view of fractional coverages (V, T, T) in [0, 1]."""
+    return np.minimum(a, b).sum(axis=(1, 2)) / np.maximum(np.maximum(a, b).sum(axis=(1, 2)), 1e-12)
+
+
 def iou(a, b):
     union = (a | b).sum(axis=(1, 2))
     return np.where(union > 0, (a & b).sum(axis=(1, 2)) / np.maximum(union, 1), 1.0)
@@ -225,7 +234,8 @@ def main(argv=None):
 
     rows = []
     hdr = (f"{'mesh':<20} {'tris':>7} {'alpha':>5} | {'IoU>0 min':>9} {'mean':>6} | {'IoU.5 min':>9} {'mean':>6} | "
-           f"{'covIoU min':>10} {'mean':>6} | {'soft min':>8} {'area':>6} | {'depth err/R':>11} {'time s':>7}")
+           f"{'covIoU min':>10} {'mean':>6} | {'soft64 min':>10} {'mean':>6} | {'soft16 min':>10} {'ceil16':>6} | "
+           f"{'area':>6} | {'depth err/R':>11} {'time s':>7}")
     print(hdr)
     print("-" * len(hdr))
     for name, path in sources():
@@ -238,28 +248,37 @@ def main(argv=None):
             continue
         seconds, (entry, arrays, _) = timed_bake(lod0, mats, center, radius, args.tile, args.repeat)
         imp = Imp(entry, arrays).imp
-        centre, ray_depth, cover = ray_silhouettes(RayCaster(lod0, mats, center, radius, cull=not args.no_cull), imp)
+        caster = RayCaster(lod0, mats, center, radius, cull=not args.no_cull)
+        centre, ray_depth, cover = ray_silhouettes(caster, imp)
+        _, _, cover64 = ray_silhouettes(caster, imp, supersample=8)
         alpha = imp.albedo[..., 3]
         i0 = iou(alpha > 0, centre > 0)
         i5 = iou(alpha >= 128, centre >= 0.5)
         ic = iou(alpha >= 128, cover >= 0.5)
         af = alpha / 255.0
-        soft = np.minimum(af, cover).sum(axis=(1, 2)) / np.maximum(np.maximum(af, cover).sum(axis=(1, 2)), 1e-12)
-        area = af.sum() / max(cover.sum(), 1e-12)
+        soft = soft_iou(af, cover64)
+        soft16 = soft_iou(af, cover)
+        ceil16 = soft_iou(cover, cover64)
+        area = af.sum() / max(cover64.sum(), 1e-12)
         both = np.isfinite(ray_depth) & np.isfinite(imp.depth)
         derr = np.abs(imp.depth[both] - ray_depth[both]) / radius
         modes = sorted({m.alpha_mode for m in mats})
         kind = "/".join(mm[0] for mm in modes)  # O, M, B
         solid = name in SOLID
-        rows.append((name, lod0.triangles, solid, i0.min(), i5.min(), ic.min(), seconds))
+        rows.append((name, lod0.triangles, solid, i0.min(), i5.min(), ic.min(), seconds, soft.min()))
         print(f"{name:<20} {lod0.triangles:>7} {kind:>5} | {i0.min():>9.4f} {i0.mean():>6.3f} | {i5.min():>9.4f} "
-              f"{i5.mean():>6.3f} | {ic.min():>10.4f} {ic.mean():>6.3f} | {soft.min():>8.4f} {area:>6.3f} | "
-              f"{np.median(derr):>11.2e} {seconds:>7.3f}")
+              f"{i5.mean():>6.3f} | {ic.min():>10.4f} {ic.mean():>6.3f} | {soft.min():>10.4f} {soft.mean():>6.3f} | "
+              f"{soft16.min():>10.4f} {ceil16.min():>6.3f} | {area:>6.3f} | {np.median(derr):>11.2e} {seconds:>7.3f}")
     solid = [r for r in rows if r[2]]
     if solid:
         print(f"\nmin over solid meshes ({', '.join(r[0] for r in solid)}) at {args.tile} px: IoU(alpha>0 vs centre ray) "
               f"{min(r[3] for r in solid):.4f}, IoU(alpha>=0.5 vs centre ray) {min(r[4] for r in solid):.4f}, "
-              f"IoU(alpha>=0.5 vs 16-ray coverage>=0.5) {min(r[5] for r in solid):.4f}  (target >= 0.97)")
+              f"IoU(alpha>=0.5 vs 16-ray coverage>=0.5) {min(r[5] for r in solid):.4f}; soft IoU vs 64-ray coverage "
+              f"{min(r[7] for r in solid):.4f}  (target >= 0.97)")
+    thin = [r for r in rows if r[0] in ("tower", "pine_tree")]
+    if thin:
+        print("soft IoU vs 64-ray coverage, min over views: "
+              + ", ".join(f"{r[0]} {r[7]:.4f}" for r in thin) + "  (target >= 0.9)")
 
     if args.no_sweep:
         return

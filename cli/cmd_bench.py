@@ -84,6 +84,8 @@ def command(scene_file, budgets, imposters, hysteresis, width, height, samples, 
                                       say=rep.info, detail=rep.detail, progress_step=rep.step)
     finally:
         rep.close()
+    for w in meta.get("warnings", []):  # a row whose coverage is off by more than 3 %: say so, -q too
+        rep.warn(f"{scene_file}: {w}")
     if out_dir:
         try:
             written, notes = report.write_outputs(rows, meta, out_dir)

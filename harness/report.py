@@ -118,12 +118,36 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
             rows.append(r)
             say(f"  peer {name}: first frame {r['first_frame_s']:.2f} s, trace {r['trace_s'] * 1e3:.1f} ms, "
                 f"coverage_error {r['coverage_error']:.4f}")
-    meta = {"scene": str(scene_file), "width": width, "height": height, "samples": samples, "frames": frames,
+    meta = {"scene": str(scene_file), "groups": [{"name": g.name, "pack": str(g.pack.path), "instances": g.n}
+                                                 for g in sf.scene.groups],
+            "warnings": bias_warnings(rows, [g.name for g in sf.scene.groups]),
+            "width": width, "height": height, "samples": samples, "frames": frames,
             "accuracy_frames": acc_idx, "step": step, "yaw_deg": yaw_deg, "threads": threads,
             "arrangement": ref["arrangement"], "isolated": isolate, "budgets": list(budgets),
             "imposter_px": list(imposters), "hysteresis": hyst, "peer_notes": peer_notes,
             "seconds": time.perf_counter() - t_start}
     return rows, meta
+
+
+#: |coverage_bias| above which the trade table warns (for the frame and for each group).
+BIAS_WARN = 0.03
+
+
+def bias_warnings(rows: list, names: list) -> list[str]:
+    """One line per (setting, frame or group) whose |coverage_bias| exceeds :data:`BIAS_WARN`."""
+    out = []
+    for r in rows:
+        if r.get("reference") or r.get("floor") or r.get("peer"):
+            continue
+        label = f"{r['error_px']:g} px / {r['imposter_px']:g} px, hysteresis {r['hysteresis']:g}"
+        b = r.get("coverage_bias")
+        if b is not None and abs(b) > BIAS_WARN:
+            out.append(f"{label}: the frame's coverage bias {b:+.1%} exceeds {BIAS_WARN:.0%}")
+        for name, g in zip(names, r.get("groups") or []):
+            b = g.get("coverage_bias")
+            if b is not None and abs(b) > BIAS_WARN:
+                out.append(f"{label}: group {name}: coverage bias {b:+.1%} exceeds {BIAS_WARN:.0%}")
+    return out
 
 
 def write_outputs(rows: list, meta: dict, out_dir) -> tuple[list, list]:
@@ -216,6 +240,28 @@ def markdown(rows: list, meta: dict) -> str:
             f"{fmt(None if r['hit_trace_s'] is None else r['hit_trace_s'] * 1e3, '{:.1f}')} | "
             f"{fmt(r['coverage_error'], '{:.4f}')} | {fmt(r['coverage_bias'], '{:+.4f}')} | "
             f"{fmt(r['psnr_db'], '{:.1f}')} | {fmt(r['depth_error'], '{:.2e}')} |")
+    groups = meta.get("groups") or []
+    floor = next((r for r in rows if r.get("floor")), None)
+    if groups and any(r.get("groups") for r in rows):
+        lines += ["", "Per group (each group's coverage against its own in the reference; floor: the reference "
+                  "against itself with other seeds; ! marks |coverage_bias| > "
+                  f"{BIAS_WARN:.0%}):", "",
+                  "| error_px | imposter_px | hyst | group | instances | reference coverage px | coverage_error | "
+                  "floor | coverage_bias | |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            if r.get("peer") or r.get("reference") or r.get("floor") or not r.get("groups"):
+                continue
+            for k, (g, m) in enumerate(zip(groups, r["groups"])):
+                fl = floor["groups"][k]["coverage_error"] if floor and floor.get("groups") else None
+                b = m.get("coverage_bias")
+                warn = "!" if b is not None and abs(b) > BIAS_WARN else ""
+                lines.append(f"| {fmt(r['error_px'], '{:g}')} | {fmt(r['imposter_px'], '{:g}')} | "
+                             f"{fmt(r['hysteresis'], '{:g}')} | {g['name']} | {g['instances']:,} | "
+                             f"{fmt(m.get('reference_coverage_px'), '{:.0f}')} | "
+                             f"{fmt(m.get('coverage_error'), '{:.4f}')} | {fmt(fl, '{:.4f}')} | "
+                             f"{fmt(b, '{:+.4f}')} | {warn} |")
+    for w in meta.get("warnings") or []:
+        lines.append(f"\nwarning: {w}")
     peers = [r for r in rows if r.get("peer")]
     if peers or meta.get("peer_notes"):
         lines += ["", "Peers at full detail (same rays; coverage against the reference):", "",

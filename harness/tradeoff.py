@@ -144,6 +144,8 @@ class AccuracyFrame:
     rays : rays traced.
     hit_samples : (K, 2) int64 (flat pixel, sample index) of the samples that hit an instance, in
         pixel order (with ``record_hits``; else None).
+    group_coverage : (G, H, W) float32, the coverage of each instance group (scene.groups order)
+        alone: the fraction of the pixel's samples that hit one of its instances; sums to ``coverage``.
     """
 
     coverage: np.ndarray
@@ -151,6 +153,7 @@ class AccuracyFrame:
     depth: np.ndarray
     rays: int
     hit_samples: np.ndarray | None = None
+    group_coverage: np.ndarray | None = None
 
 
 def accuracy_frame(scene, camera: Camera, *, samples: int = MIN_SAMPLES, seed: int = 0,
@@ -169,6 +172,10 @@ def accuracy_frame(scene, camera: Camera, *, samples: int = MIN_SAMPLES, seed: i
     image[:] = SKY_COLOR
     coverage = np.zeros(h * w, np.float32)
     depth = np.full(h * w, np.inf, np.float32)
+    # Instance ids are numbered across groups in order: group g holds [starts[g], starts[g + 1]).
+    starts = np.cumsum([0] + [g.n for g in scene.groups])
+    n_groups = len(scene.groups)
+    group_cov = np.zeros((n_groups, h * w), np.float32)
     rays = [0]
     recorded = []
 
@@ -177,6 +184,10 @@ def accuracy_frame(scene, camera: Camera, *, samples: int = MIN_SAMPLES, seed: i
         image[px] = colours.reshape(-1, s, 3).mean(axis=1)
         inst = (hits.instance >= 0).reshape(-1, s)
         coverage[px] = inst.mean(axis=1)
+        if n_groups:
+            gi = np.searchsorted(starts, hits.instance.reshape(-1, s), side="right") - 1  # -1: none
+            for g in range(n_groups):
+                group_cov[g, px] = (gi == g).mean(axis=1)
         dist = np.where(inst, hits.distance.reshape(-1, s), 0.0).sum(axis=1)
         n = inst.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -193,7 +204,7 @@ def accuracy_frame(scene, camera: Camera, *, samples: int = MIN_SAMPLES, seed: i
         hit_samples = np.concatenate(recorded) if recorded else np.zeros((0, 2), np.int64)
         hit_samples = hit_samples[np.lexsort((hit_samples[:, 1], hit_samples[:, 0]))]
     return AccuracyFrame(coverage.reshape(h, w), to_srgb8(image.reshape(h, w, 3)), depth.reshape(h, w),
-                         int(rays[0]), hit_samples)
+                         int(rays[0]), hit_samples, group_cov.reshape(n_groups, h, w))
 
 
 def sample_rays(camera: Camera, pixel_samples: np.ndarray, samples: int, seed: int = 0
@@ -210,9 +221,21 @@ def sample_rays(camera: Camera, pixel_samples: np.ndarray, samples: int, seed: i
 
 def accuracy_metrics(frames: dict, reference: dict) -> dict:
     """Metrics of stacked accuracy frames against the reference's: both dicts hold ``coverage``
-    (F, H, W), ``image`` (F, H, W, 3) uint8 or None, ``depth`` (F, H, W)."""
+    (F, H, W), ``image`` (F, H, W, 3) uint8 or None, ``depth`` (F, H, W), and optionally
+    ``group_coverage`` (F, G, H, W): then ``groups`` lists each group's ``coverage_error`` and
+    ``coverage_bias`` (its own coverage against its own in the reference; None where the reference
+    shows none of it)."""
     out = {"coverage_error": coverage_error(frames["coverage"], reference["coverage"]),
            "coverage_bias": coverage_bias(frames["coverage"], reference["coverage"])}
+    gc, gr = frames.get("group_coverage"), reference.get("group_coverage")
+    if gc is not None and gr is not None:
+        groups = []
+        for g in range(gr.shape[1]):
+            seen = float(gr[:, g].sum()) > 0
+            groups.append({"coverage_error": coverage_error(gc[:, g], gr[:, g]) if seen else None,
+                           "coverage_bias": coverage_bias(gc[:, g], gr[:, g]) if seen else None,
+                           "reference_coverage_px": float(gr[:, g].sum()) / gr.shape[0]})
+        out["groups"] = groups
     if frames.get("image") is not None and reference.get("image") is not None:
         out["psnr_db"] = psnr_db(frames["image"].astype(np.float64) / 255.0,
                                  reference["image"].astype(np.float64) / 255.0)
@@ -426,7 +449,7 @@ def measure_setting(scene_file, setting: Setting, path: list, *, samples: int = 
     }
     # Accuracy pass.
     sf2 = load_scene_file(scene_file, arrangement=arrangement, threads=threads)
-    acc = {s: {"coverage": [], "image": [], "depth": []} for s in seeds}
+    acc = {s: {"coverage": [], "image": [], "depth": [], "group_coverage": []} for s in seeds}
     want = sorted(set(int(i) for i in accuracy_frames))
     own_hits = np.zeros((0, 2), np.int64)
     for k, cam in enumerate(path):
@@ -439,6 +462,7 @@ def measure_setting(scene_file, setting: Setting, path: list, *, samples: int = 
             acc[s]["coverage"].append(fr.coverage)
             acc[s]["image"].append(fr.image)
             acc[s]["depth"].append(fr.depth)
+            acc[s]["group_coverage"].append(fr.group_coverage)
             if fr.hit_samples is not None:
                 own_hits = fr.hit_samples
     out["accuracy"] = {s: {key: np.stack(v) for key, v in a.items()} for s, a in acc.items()}

@@ -286,12 +286,35 @@ class ViewParams:
 
 @dataclass
 class PackLevels:
-    """What selection needs to know of a pack: measured errors and radius (object units)."""
+    """What selection needs to know of a pack: the errors it holds each level to, and its radius
+    (object units).
 
-    errors: np.ndarray  # (L,) float64 error_max per level, object units (0 for LOD0)
+    ``errors`` (L,) float64: per level the larger of its measured geometric error (``error_max``) and
+    its coverage loss (``coverage_loss``: the side of the square of on-screen area it loses or adds in
+    its worst view; 0 where the pack does not record it): a level is chosen only where both project
+    within the pixel budget.  ``geometric`` (L,): ``error_max`` alone (how far its surface can lie from
+    LOD0's; what bounding boxes grow by).  0 for LOD0.
+    """
+
+    errors: np.ndarray
     radius: float
     has_imposter: bool
     triangles: np.ndarray = field(default=None)  # (L,) int64
+    geometric: np.ndarray = field(default=None)
+
+    def __post_init__(self):
+        if self.geometric is None:
+            self.geometric = np.asarray(self.errors, dtype=np.float64)
+
+    @classmethod
+    def measured(cls, error_max, coverage_loss, radius: float, has_imposter: bool, triangles=None) -> "PackLevels":
+        """The selection's view of a pack from what its bake measured per level: ``error_max`` (L,) and
+        ``coverage_loss`` (L,) (zeros where not recorded), object units.  The one place the rule
+        "both must fit the budget" is made (the scene, the plan and the bake's plan all use it)."""
+        em = np.asarray(error_max, dtype=np.float64)
+        cl = np.asarray(coverage_loss, dtype=np.float64)
+        return cls(np.maximum(em, cl), float(radius), bool(has_imposter),
+                   None if triangles is None else np.asarray(triangles, dtype=np.int64), em)
 
     @property
     def n_levels(self) -> int:

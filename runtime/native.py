@@ -32,6 +32,11 @@ from instlod.runtime.materials import ALPHA_CODES, pack_look
 
 #: Where ``setup.py`` puts the compiled library: ``instlod/runtime/_native<EXT_SUFFIX>``.
 _LIB_STEM = "_native"
+#: Relief imposters (docs/imposters.md): a texel's slab reaches down to a deeper 4-neighbour at most
+#: this many texels away (a step larger than that is a gap: a strut in front of another) ...
+RELIEF_JOIN_TEXELS = 2.0
+#: ... and this many between two opaque texels (a solid surface seen at a grazing angle).
+RELIEF_JOIN_OPAQUE_TEXELS = 8.0
 _F32_EPS = 2.0 ** -23
 
 
@@ -83,7 +88,8 @@ def _declare(lib) -> None:
         "inl_scene_free": (None, [P]),
         "inl_pack_new": (c.c_int, [P, c.c_int, c.c_int, c.POINTER(c.c_int), F, F, c.POINTER(c.c_int), c.c_int,
                                    c.POINTER(c.c_int), c.POINTER(c.c_int), c.POINTER(U8), F, F]),
-        "inl_pack_imposter": (c.c_int, [P, c.c_int, c.c_int, c.c_int, F, F, F, F, c.c_float, U8]),
+        "inl_pack_imposter": (c.c_int, [P, c.c_int, c.c_int, c.c_int, F, F, F, F, c.c_float, U8, F, c.c_float,
+                                        c.c_float]),
         "inl_level_build": (c.c_int, [P, c.c_int, c.c_int, F, c.c_size_t, U32, c.c_size_t, F, U16]),
         "inl_level_release": (c.c_int, [P, c.c_int, c.c_int]),
         "inl_group_new": (c.c_int, [P, c.c_int, c.c_size_t, F, c.c_int64]),
@@ -305,16 +311,20 @@ class NativeScene:
             _check(self.lib, -1, f"{pack.path}: cannot hand the pack to the tracer")
         return int(pid)
 
-    def attach_imposter(self, pid: int, imp) -> None:
-        """The imposter's views and texel alpha (read now: the first time an instance shows it)."""
+    def attach_imposter(self, pid: int, imp, relief: bool = True) -> None:
+        """The imposter's views, texel alpha and depth (read now: the first time an instance shows it).
+        ``relief``: the parallax-corrected intersection over the depth (else flat cards)."""
         views = _c(imp.views, np.float32)
         right = _c(imp._right, np.float32)
         up = _c(imp._up, np.float32)
         alpha = _c(imp.albedo[..., 3], np.uint8)
+        depth = _c(imp.depth, np.float32) if relief else None
         st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
                                         _ptr(views, ctypes.c_float), _ptr(right, ctypes.c_float),
                                         _ptr(up, ctypes.c_float), _ptr(_c(imp.center, np.float32), ctypes.c_float),
-                                        float(imp.half_extent), _ptr(alpha, ctypes.c_uint8))
+                                        float(imp.half_extent), _ptr(alpha, ctypes.c_uint8),
+                                        None if depth is None else _ptr(depth, ctypes.c_float),
+                                        RELIEF_JOIN_TEXELS, RELIEF_JOIN_OPAQUE_TEXELS)
         _check(self.lib, st, "cannot hand the imposter to the tracer")
 
     def build_level(self, pid: int, pack, level: int) -> None:
@@ -509,7 +519,7 @@ class NativeArrangement:
             key = id(g.pack)
             if key not in self._pids:
                 p = g.pack
-                grow = float(g.levels.errors.max()) + 1e-6 * max(p.radius, 1e-12)
+                grow = float(g.levels.geometric.max()) + 1e-6 * max(p.radius, 1e-12)
                 lo = np.asarray(p.bbox_min, dtype=np.float64) - grow
                 hi = np.asarray(p.bbox_max, dtype=np.float64) + grow
                 # Cards too are tested only for rays that enter this box: a ray that misses the box
@@ -572,7 +582,7 @@ class NativeArrangement:
                         self._built[(pid, int(level))] = 1
                         built += 1
                 if counts[g.n_levels] and pid not in self._imposters:
-                    ns.attach_imposter(pid, g.pack.imposter)
+                    ns.attach_imposter(pid, g.pack.imposter, relief=os.environ.get("INSTLOD_FLAT_CARDS") != "1")
                     self._imposters.add(pid)
                 top |= ns.set_levels(self._gids[gi], lv, static)
                 g.level = lv.copy()

@@ -42,9 +42,10 @@ from instlod.runtime.errors import LevelNotHeldError, OutputError, PackFormatErr
 from instlod.runtime.limits import Limits
 
 FORMAT_NAME = "instlod-pack"
-#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.  1.2: taken by
-#: another change (per-level ``coverage_loss``).  1.3: adds the optional ``partial`` key: a pack baked
-#: for one scene, holding only the levels that scene's camera can select (``docs/pack-format.md``).
+#: (major, minor).  1.0: levels and materials.  1.1: adds the optional imposter atlas.  1.2: adds each
+#: level's optional ``coverage_loss`` and ``projected_area`` (what it covers in the imposter views).
+#: 1.3: adds the optional ``partial`` key: a pack baked for one scene, holding only the levels that
+#: scene's camera can select (``docs/pack-format.md``).
 FORMAT_VERSION = (1, 3)
 #: The first version whose packs may be partial.
 PARTIAL_VERSION = (1, 3)
@@ -60,6 +61,8 @@ MAX_LEVELS = 64
 MAX_DIM = 1 << 31
 #: Longest ``partial.scene`` path and ``partial.pack`` name a reader accepts, characters.
 MAX_PARTIAL_TEXT = 4096
+#: Most views a level's ``projected_area`` may list.
+MAX_AREA_VIEWS = 1024
 
 _NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
 _DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
@@ -444,6 +447,9 @@ class Level:
         self.uv_source: str = entry.get("uv_source", "none")
         #: surface area / LOD0's surface area (thin parts that collapse lower it); 1.0 if not recorded
         self.area_ratio: float = float(entry.get("area_ratio", 1.0))
+        #: (format 1.2) the side of the square of area the level loses or adds, against LOD0, in its
+        #: worst imposter view, object units; 0 where not recorded (older packs)
+        self.coverage_loss: float = float(entry.get("coverage_loss", 0.0))
         self.groups: list[tuple[int, int, int]] = [(g["material"], g["first"], g["count"])
                                                   for g in entry["groups"]]
         self._checked = False
@@ -679,6 +685,12 @@ def _check_manifest(path: Path, m: dict, version: tuple[int, int] = FORMAT_VERSI
         for key in ("error_max", "error_rms"):
             need(_finite(e.get(key)) and e[key] >= 0, f"level {i}: bad {key!r}")
         need(_finite(e.get("area_ratio", 1.0)) and e.get("area_ratio", 1.0) >= 0, f"level {i}: bad 'area_ratio'")
+        need(_finite(e.get("coverage_loss", 0.0)) and e.get("coverage_loss", 0.0) >= 0,
+             f"level {i}: bad 'coverage_loss'")  # optional (format 1.2)
+        pa = e.get("projected_area")  # optional (format 1.2): one area per imposter view
+        need(pa is None or (isinstance(pa, list) and len(pa) <= MAX_AREA_VIEWS
+                            and all(type(x) in (int, float) and _finite(x) and x >= 0 for x in pa)),
+             f"level {i}: bad 'projected_area'")
         need(e.get("ratio") is None or _finite(e["ratio"]), f"level {i}: bad 'ratio'")
         need(e.get("uv_source", "none") in ("source", "decimated", "xatlas", "none"), f"level {i}: bad 'uv_source'")
         arrays = e.get("arrays")

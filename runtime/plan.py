@@ -390,8 +390,8 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
 
 def pack_levels_of(pack) -> PackLevels:
     """The :class:`~instlod.runtime.lod.PackLevels` of an opened pack (as :class:`InstanceGroup` makes them)."""
-    return PackLevels(np.array([lv.error_max for lv in pack.levels]), float(pack.radius), pack.has_imposter,
-                      np.array([lv.triangles for lv in pack.levels], dtype=np.int64))
+    return PackLevels.measured([lv.error_max for lv in pack.levels], [lv.coverage_loss for lv in pack.levels],
+                               pack.radius, pack.has_imposter, [lv.triangles for lv in pack.levels])
 
 
 # ----------------------------------------------------------------------------------------------

@@ -123,9 +123,8 @@ class InstanceGroup:
         self.on_terrain = bool(on_terrain)
         self.terrain_offset = float(terrain_offset)
         lv = pack.levels
-        self.levels = PackLevels(np.array([x.error_max for x in lv]), float(pack.radius),
-                                 pack.manifest.get("imposter") is not None,
-                                 np.array([x.triangles for x in lv], dtype=np.int64))
+        self.levels = PackLevels.measured([x.error_max for x in lv], [x.coverage_loss for x in lv], pack.radius,
+                                          pack.manifest.get("imposter") is not None, [x.triangles for x in lv])
         self.n_levels = len(lv)
         self.imposter_level = self.n_levels
         #: What is drawn for each selected level (+1): the level itself, or for a partial pack that
@@ -273,7 +272,7 @@ class Scene:
             g.centres = np.ascontiguousarray(centres.T.astype(np.float32))
             g.radius_world = g.pack.radius * (g.scale if np.ndim(g.scale) == 0 else g.scale)
             # LOD0 box grown by the largest measured level error: every level's vertices lie inside.
-            grow = float(g.levels.errors.max()) + 1e-6 * max(g.pack.radius, 1e-12)
+            grow = float(g.levels.geometric.max()) + 1e-6 * max(g.pack.radius, 1e-12)
             b_lo = g.pack.bbox_min - grow
             b_hi = g.pack.bbox_max + grow
             bc, bh = (b_lo + b_hi) / 2.0, (b_hi - b_lo) / 2.0

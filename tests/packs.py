@@ -19,29 +19,104 @@ def box_mesh(lo=(-0.5, 0.0, -0.5), hi=(0.5, 1.0, 0.5)):
     return v.astype(np.float32), f.astype(np.uint32)
 
 
-def imposter_entry(center, half_extent, alpha: np.ndarray, color=(255, 0, 0)):
-    """(manifest entry, arrays) of an imposter whose 16 views all show ``alpha`` (T, T) uint8, RGB
-    ``color``, normals toward each view's camera, depth 0 where alpha > 0."""
-    t = alpha.shape[0]
-    views = view_directions([10.0, 45.0], [22.5 + 45.0 * k for k in range(8)])
-    albedo = np.zeros((2 * t, 8 * t, 4), np.uint8)
-    normal = np.zeros((2 * t, 8 * t, 3), np.uint8)
-    depth = np.full((2 * t, 8 * t), np.inf, np.float32)
+#: The bake's view layout (docs/imposters.md): 2 elevations x 8 azimuths.
+ELEVATIONS_DEG = (10.0, 45.0)
+AZIMUTHS_DEG = tuple(22.5 + 45.0 * k for k in range(8))
+
+
+def imposter_entry(center, half_extent, alpha: np.ndarray, color=(255, 0, 0), *, depth=None,
+                   elevations_deg=ELEVATIONS_DEG, azimuths_deg=AZIMUTHS_DEG):
+    """(manifest entry, arrays) of an imposter whose views all show ``alpha`` ((T, T) uint8, or
+    (V, T, T) one per view), RGB ``color``, normals toward each view's camera, and ``depth``
+    ((V, T, T) float32 from the centre plane along each view's forward; default 0: a flat card through
+    the centre in every view) where alpha > 0."""
+    t = alpha.shape[-1]
+    views = view_directions(list(elevations_deg), list(azimuths_deg))
+    n, cols = len(views), len(azimuths_deg)
+    rows_ = len(elevations_deg)
+    alphas = np.broadcast_to(alpha, (n, t, t))
+    albedo = np.zeros((rows_ * t, cols * t, 4), np.uint8)
+    normal = np.zeros((rows_ * t, cols * t, 3), np.uint8)
+    dep = np.full((rows_ * t, cols * t), np.inf, np.float32)
     bounds = []
-    for k in range(16):
-        r0, c0 = (k // 8) * t, (k % 8) * t
+    for k in range(n):
+        r0, c0 = (k // cols) * t, (k % cols) * t
+        a = alphas[k]
         albedo[r0:r0 + t, c0:c0 + t, :3] = color
-        albedo[r0:r0 + t, c0:c0 + t, 3] = alpha
+        albedo[r0:r0 + t, c0:c0 + t, 3] = a
         normal[r0:r0 + t, c0:c0 + t] = np.round(255 * (views[k] * 0.5 + 0.5)).astype(np.uint8)
-        depth[r0:r0 + t, c0:c0 + t][alpha > 0] = 0.0
-        rows, cols = np.flatnonzero((alpha > 0).any(axis=1)), np.flatnonzero((alpha > 0).any(axis=0))
-        bounds.append([int(rows[0]), int(cols[0]), int(rows[-1]) + 1, int(cols[-1]) + 1] if rows.size else [0, 0, 0, 0])
-    entry = {"version": 1, "tile": t, "elevations_deg": [10.0, 45.0],
-             "azimuths_deg": [22.5 + 45.0 * k for k in range(8)], "center": [float(x) for x in center],
+        dep[r0:r0 + t, c0:c0 + t][a > 0] = 0.0 if depth is None else np.asarray(depth[k], np.float32)[a > 0]
+        rows, cs = np.flatnonzero((a > 0).any(axis=1)), np.flatnonzero((a > 0).any(axis=0))
+        bounds.append([int(rows[0]), int(cs[0]), int(rows[-1]) + 1, int(cs[-1]) + 1] if rows.size else [0, 0, 0, 0])
+    entry = {"version": 1, "tile": t, "elevations_deg": [float(e) for e in elevations_deg],
+             "azimuths_deg": [float(a) for a in azimuths_deg], "center": [float(x) for x in center],
              "half_extent": float(half_extent), "sphere_radius": float(half_extent), "margin_texels": 0,
              "depth_reference": "center_plane", "alpha_bounds": bounds,
              "blobs": {"albedo": "imposter/albedo", "normal": "imposter/normal", "depth": "imposter/depth"}}
-    return entry, {"imposter/albedo": albedo, "imposter/normal": normal, "imposter/depth": depth}
+    return entry, {"imposter/albedo": albedo, "imposter/normal": normal, "imposter/depth": dep}
+
+
+def box_imposter(lo, hi, center, half_extent, tile: int = 8):
+    """(alpha (V, T, T) uint8, depth (V, T, T) float32) of the box [lo, hi] (object space) seen in each
+    view of the bake's layout: an orthographic ray along the view's forward through every texel
+    centre (slab test, written here independently of the bake); alpha 255 where it meets the box,
+    depth = where it does, from the centre plane."""
+    from instlod.runtime.imposter import view_basis  # noqa: PLC0415
+
+    views = view_directions(list(ELEVATIONS_DEG), list(AZIMUTHS_DEG))
+    f, r, u = view_basis(views)
+    lo, hi, c = (np.asarray(x, np.float64) for x in (lo, hi, center))
+    x = ((np.arange(tile) + 0.5) / tile) * 2.0 - 1.0  # texel centres, -1..1 left to right
+    y = 1.0 - ((np.arange(tile) + 0.5) / tile) * 2.0  # row 0 at the top
+    X, Y = np.meshgrid(x, y)  # (T, T): [row, col]
+    alpha = np.zeros((len(views), tile, tile), np.uint8)
+    depth = np.full((len(views), tile, tile), np.inf, np.float32)
+    back = 10.0 * half_extent
+    for k in range(len(views)):
+        p = c + half_extent * (X[..., None] * r[k] + Y[..., None] * u[k]) - back * f[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0 = (lo - p) / f[k]
+            t1 = (hi - p) / f[k]
+        near = np.nanmax(np.minimum(t0, t1), axis=-1)
+        far = np.nanmin(np.maximum(t0, t1), axis=-1)
+        hit = near <= far
+        alpha[k][hit] = 255
+        depth[k][hit] = near[hit] - back
+    return alpha, depth
+
+
+def plane_imposter(front: np.ndarray, center, half_extent, *, elevations_deg=ELEVATIONS_DEG,
+                   azimuths_deg=AZIMUTHS_DEG):
+    """(alpha (V, T, T) uint8, depth (V, T, T) float32) of a flat sheet through ``center`` facing
+    object +Z (the direction of azimuth 0, elevation 0), painted with ``front`` ((T, T) uint8 alpha:
+    what the view from +Z shows, row 0 at the top, texel (i, j) spanning the sheet's
+    [-h + 2h i/T, -h + 2h (i+1)/T] along x), seen in each view: an orthographic ray along the view's
+    forward through every texel centre meets the sheet's plane (both sides), takes the alpha there."""
+    from instlod.runtime.imposter import view_basis  # noqa: PLC0415
+
+    views = view_directions(list(elevations_deg), list(azimuths_deg))
+    f, r, u = view_basis(views)
+    t = front.shape[0]
+    c = np.asarray(center, np.float64)
+    x = ((np.arange(t) + 0.5) / t) * 2.0 - 1.0
+    y = 1.0 - ((np.arange(t) + 0.5) / t) * 2.0
+    X, Y = np.meshgrid(x, y)
+    alpha = np.zeros((len(views), t, t), np.uint8)
+    depth = np.full((len(views), t, t), np.inf, np.float32)
+    for k in range(len(views)):
+        if abs(f[k][2]) < 1e-9:
+            continue  # edge-on: the sheet shows nothing
+        p = c + half_extent * (X[..., None] * r[k] + Y[..., None] * u[k])  # on the view's centre plane
+        s = (c[2] - p[..., 2]) / f[k][2]  # along f to the sheet (z = c_z); may be negative
+        q = p + s[..., None] * f[k]
+        col = np.floor((q[..., 0] - c[0] + half_extent) / (2 * half_extent) * t).astype(int)
+        row = np.floor((half_extent - (q[..., 1] - c[1])) / (2 * half_extent) * t).astype(int)
+        inside = (col >= 0) & (col < t) & (row >= 0) & (row < t)
+        a = np.zeros((t, t), np.uint8)
+        a[inside] = front[row[inside], col[inside]]
+        alpha[k] = a
+        depth[k][a > 0] = s[a > 0]
+    return alpha, depth
 
 
 def make_pack(path: Path, levels, *, errors=None, imposter=None, materials=None, bounds=None, textures=None,
@@ -99,9 +174,9 @@ def box_pack(path: Path, n_levels: int = 3, errors=None, imposter: bool = False,
         s = 1.0 - 0.01 * i
         levels.append(box_mesh((-0.5 * s, 0.0, -0.5 * s), (0.5 * s, 1.0 * s, 0.5 * s)))
     imp = None
-    if imposter:
-        alpha = np.full((8, 8), 255, np.uint8)
-        imp = imposter_entry((0.0, 0.5, 0.0), 0.9, alpha)
+    if imposter:  # the LOD0 box as its views see it (depth included: what the relief cards trace)
+        alpha, depth = box_imposter((-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0), 0.9)
+        imp = imposter_entry((0.0, 0.5, 0.0), 0.9, alpha, depth=depth)
     return make_pack(path, levels, errors=errors, imposter=imp, held=held, bounds=bounds)
 
 

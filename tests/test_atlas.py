@@ -13,7 +13,7 @@ import pytest
 
 from meshes import icosphere
 
-from instlod.bake.atlas import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, write_atlas_images
+from instlod.bake.atlas import AZIMUTHS_DEG, ELEVATIONS_DEG, bake_imposter, supersampling, write_atlas_images
 from instlod.bake.mesh import LevelData, MaterialData
 from instlod.bake.texels import dilate
 from instlod.runtime.pack import load_pack, write_pack
@@ -246,9 +246,15 @@ def test_sphere_depth_is_the_analytic_front_surface(sphere_pack):
     imp = sphere_pack.imposter
     t = imp.tile
     j, i = texel_grid(t)
-    s = np.hypot(i - (t / 2 - 0.5), j - (t / 2 - 0.5)) * 2 * imp.half_extent / t  # object units
-    front = s < 0.9 * SPHERE_R
-    expected = -np.sqrt(np.maximum(SPHERE_R ** 2 - s ** 2, 0))
+    # A texel's depth is the nearest surface at its ss x ss sub-texel centres (atlas.SUPERSAMPLE).
+    ss = supersampling(t)
+    sub = (np.arange(ss) + 0.5) / ss - 0.5  # sub-texel centres, texels from the texel centre
+    expected = np.full((t, t), np.inf)
+    for oy in sub:
+        for ox in sub:
+            s = np.hypot(i + ox - (t / 2 - 0.5), j + oy - (t / 2 - 0.5)) * 2 * imp.half_extent / t
+            expected = np.minimum(expected, -np.sqrt(np.maximum(SPHERE_R ** 2 - s ** 2, 0)))
+    front = np.hypot(i - (t / 2 - 0.5), j - (t / 2 - 0.5)) * 2 * imp.half_extent / t < 0.9 * SPHERE_R
     for k in range(16):
         dk = imp.depth[k]
         np.testing.assert_allclose(dk[front], expected[front], atol=0.004 * SPHERE_R)

@@ -247,7 +247,7 @@ def test_cli_info_table_and_progress(sphere_obj, tmp_path):
     out = tmp_path / "s.lodpack"
     r = CliRunner().invoke(main, ["bake", str(sphere_obj), "-o", str(out), "--no-imposter"])
     assert r.exit_code == 0
-    assert [l.split()[0] for l in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "write"]
+    assert [l.split()[0] for l in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "coverage", "write"]
     r = CliRunner().invoke(main, ["info", str(out)])
     assert r.exit_code == 0 and "error_max" in r.stdout and "imposter: none" in r.stdout
 

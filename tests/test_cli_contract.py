@@ -414,7 +414,7 @@ def test_the_reporter_draws_a_bar_on_a_terminal_and_only_stage_lines_elsewhere()
 
 def test_bake_stage_lines_quiet_and_verbose(sphere, tmp_path):
     r = run("bake", sphere, "-o", tmp_path / "a.lodpack", *FAST)
-    assert [line.split()[0] for line in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "write"]
+    assert [line.split()[0] for line in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "coverage", "write"]
     assert all(re.search(r"; decimate \d+\.\d\d s, measure \d+\.\d\d s$", line)
                for line in r.stderr.splitlines() if line.strip().startswith("LOD"))
     r = run("bake", sphere, "-o", tmp_path / "b.lodpack", *FAST, "-q")
@@ -446,7 +446,8 @@ def test_render_preview_and_bench_take_quiet_and_verbose(tmp_path):
     assert r.exit_code == 0 and "rendered 2 levels at 32 px" in r.stderr
     args = ["bench", scene, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height", "8", "--frames",
             "1", "--accuracy-frames", "1", "--no-isolate"]
-    assert run(*args, "-q").stderr == ""
+    quiet = run(*args, "-q").stderr.splitlines()  # -q: no progress; a coverage warning still shows
+    assert all(line.startswith(f"instlod: warning: {scene}: 1 px / 0 px") for line in quiet), quiet
     assert "coverage_bias" in run(*args, "-v").stderr
 
 
@@ -456,7 +457,8 @@ def test_bench_without_matplotlib_writes_the_table_and_a_note(tmp_path, monkeypa
     r = run("bench", scene, "--budgets", "1", "--imposter-px", "0", "--width", "16", "--height", "8", "--frames",
             "1", "--accuracy-frames", "1", "--no-isolate", "-o", tmp_path / "b", "-q")
     assert r.exit_code == 0, r.output
-    assert r.stderr.strip() == "instlod: note: no plot: matplotlib is not installed (pip install matplotlib)"
+    assert r.stderr.strip().splitlines()[-1] == "instlod: note: no plot: matplotlib is not installed (pip install matplotlib)"
+    assert all(line.startswith("instlod: warning: ") for line in r.stderr.strip().splitlines()[:-1])
     assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["run.json", "tradeoff.json", "tradeoff.md"]
     assert "Targets" not in r.stdout
 

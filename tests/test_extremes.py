@@ -39,6 +39,11 @@ DEPTH_RTOL = 1e-5
 EDGE_RTOL = 5e-5
 #: Colour tolerance (linear RGB) of that check.
 COLOUR_ATOL = 2e-3
+#: Fraction of the imposter pixels whose colour may differ more than COLOUR_ATOL (texel-boundary ties:
+#: the mast's imposters are a dozen pixels, nearly all of them at a silhouette), and by how much at most
+#: (a neighbouring texel's shade).
+IMPOSTER_COLOUR_FLIPS = 0.2
+IMPOSTER_COLOUR_ATOL = 0.15
 #: Every update re-selects (move and turn thresholds are world units and degrees: zero here).
 EAGER = dict(move_threshold_world=0.0, turn_threshold_deg=0.0)
 
@@ -105,7 +110,7 @@ def sphere_centres(pack, positions, yaw_deg, scale, up="+Z"):
 
 def expected_level(pack, centres, scale, camera: Camera, lod: LodSettings) -> np.ndarray:
     """docs/runtime.md's rule in float64, without hysteresis (the coarsest level whose measured error
-    projects to <= error_px, seen from the sphere's nearest point; the imposter when the projected
+    and coverage loss both project to <= error_px, seen from the sphere's nearest point; the imposter when the projected
     diameter is strictly below imposter_px; LOD0 everywhere in full mode)."""
     n = len(centres)
     if lod.mode == "full":
@@ -113,7 +118,7 @@ def expected_level(pack, centres, scale, camera: Camera, lod: LodSettings) -> np
     s = np.broadcast_to(np.asarray(scale, dtype=np.float64), (n,))
     d = np.linalg.norm(np.asarray(centres) - camera.position, axis=1)
     r = pack.radius
-    errors = np.array([lv.error_max for lv in pack.levels])
+    errors = np.array([max(lv.error_max, lv.coverage_loss) for lv in pack.levels])
     if camera.orthographic:
         px_per_unit = camera.height / (2.0 * camera.half_height) * np.ones(n)
         err_px = errors[None, :] * (s * px_per_unit)[:, None]
@@ -152,10 +157,11 @@ def assert_finite(r):
     assert all(math.isfinite(st[k]) for k in ("scene_bytes", "update_s", "build_s", "trace_s"))
 
 
-def assert_same_image(a, b, depth_scale=1.0, depth_shift=0.0, max_mismatch=0.0):
+def assert_same_image(a, b, depth_scale=1.0, depth_shift=0.0, max_mismatch=0.0, imposter_level=None):
     """``b`` shows what ``a`` shows: same instance and level per pixel (all but a ``max_mismatch``
     fraction of them), depth (``b / depth_scale`` against ``a + depth_shift``) within DEPTH_RTOL and
-    colour within COLOUR_ATOL where they agree."""
+    colour within COLOUR_ATOL where they agree (``imposter_level``: the level number of imposter
+    pixels, which may flip colour at texel boundaries, see below)."""
     same = (a.instance == b.instance) & (a.level == b.level)
     if max_mismatch == 0.0:
         np.testing.assert_array_equal(a.instance, b.instance)
@@ -171,7 +177,14 @@ def assert_same_image(a, b, depth_scale=1.0, depth_shift=0.0, max_mismatch=0.0):
     inner = hit & ~edge
     np.testing.assert_allclose(b.depth[inner] / depth_scale, a.depth[inner] + depth_shift, rtol=DEPTH_RTOL, atol=1e-6)
     np.testing.assert_allclose(b.depth[hit] / depth_scale, a.depth[hit] + depth_shift, rtol=EDGE_RTOL, atol=1e-6)
-    np.testing.assert_allclose(a.image[same], b.image[same], atol=COLOUR_ATOL)
+    # Colour: within COLOUR_ATOL, but on a relief imposter a ray that crosses a texel boundary within
+    # float32 rounding may take the neighbouring texel's baked normal: IMPOSTER_COLOUR_FLIPS of the
+    # imposter pixels may differ more (the geometry, above, may not).
+    off = (np.abs(a.image - b.image) > COLOUR_ATOL).any(axis=-1) & same
+    imposter = same & (a.level == imposter_level) if imposter_level is not None else np.zeros_like(same)
+    assert not (off & ~imposter).any(), f"{(off & ~imposter).sum()} mesh pixels differ in colour"
+    assert off.sum() <= max(1, IMPOSTER_COLOUR_FLIPS * imposter.sum()), f"{off.sum()} imposter pixels differ in colour"
+    np.testing.assert_allclose(a.image[off], b.image[off], atol=IMPOSTER_COLOUR_ATOL)
 
 
 def check_case(pack, positions, camera, lod, *, yaw_deg=10.0, scale=1.0, samples=1, max_mismatch=0.0,
@@ -187,7 +200,7 @@ def check_case(pack, positions, camera, lod, *, yaw_deg=10.0, scale=1.0, samples
                               scale, moved(camera, off), lod)
         np.testing.assert_array_equal(sc.groups[0].level, want)
         out.append(r)
-    assert_same_image(out[0], out[1], max_mismatch=max_mismatch)
+    assert_same_image(out[0], out[1], max_mismatch=max_mismatch, imposter_level=len(pack.levels))
     return out[0]
 
 
@@ -231,13 +244,13 @@ def test_a_scene_scaled_by_a_thousandth_to_1e4_gives_the_same_image_and_levels(p
     base = build(packs["mast"], pos).render(cam, lod=LOD)
     big = dataclasses.replace(cam, position=cam.position * scale)
     r = check_case(packs["mast"], pos * scale, big, LOD, scale=scale)
-    assert_same_image(base, r, depth_scale=scale)
+    assert_same_image(base, r, depth_scale=scale, imposter_level=len(packs["mast"].levels))
 
 
 def test_instances_of_scales_from_a_hundredth_to_100_in_one_scene_each_get_their_level(packs):
     """Scales 1e-2 .. 1e2 side by side, each 8 of its own radii from the camera on rays fanning out:
-    they all look alike, so they all get the same level and about the same number of pixels (their
-    cards show different baked views: within 25 %).
+    they all look alike, so they all get the same level and about the number of pixels LOD0 covers
+    (their imposters show different baked views: within 15 % or 3 pixels).
     The scene spans 8e4 radii of its smallest instance: at FAR a few silhouette pixels of the small
     ones may flip (float32 in the shared chunk frame; <= 0.2 % of the pixels)."""
     scales = np.geomspace(1e-2, 1e2, 5)
@@ -251,7 +264,9 @@ def test_instances_of_scales_from_a_hundredth_to_100_in_one_scene_each_get_their
     levels = build(packs["mast"], pos, scale=scales, yaw_deg=13.0).select(cam, LOD)[0]
     assert len(set(levels.tolist())) == 1  # the same apparent size: the same level
     counts = np.array([(r.instance == i).sum() for i in range(5)])
-    assert counts.min() > 0 and counts.max() <= 1.25 * counts.min()
+    full = build(packs["mast"], pos, scale=scales, yaw_deg=13.0).render(cam, lod=LodSettings(mode="full"))
+    lod0 = np.array([(full.instance == i).sum() for i in range(5)])  # 24..28: seen from other azimuths
+    assert counts.min() > 0 and (np.abs(counts - lod0) <= np.maximum(3, 0.15 * lod0)).all()
 
 
 @pytest.mark.parametrize("extent", [1e2, 1e4, 1e6])
@@ -311,8 +326,8 @@ def test_distances_from_0_to_1e7_give_the_expected_level_and_hit(packs, distance
     level = sc.groups[0].level[0]
     if distance == 0.0:
         assert level == 0 and h.distance[0] == pytest.approx(1.0, abs=5e-3)  # the ball from inside
-    elif level == 3:  # the card through the imposter centre (object y = 2.5), facing the camera
-        assert h.distance[0] == pytest.approx(distance, rel=1e-6, abs=1e-3)
+    elif level == 3:  # the relief imposter: the ball's front as the nearest view's depth has it
+        assert h.distance[0] == pytest.approx(distance - 1.0, rel=1e-6, abs=0.02)
     else:  # the ball's front, radius 1 (LOD2 is a coarser ball: within its measured error)
         err = packs["mast"].levels[level].error_max
         assert h.distance[0] == pytest.approx(distance - 1.0, abs=err + 5e-3)

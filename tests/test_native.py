@@ -344,7 +344,8 @@ def test_a_million_instances_trace(tmp_path):
     h = sc.trace(np.array([[1500.0 + 0.1, -5.0, 0.5], [2999.0 * 3.0, -5.0, 0.5]]), np.tile([0.0, 1.0, 0.0], (2, 1)))
     assert h.instance[0] == 500 * side  # column 500, row 0
     assert h.instance[1] == -1
-    assert h.level[0] == 2 and h.distance[0] == pytest.approx(5.0, abs=1e-3)  # the card, through the centre
+    # The imposter's relief: the box's front face (y = -0.5) as its nearest view's depth has it.
+    assert h.level[0] == 2 and h.distance[0] == pytest.approx(4.5, abs=0.05)
 
 
 def test_without_the_compiled_tracer_the_runtime_says_so_once_and_uses_embreex(tmp_path):

@@ -42,7 +42,16 @@ def test_render_writes_the_frame_the_aovs_and_figures_that_add_up(scene_dir):
     assert cov.dtype == np.float32 and inst.dtype == np.int64 and depth.dtype == np.float32
     assert ((cov >= 0) & (cov <= 1)).all() and set(np.unique(cov * 4)) <= {0, 1, 2, 3, 4}
     assert (cov == 1).any() and (cov == 0).any()
-    assert (inst[cov == 0] == -1).all() and (inst[cov == 1] >= 0).all()
+    # The instance AOV is the pixel-centre ray's (an extra ray: the 4 samples sit elsewhere in the
+    # pixel, so at a silhouette they may all miss where the centre hits): the same ray traced again.
+    sf = load_scene_file(scene_dir / "scene.json")
+    sf.scene.update(sf.camera, sf.lod)
+    px = np.arange(48 * 32)
+    o, d = sf.camera.rays(np.full((px.size, 1, 2), 0.5), px)
+    again = sf.scene.trace(o, d)
+    np.testing.assert_array_equal(inst.reshape(-1), np.where(again.instance >= 0, again.instance, -1))
+    full = (cov == 0) | (cov == 1)  # ... and where all 4 samples agree, the centre mostly does too
+    assert ((cov[full] == 1) == (inst[full] >= 0)).mean() > 0.99
     assert inst.max() < 27
     # Terrain everywhere below the horizon: depth is finite there even where no instance is.
     assert np.isfinite(depth[inst >= 0]).all() and np.isfinite(depth[-1]).all()

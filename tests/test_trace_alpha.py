@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from packs import box_mesh, imposter_entry, make_pack
+from packs import box_mesh, imposter_entry, make_pack, plane_imposter
 
 from instlod.runtime.scene import Scene
 
@@ -27,8 +27,13 @@ def card_scene(tmp_path, alpha, offset=(0.0, 0.0, 0.0), name="card", tracer=None
     """Instance 0: an imposter (its card faces a camera on -y) at the origin; instance 1: a box at
     LOD0 behind it at y = 5.  +Z up."""
     box = box_mesh(BOX_LO, BOX_HI)
+    # The imposter of a flat sheet showing ``alpha`` toward -y (world), seen in views at elevations 0 and
+    # 45 degrees, azimuths 0, 45, ...: view 0 looks along +y, as the test rays do, and meets the sheet
+    # through the imposter centre exactly; every other view shows the same sheet foreshortened.
+    views = dict(elevations_deg=(0.0, 45.0), azimuths_deg=tuple(45.0 * k for k in range(8)))
+    a, depth = plane_imposter(alpha, (0.0, 0.5, 0.0), 0.9, **views)
     pack = make_pack(tmp_path / f"{name}.lodpack", [box], errors=[0.0],
-                     imposter=imposter_entry((0.0, 0.5, 0.0), 0.9, alpha))
+                     imposter=imposter_entry((0.0, 0.5, 0.0), 0.9, a, depth=depth, **views))
     sc = Scene(arrangement=tracer)
     off = np.asarray(offset)
     sc.add_group(pack, np.array([[0.0, 0.0, 0.0], [0.0, BEHIND, 0.0]]) + off)

@@ -135,6 +135,46 @@ def test_the_accuracy_frame_of_seed_0_is_render_s_coverage(boxes):
     assert abs(tr.coverage_bias(b.coverage, a.coverage)) < 0.05
 
 
+def test_group_coverage_splits_the_frame_s_coverage_by_group(boxes):
+    """Two groups of the same pack: each pixel's coverage is the sum of the groups', and each group's
+    is the fraction of the samples that hit one of its own instances."""
+    cam = Camera.look_at([-4.0, -4.0, 3.0], [4.0, 4.0, 0.0], width=40, height=30)
+    sc = Scene()
+    x, y = np.meshgrid(np.arange(4) * 2.5, np.arange(4) * 2.5)
+    pos = np.column_stack([x.ravel(), y.ravel(), np.zeros(16)])
+    sc.add_group(boxes, pos[:6], yaw_deg=20.0)
+    sc.add_group(boxes, pos[6:], yaw_deg=20.0)
+    sc.update(cam, LodSettings(imposter_px=0.0))
+    a = tr.accuracy_frame(sc, cam, samples=16, seed=0, record_hits=True)
+    assert a.group_coverage.shape == (2, 30, 40) and a.group_coverage.dtype == np.float32
+    np.testing.assert_allclose(a.group_coverage.sum(axis=0), a.coverage, atol=1e-6)
+    o, d = tr.sample_rays(cam, a.hit_samples, 16, 0)
+    first = (sc.trace(o, d).instance < 6).sum()  # instances 0..5 are the first group's
+    assert int(round(a.group_coverage[0].sum() * 16)) == first and first > 0
+    assert int(round(a.group_coverage[1].sum() * 16)) == len(o) - first > 0
+
+
+def test_per_group_metrics_and_the_bias_warning():
+    ref = np.zeros((1, 2, 8, 8), np.float32)
+    ref[0, 0, :4] = 1.0  # group 0: 32 pixels
+    ref[0, 1, 4:, :2] = 0.5  # group 1: 4 pixels' worth
+    got = ref.copy()
+    got[0, 1, 4:, 2] = 0.125  # group 1 gains 0.5 pixel (in one 4 x 4 block): bias and error 0.5 / 4
+    frames = {"coverage": got.sum(axis=1), "depth": np.zeros((1, 8, 8)), "group_coverage": got}
+    reference = {"coverage": ref.sum(axis=1), "depth": np.zeros((1, 8, 8)), "group_coverage": ref}
+    m = tr.accuracy_metrics(frames, reference)
+    assert m["coverage_bias"] == pytest.approx(0.5 / 36)
+    g0, g1 = m["groups"]
+    assert (g0["coverage_error"], g0["coverage_bias"], g0["reference_coverage_px"]) == (0.0, 0.0, 32.0)
+    assert g1["coverage_bias"] == pytest.approx(0.125) and g1["coverage_error"] == pytest.approx(0.125)
+    from instlod.harness.report import bias_warnings  # noqa: PLC0415
+
+    row = {"error_px": 1.0, "imposter_px": 16.0, "hysteresis": 0.1, **m}
+    assert bias_warnings([row], ["tower", "tree"]) == [
+        "1 px / 16 px, hysteresis 0.1: group tree: coverage bias +12.5% exceeds 3%"]
+    assert bias_warnings([dict(row, groups=[g0, dict(g1, coverage_bias=0.03)])], ["tower", "tree"]) == []
+
+
 def test_the_camera_path_dollies_forward_and_yaws():
     cam = Camera.look_at([0.0, 0.0, 5.0], [0.0, 100.0, 0.0], width=32, height=16)
     path = tr.camera_path(cam, frames=4, step=2.0, yaw_step_deg=1.0)
@@ -211,6 +251,9 @@ def test_bench_writes_the_table_the_rows_and_the_plot(scene_file, tmp_path):
     assert (out / "tradeoff.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (out / "tradeoff.md").read_text()
     assert "| error_px | imposter_px |" in md and "| floor |" in md
+    assert "Per group" in md and "| 1 | 16 | 0.1 | box | 25 |" in md  # one group: the boxes
+    for x in lods:
+        assert len(x["groups"]) == 1 and x["groups"][0]["coverage_bias"] == pytest.approx(x["coverage_bias"])
     assert "Targets" not in md  # the project's targets are for benchmarks/bench_tradeoff.py, not users
     meta = json.loads((out / "run.json").read_text())
     assert meta["samples"] == 16 and meta["accuracy_frames"] == [0, 2] and meta["width"] == 48

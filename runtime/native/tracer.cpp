@@ -130,6 +130,12 @@ struct Imposter {
   float center[3] = {0, 0, 0};
   float half = 1.0f, inv_half = 1.0f;
   std::vector<uint8_t> alpha;           // (V, T, T)
+  std::vector<float> depth;             // (V, T, T) along f from the centre plane; +inf where empty
+  std::vector<float> zmin, zmax;        // (V,) the finite depth range of each view (zmin > zmax: empty)
+  float thickness = 0.0f;               // the largest of ``thick`` (object units)
+  std::vector<float> thick;             // (V, T, T) how far behind its depth each texel is solid
+  std::vector<uint8_t> solid;           // (V, T, T) 255 where the texel and its 4 neighbours are opaque
+  bool relief = false;                  // depth given: the parallax-corrected (relief) intersection
 };
 
 // float(b) / 255 for every byte (float32, as runtime/materials.py divides): a table, not a division.
@@ -327,6 +333,126 @@ __attribute__((always_inline)) inline bool card_intersect(const Pack* p, float o
   return true;
 }
 
+// View k of the imposter as the surface it saw, seen from the ray's own direction (relief mapping):
+// view k's texel (i, j) stands for the surface point centre + h (x r + y u) + depth f; a ray meets it
+// where, inside that texel's column, its distance along f is within the texel's slab [depth, depth +
+// thick] (thick: see inl_pack_imposter).  The ray is walked texel by texel (a 2-D DDA over the tile)
+// through the depth range of the view, and the first texel it meets whose alpha the draw accepts is
+// the hit: silhouettes and depths right from directions the view was not baked at.  ``interior``:
+// only the view's opaque interior texels count.
+inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz, float dx, float dy, float dz,
+                        float tnear, float tfar, double draw, CardHit* out, bool interior) {
+  if (!(im.zmin[k] <= im.zmax[k])) return false;  // an empty view
+  const float* v = &im.views[3 * k];               // toward the view's camera: f = -v
+  const float* r = &im.right[3 * k];
+  const float* u = &im.up[3 * k];
+  const float qx = ox - im.center[0], qy = oy - im.center[1], qz = oz - im.center[2];
+  const float Z0 = -(qx * v[0] + qy * v[1] + qz * v[2]), dZ = -(dx * v[0] + dy * v[1] + dz * v[2]);
+  if (!(dZ > 0.0f)) return false;
+  const float T = static_cast<float>(im.tile), halfT = 0.5f * T;
+  // Tile coordinates (continuous: texel (i, j) spans [i, i + 1) x [j, j + 1)) along the ray.
+  const float c0 = ((qx * r[0] + qy * r[1] + qz * r[2]) * im.inv_half + 1.0f) * halfT;
+  const float dc = (dx * r[0] + dy * r[1] + dz * r[2]) * im.inv_half * halfT;
+  const float r0 = (1.0f - (qx * u[0] + qy * u[1] + qz * u[2]) * im.inv_half) * halfT;
+  const float dr = -(dx * u[0] + dy * u[1] + dz * u[2]) * im.inv_half * halfT;
+  float t0 = (im.zmin[k] - Z0) / dZ, t1 = (im.zmax[k] + im.thickness - Z0) / dZ;
+  if (t0 < tnear) t0 = tnear;
+  if (t1 > tfar) t1 = tfar;
+  // Clip to the tile in both tile axes.
+  const float lim[2][3] = {{c0, dc, T}, {r0, dr, T}};
+  for (int a = 0; a < 2; ++a) {
+    const float s0 = lim[a][0], ds = lim[a][1];
+    if (ds == 0.0f) {
+      if (!(s0 >= 0.0f && s0 < T)) return false;
+      continue;
+    }
+    float ta = (0.0f - s0) / ds, tb = (T - s0) / ds;
+    if (ta > tb) std::swap(ta, tb);
+    if (ta > t0) t0 = ta;
+    if (tb < t1) t1 = tb;
+  }
+  if (!(t0 < t1)) return false;
+  // DDA over the texels the ray crosses between t0 and t1.
+  float cc = c0 + dc * t0, rr = r0 + dr * t0;
+  int i = static_cast<int>(std::floor(cc)), j = static_cast<int>(std::floor(rr));
+  const int T_i = im.tile;
+  i = std::min(std::max(i, 0), T_i - 1);
+  j = std::min(std::max(j, 0), T_i - 1);
+  const int si = dc > 0.0f ? 1 : -1, sj = dr > 0.0f ? 1 : -1;
+  const float inf = std::numeric_limits<float>::infinity();
+  const float ddi = dc != 0.0f ? std::fabs(1.0f / dc) : inf, ddj = dr != 0.0f ? std::fabs(1.0f / dr) : inf;
+  float ti = dc != 0.0f ? t0 + ((dc > 0.0f ? (i + 1) - cc : cc - i) * ddi) : inf;
+  float tj = dr != 0.0f ? t0 + ((dr > 0.0f ? (j + 1) - rr : rr - j) * ddj) : inf;
+  float t_in = t0;
+  const size_t base = static_cast<size_t>(k) * T_i * T_i;
+  for (int steps = 0; steps < 4 * T_i + 4; ++steps) {
+    const float t_out = std::min(std::min(ti, tj), t1);
+    const size_t idx = base + static_cast<size_t>(j) * T_i + i;
+    const uint8_t ab = interior ? im.solid[idx] : im.alpha[idx];
+    if (ab) {
+      const float D = im.depth[idx];
+      const float zi = Z0 + dZ * t_in, zo = Z0 + dZ * t_out;
+      if (zo >= D && zi <= D + im.thick[idx]) {  // the ray is inside this texel's slab
+        float th = (D - Z0) / dZ;
+        if (th < t_in) th = t_in;
+        if (draw < static_cast<double>(BYTE_ALPHA.v[ab])) {
+          if (!(th > tnear && th < tfar)) return false;
+          const float x = (c0 + dc * th) / halfT - 1.0f, y = 1.0f - (r0 + dr * th) / halfT;
+          *out = CardHit{th, v[0], v[1], v[2], x, y, k};  // the normal faces the view's camera
+          return true;
+        }
+      }
+    }
+    if (t_out >= t1) return false;
+    t_in = t_out;
+    if (ti < tj) { i += si; ti += ddi; } else { j += sj; tj += ddj; }
+    if (i < 0 || i >= T_i || j < 0 || j >= T_i) return false;
+  }
+  return false;
+}
+
+
+// The two views nearest to direction w (unit): indices and cosines (k2 = k1 when there is one view).
+inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, int* k1, float* c1, int* k2,
+                              float* c2) {
+  *k1 = *k2 = 0;
+  *c1 = *c2 = -2.0f;
+  for (int k = 0; k < im.n_views; ++k) {
+    const float c = im.views[3 * k] * wx + im.views[3 * k + 1] * wy + im.views[3 * k + 2] * wz;
+    if (c > *c1) { *k2 = *k1; *c2 = *c1; *k1 = k; *c1 = c; }
+    else if (c > *c2) { *k2 = k; *c2 = c; }
+  }
+  if (*c2 < -1.5f) { *k2 = *k1; *c2 = *c1; }
+}
+
+// The relief imposter (docs/imposters.md, "Relief"): the ray against the view nearest to it, and where
+// that view has nothing, against the second nearest's opaque interior texels (an opaque texel whose 4
+// neighbours are opaque too: the inside of a solid surface, never a strut or a leaf's edge).  A solid
+// object seen between two views shows surfaces that one view saw at a grazing angle or not at all (a
+// roof from 25 degrees up, a truck's far side from above); the second view fills them, while thin
+// parts, whose coverage only the nearest view gets right, are taken from it alone.
+__attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float ox, float oy, float oz, float dx,
+                                                            float dy, float dz, float tnear, float tfar,
+                                                            uint64_t seed, int64_t instance, CardHit* out) {
+  const Imposter& im = p->imp;
+  const float dd = dx * dx + dy * dy + dz * dz;
+  if (!(dd > 0.0f)) return false;
+  const float il = 1.0f / std::sqrt(dd);
+  // One draw per ray and instance (the card's key): the ray is covered where its draw falls below the
+  // alpha of a texel it crosses, so it is covered with the largest alpha on its way, never more (draws
+  // per texel would cover a ray that crosses n texels of alpha a with 1 - (1 - a)^n).
+  const double draw = hash_uniform3(seed, static_cast<uint64_t>(instance), CARD_KEY);
+  int k1, k2;
+  float c1, c2;
+  two_nearest_views(im, -dx * il, -dy * il, -dz * il, &k1, &c1, &k2, &c2);
+  CardHit h1, h2;
+  const bool b1 = relief_view(im, k1, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h1, false);
+  const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true);
+  if (b2) { *out = h2; return true; }
+  if (b1) { *out = h1; return true; }
+  return false;
+}
+
 // ------------------------------------------------------------------------------------------------
 // The proxy: bounds, intersect, occluded
 // ------------------------------------------------------------------------------------------------
@@ -365,10 +491,14 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
       if (a->valid[i] == 0) continue;
       unsigned rid = RTCRayN_id(ray, N, i);
       CardHit c;
-      if (!card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
-                          RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
-                          RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c))
-        continue;
+      const bool found = p->imp.relief
+          ? relief_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                             RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
+                             RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c)
+          : card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                           RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
+                           RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c);
+      if (!found) continue;
       RTCRayN_tfar(ray, N, i) = c.t;
       RTCHitN_Ng_x(hit, N, i) = c.nx; RTCHitN_Ng_y(hit, N, i) = c.ny; RTCHitN_Ng_z(hit, N, i) = c.nz;
       RTCHitN_u(hit, N, i) = c.x; RTCHitN_v(hit, N, i) = c.y;
@@ -461,10 +591,14 @@ void proxy_occluded(const RTCOccludedFunctionNArguments* a) {
       if (a->valid[i] == 0) continue;
       CardHit c;
       unsigned rid = RTCRayN_id(ray, N, i);
-      if (card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
-                         RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
-                         RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c))
-        RTCRayN_tfar(ray, N, i) = -std::numeric_limits<float>::infinity();
+      const bool found = p->imp.relief
+          ? relief_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                             RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
+                             RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c)
+          : card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
+                           RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
+                           RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c);
+      if (found) RTCRayN_tfar(ray, N, i) = -std::numeric_limits<float>::infinity();
     }
     return;
   }
@@ -991,9 +1125,13 @@ INL_EXPORT int inl_pack_new(void* scene, int n_levels, int n_mats, const int* mo
 
 // The imposter of pack ``pack``: tile T, V views (unit vectors toward each view's camera, and each view's
 // right and up vectors, (V, 3) float32 each), centre (3,), half extent, texel alpha (V, T, T) uint8.
+// ``depth`` (V, T, T) float32 (+inf where alpha is 0) or nullptr: with it, the relief intersection
+// (relief_intersect), a texel's slab joined to a deeper 4-neighbour up to ``join_texels`` texels away
+// (``join_opaque_texels`` between two opaque texels); without, the flat card (card_intersect).
 INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, const float* views,
                                  const float* right, const float* up, const float* center, float half_extent,
-                                 const uint8_t* alpha) {
+                                 const uint8_t* alpha, const float* depth, float join_texels,
+                                 float join_opaque_texels) {
   Scene* s = static_cast<Scene*>(scene);
   if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
   if (tile <= 0 || n_views <= 0 || !(half_extent > 0.0f)) return fail("a degenerate imposter");
@@ -1016,7 +1154,56 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
   for (int k = 0; k < 3; ++k) im.center[k] = center[k];
   im.half = half_extent;
   im.inv_half = 1.0f / half_extent;
-  im.alpha.assign(alpha, alpha + static_cast<size_t>(n_views) * tile * tile);
+  const size_t per = static_cast<size_t>(tile) * tile;
+  im.alpha.assign(alpha, alpha + n_views * per);
+  im.relief = depth != nullptr;
+  im.zmin.assign(n_views, std::numeric_limits<float>::infinity());
+  im.zmax.assign(n_views, -std::numeric_limits<float>::infinity());
+  if (depth) {
+    im.depth.assign(depth, depth + n_views * per);
+    for (int k = 0; k < n_views; ++k)
+      for (size_t q = 0; q < per; ++q) {
+        const size_t idx = k * per + q;
+        if (!im.alpha[idx]) continue;
+        const float z = im.depth[idx];
+        if (!std::isfinite(z)) { im.alpha[idx] = 0; continue; }  // no depth: nothing to stand for
+        im.zmin[k] = std::min(im.zmin[k], z);
+        im.zmax[k] = std::max(im.zmax[k], z);
+      }
+    // Each texel's slab: as deep as its own width where nothing continues it (a strut of alpha a is a
+    // fraction a of a texel wide), and down to its deeper 4-neighbours where the surface goes on (no
+    // gaps between the texels of a sloped surface), but not across a step of more than join_texels
+    // (join_opaque_texels between two opaque texels): a strut in front of another is not joined to it.
+    const float texel = 2.0f * half_extent / static_cast<float>(tile);
+    const float cap = join_texels * texel, cap_full = join_opaque_texels * texel;
+    im.thick.assign(n_views * per, 0.0f);
+    im.solid.assign(n_views * per, 0);
+    im.thickness = 0.0f;
+    for (int k = 0; k < n_views; ++k)
+      for (int j = 0; j < tile; ++j)
+        for (int i = 0; i < tile; ++i) {
+          const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
+          if (!im.alpha[idx]) continue;
+          const float D = im.depth[idx];
+          float t = texel * BYTE_ALPHA.v[im.alpha[idx]];  // a strut: as deep as it is wide
+          const int ni[4] = {i - 1, i + 1, i, i}, nj[4] = {j, j, j - 1, j + 1};
+          for (int m = 0; m < 4; ++m) {
+            if (ni[m] < 0 || ni[m] >= tile || nj[m] < 0 || nj[m] >= tile) continue;
+            const size_t n = k * per + static_cast<size_t>(nj[m]) * tile + ni[m];
+            if (!im.alpha[n]) continue;
+            const float dd = im.depth[n] - D;
+            const float c = (im.alpha[idx] == 255 && im.alpha[n] == 255) ? cap_full : cap;
+            if (dd > t && dd <= c) t = dd;
+          }
+          im.thick[idx] = t;
+          im.thickness = std::max(im.thickness, t);
+          bool all = im.alpha[idx] == 255;
+          for (int m = 0; m < 4 && all; ++m)
+            all = ni[m] >= 0 && ni[m] < tile && nj[m] >= 0 && nj[m] < tile &&
+                  im.alpha[k * per + static_cast<size_t>(nj[m]) * tile + ni[m]] == 255;
+          im.solid[idx] = all ? 255 : 0;
+        }
+  }
   p->has_imp = true;
   return 0;
 }
