@@ -166,8 +166,10 @@ MUTANTS = [
       "overlapping groups"),
     M("P12", "pack", PACK, 'need(type(e.get("index")) is int and e["index"] == i',
       'need(type(e.get("index")) is int and e["index"] >= i', "a level with a wrong index"),
-    M("P13", "pack", PACK, "tex.shape[2] != 4 or tex.shape[0] < 1 or tex.shape[1] < 1:",
-      "tex.shape[2] != 4:", "empty textures accepted (the bug fixed in this branch)"),
+    # Texture shapes are checked when the pack is opened, from the blob table (the arrays read later
+    # have exactly those shapes, so the same check on first use can no longer fail): the bug there.
+    M("P13", "pack", PACK, 't["shape"][2] == 4\n                 and t["shape"][0] >= 1 and t["shape"][1] >= 1,',
+      't["shape"][2] == 4,', "empty textures accepted (the bug fixed in this branch)"),
     M("P14", "pack", PACK, "                if not np.isfinite(a).all():  # texture lookups index with them\n",
       "                if False:\n", "non-finite UVs accepted (the bug fixed in this branch)"),
     M("P15", "pack", PACK, 'if hashlib.sha256(data).hexdigest() != meta["sha256"]:', "if False:",
@@ -319,14 +321,18 @@ MUTANTS = [
     M("K22", "cache", CACHE, 'TOOLCHAIN = ("numpy", "pymeshlab", "trimesh",', 'TOOLCHAIN = ("numpy", "trimesh",',
       "pymeshlab's version left out"),
     M("K23", "cache", CACHE, "    return sorted(out.items())\n", "    return list(out.items())\n", "files not sorted"),
-    M("K24", "cache", CACHE, "        for chunk in iter(lambda: f.read(1 << 20), b\"\"):\n            h.update(chunk)\n",
-      "        h.update(f.read(1 << 20))\n", "only the first MiB of a file hashed"),
+    # The key's files are hashed by sources.hash_file now (cache.file_sha256 only hashes packs: K28).
+    M("K24", "cache", SRC, "            h.update(chunk)\n            left -= len(chunk)\n",
+      "            h.update(chunk)\n            left = 0\n",
+      "only the first MiB of a file hashed"),
     M("K25", "cache", CACHE, 'if file_sha256(pack) != ident.get("sha256"):', "if False:",
       "hit test: a new file of the same size is a hit"),
     M("K26", "cache", CACHE, 'return False, f"pack does not open ({err})", rec', 'return True, "", rec',
       "hit test: a pack the reader refuses is a hit"),
     M("K27", "cache", CACHE, 'if st.st_size != ident.get("size"):', 'if st.st_size < ident.get("size"):',
       "hit test: a grown pack is a hit"),
+    M("K28", "cache", CACHE, "        for chunk in iter(lambda: f.read(1 << 20), b\"\"):\n            h.update(chunk)\n",
+      "        h.update(f.read(1 << 20))\n", "hit test: a copied pack compared by its first MiB only"),
     *[M(f"K{31 + i}", "cache", PIPE, '        d["ratios"] = None if self.ratios is None else list(self.ratios)\n        return d',
         f'        d["ratios"] = None if self.ratios is None else list(self.ratios)\n        d.pop("{name}")\n        return d',
         f"setting {name} left out")

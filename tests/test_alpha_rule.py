@@ -8,7 +8,8 @@
   fraction over many seeds within a binomial tolerance computed here.
 
 The run-time tests go through the public API only (``Scene``, ``Scene.trace``, ``Hits``,
-``Scene.render``), so they test whichever tracer runs behind it."""
+``Scene.render``) and run on each tracer in turn (the ``tracer`` fixture: the compiled one, which
+applies the rule in its own code, and embreex, whose peeled traversal applies ``materials.py``'s)."""
 from __future__ import annotations
 
 import math
@@ -192,10 +193,10 @@ def quad_pack(tmp_path, name, mode, *, cutoff=0.5, factor_alpha=1.0, texture=Non
                      textures=None if texture is None else {"textures/0": texture})
 
 
-def scene_with(tmp_path, *quads, wall=True):
+def scene_with(tracer, tmp_path, *quads, wall=True):
     """A wall (group 0, instance 0) at y = 3 behind quads (one group each, instances from 1 on, at
-    the given world y)."""
-    sc = Scene()
+    the given world y), traced by ``tracer`` (the ``tracer`` fixture: the compiled tracer and embreex)."""
+    sc = Scene(arrangement=tracer)
     if wall:
         sc.add_group(make_pack(tmp_path / "wall.lodpack", [box_mesh((-20, 0, -0.1), (20, 10, 0.1))], errors=[0.0]),
                      [[0.0, WALL_Y, 0.0]])
@@ -223,11 +224,11 @@ def texel_centres(w, h):
     (0.2, [[50, 51, 52, 255], [255, 0, 51, 50]]),
     (1.0, [[254, 255, 0, 255], [255, 254, 255, 128]]),
 ])
-def test_mask_keeps_texels_at_or_above_the_cutoff_when_traced(tmp_path, cutoff, rows):
+def test_mask_keeps_texels_at_or_above_the_cutoff_when_traced(tmp_path, tracer, cutoff, rows):
     alpha = np.array(rows, np.uint8)
     tex = np.full(alpha.shape + (4,), 255, np.uint8)
     tex[..., 3] = alpha
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "leaf", "MASK", cutoff=cutoff, texture=tex), 0.0))
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "leaf", "MASK", cutoff=cutoff, texture=tex), 0.0))
     h = sc.trace(*rays_through(texel_centres(4, 2)))
     want_quad = (alpha.astype(F32) / F32(255) >= F32(cutoff)).ravel()
     assert want_quad.any() and not want_quad.all()
@@ -236,7 +237,7 @@ def test_mask_keeps_texels_at_or_above_the_cutoff_when_traced(tmp_path, cutoff, 
 
 
 @pytest.mark.parametrize("shift", [1.0, -1.0, 7.0])
-def test_textures_repeat_outside_the_unit_square(tmp_path, shift):
+def test_textures_repeat_outside_the_unit_square(tmp_path, tracer, shift):
     """UVs shifted by whole numbers look up the same texels (repeat wrapping)."""
     alpha = np.array([[0, 255, 0, 255], [255, 255, 0, 0]], np.uint8)
     tex = np.full(alpha.shape + (4,), 255, np.uint8)
@@ -245,7 +246,7 @@ def test_textures_repeat_outside_the_unit_square(tmp_path, shift):
              "double_sided": True, "base_color_texture": "textures/0"}]
     pack = make_pack(tmp_path / "wrap.lodpack", [(QUAD, QUAD_TRIS, QUAD_UV + np.float32(shift))], errors=[0.0],
                      materials=mats, textures={"textures/0": tex})
-    h = scene_with(tmp_path, (pack, 0.0)).trace(*rays_through(texel_centres(4, 2)))
+    h = scene_with(tracer, tmp_path, (pack, 0.0)).trace(*rays_through(texel_centres(4, 2)))
     assert h.instance.tolist() == np.where(alpha.ravel() > 0, 1, 0).tolist()
     np.testing.assert_allclose(h.uv[h.instance == 1] - shift, texel_uvs(4, 2)[alpha.ravel() > 0], atol=1e-5)
 
@@ -255,7 +256,7 @@ def texel_uvs(w, h):
     return np.column_stack([(i + 0.5) / w, 1.0 - (j + 0.5) / h])
 
 
-def test_each_triangle_uses_its_own_materials_mode_and_cutoff(tmp_path):
+def test_each_triangle_uses_its_own_materials_mode_and_cutoff(tmp_path, tracer):
     """Triangle 0 (below the diagonal) MASK with cutoff 0.2, triangle 1 MASK with cutoff 1.0, over one
     texture of alpha 51 (exactly 0.2): triangle 0 keeps it, triangle 1 cuts it out."""
     tex = np.full((2, 2, 4), 255, np.uint8)
@@ -270,46 +271,47 @@ def test_each_triangle_uses_its_own_materials_mode_and_cutoff(tmp_path):
     m = {k: v for k, v in p.manifest.items() if k not in ("format", "version", "blobs")}
     m["levels"][0]["groups"] = [{"material": 0, "first": 0, "count": 1}, {"material": 1, "first": 1, "count": 1}]
     write_pack(path, m, {name: np.array(p.blob(name)) for name in p.manifest["blobs"]})
-    sc = scene_with(tmp_path, (load_pack(path), 0.0))
+    sc = scene_with(tracer, tmp_path, (load_pack(path), 0.0))
     h = sc.trace(*rays_through([[0.5, 0.4], [-0.5, 1.6], [0.9, 0.1], [-0.9, 1.9]]))
     assert h.instance.tolist() == [1, 0, 1, 0]
     assert h.triangle[[0, 2]].tolist() == [0, 0]
 
 
-def test_mask_multiplies_the_factor_alpha_into_the_texel_alpha(tmp_path):
+def test_mask_multiplies_the_factor_alpha_into_the_texel_alpha(tmp_path, tracer):
     alpha = np.array([[101, 102, 103, 255]], np.uint8)  # x 0.5: 0.198, 0.2, 0.202, 0.5
     tex = np.full((1, 4, 4), 255, np.uint8)
     tex[..., 3] = alpha
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "half", "MASK", cutoff=0.2, factor_alpha=0.5, texture=tex), 0.0))
+    half = quad_pack(tmp_path, "half", "MASK", cutoff=0.2, factor_alpha=0.5, texture=tex)
+    sc = scene_with(tracer, tmp_path, (half, 0.0))
     h = sc.trace(*rays_through(texel_centres(4, 1)))
     assert h.instance.tolist() == [0, 1, 1, 1]
 
 
 @pytest.mark.parametrize("factor, kept", [(0.2, True), (float(np.nextafter(F32(0.2), F32(0.0))), False), (1.0, True)])
-def test_mask_on_an_untextured_material_compares_its_factor_alpha(tmp_path, factor, kept):
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "flat", "MASK", cutoff=0.2, factor_alpha=factor), 0.0))
+def test_mask_on_an_untextured_material_compares_its_factor_alpha(tmp_path, tracer, factor, kept):
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "flat", "MASK", cutoff=0.2, factor_alpha=factor), 0.0))
     h = sc.trace(*rays_through([[0.0, 1.0], [0.5, 0.3]]))
     assert h.instance.tolist() == ([1, 1] if kept else [0, 0])
 
 
-def test_opaque_ignores_alpha_and_blend_alpha_zero_or_one_is_absolute(tmp_path):
+def test_opaque_ignores_alpha_and_blend_alpha_zero_or_one_is_absolute(tmp_path, tracer):
     tex = np.zeros((2, 2, 4), np.uint8)  # alpha 0 everywhere
     pts = texel_centres(2, 2)
     n = len(pts)
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "o", "OPAQUE", factor_alpha=0.0, texture=tex), 0.0))
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "o", "OPAQUE", factor_alpha=0.0, texture=tex), 0.0))
     assert sc.trace(*rays_through(pts)).instance.tolist() == [1] * n
     seeds = np.arange(400)
     many = np.repeat(pts, 100, axis=0)
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "b0", "BLEND", factor_alpha=0.0), 0.0))
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "b0", "BLEND", factor_alpha=0.0), 0.0))
     assert (sc.trace(*rays_through(many), seeds=seeds).instance == 0).all()
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "b1", "BLEND", factor_alpha=1.0), 0.0))
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "b1", "BLEND", factor_alpha=1.0), 0.0))
     assert (sc.trace(*rays_through(many), seeds=seeds).instance == 1).all()
 
 
 @pytest.mark.parametrize("alpha", [0.1, 0.5, 0.9])
-def test_blend_mesh_coverage_over_many_seeds_is_its_alpha(tmp_path, alpha):
+def test_blend_mesh_coverage_over_many_seeds_is_its_alpha(tmp_path, tracer, alpha):
     n = 4000
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "glass", "BLEND", factor_alpha=alpha), 0.0))
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "glass", "BLEND", factor_alpha=alpha), 0.0))
     h = sc.trace(*rays_through(np.tile([[0.3, 0.5]], (n, 1))), seeds=np.arange(n))
     on_quad = (h.instance == 1).mean()
     assert abs(on_quad - F32(alpha)) <= binomial_tolerance(alpha, n)
@@ -317,23 +319,23 @@ def test_blend_mesh_coverage_over_many_seeds_is_its_alpha(tmp_path, alpha):
     np.testing.assert_allclose(h.distance[h.instance == 0], 20.0 + WALL_Y - 0.1, atol=1e-4)
 
 
-def test_blend_texture_alpha_times_factor_sets_the_coverage(tmp_path):
+def test_blend_texture_alpha_times_factor_sets_the_coverage(tmp_path, tracer):
     tex = np.full((1, 2, 4), 255, np.uint8)
     tex[0, :, 3] = [64, 204]  # left 0.251, right 0.8; x 0.75 factor
     n = 4000
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "tint", "BLEND", factor_alpha=0.75, texture=tex), 0.0))
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "tint", "BLEND", factor_alpha=0.75, texture=tex), 0.0))
     for x, a in ((-0.5, 64 / 255 * 0.75), (0.5, 204 / 255 * 0.75)):
         h = sc.trace(*rays_through(np.tile([[x, 1.0]], (n, 1))), seeds=np.arange(n))
         assert abs((h.instance == 1).mean() - a) <= binomial_tolerance(a, n)
 
 
-def test_blend_decisions_are_the_hash_of_seed_global_instance_and_triangle(tmp_path):
+def test_blend_decisions_are_the_hash_of_seed_global_instance_and_triangle(tmp_path, tracer):
     """Two BLEND quads one behind the other (global instances 1 and 2, after the wall), many seeds:
     each ray stops on the first quad whose hash is below alpha, else on the wall; the layers decide
     independently (coverage a, (1 - a) a, (1 - a)^2)."""
     a = 0.4
     glass = quad_pack(tmp_path, "glass", "BLEND", factor_alpha=a)
-    sc = scene_with(tmp_path, (glass, 0.0), (glass, 1.0))
+    sc = scene_with(tracer, tmp_path, (glass, 0.0), (glass, 1.0))
     n = 6000
     seeds = np.arange(n, dtype=np.uint64) * np.uint64(7919) + np.uint64(11)
     pts = np.where((np.arange(n) % 2 == 0)[:, None], [0.5, 0.4], [-0.5, 1.6])  # triangle 0, triangle 1
@@ -348,17 +350,17 @@ def test_blend_decisions_are_the_hash_of_seed_global_instance_and_triangle(tmp_p
         assert abs((h.instance == inst).mean() - p) <= binomial_tolerance(p, n)
 
 
-def test_default_seeds_are_the_ray_index(tmp_path):
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "glass", "BLEND", factor_alpha=0.5), 0.0))
+def test_default_seeds_are_the_ray_index(tmp_path, tracer):
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "glass", "BLEND", factor_alpha=0.5), 0.0))
     o, d = rays_through(np.tile([[0.3, 0.5]], (500, 1)))
     np.testing.assert_array_equal(sc.trace(o, d).instance, sc.trace(o, d, seeds=np.arange(500)).instance)
     assert (sc.trace(o, d, seeds=np.full(500, 3)).instance == sc.trace(o[:1], d[:1], seeds=[3]).instance[0]).all()
 
 
-def test_rendered_blend_coverage_is_its_alpha(tmp_path):
+def test_rendered_blend_coverage_is_its_alpha(tmp_path, tracer):
     """A BLEND quad filling a 16 x 16 view, 16 samples a pixel: the frame's mean coverage is alpha."""
     a = 0.3
-    sc = scene_with(tmp_path, (quad_pack(tmp_path, "glass", "BLEND", factor_alpha=a), 0.0), wall=False)
+    sc = scene_with(tracer, tmp_path, (quad_pack(tmp_path, "glass", "BLEND", factor_alpha=a), 0.0), wall=False)
     cam = Camera.look_at([0.0, -4.0, 1.0], [0.0, 0.0, 1.0], width=16, height=16, fov_y_deg=20.0)
     r = sc.render(cam, lod=LodSettings(mode="full"), samples=16)
     n = 16 * 16 * 16
@@ -366,7 +368,7 @@ def test_rendered_blend_coverage_is_its_alpha(tmp_path):
     assert (r.coverage > 0).mean() > 0.9 and (r.coverage < 1).mean() > 0.9
 
 
-def test_an_imposter_card_shows_its_texels_the_right_way_round(tmp_path):
+def test_an_imposter_card_shows_its_texels_the_right_way_round(tmp_path, tracer):
     """Views opaque in an L in their top-left corner (as each view's camera sees it: column 0 on the
     left, row 0 at the top): traced from a camera in front of the card, the L is on the rays' left and
     up, the texel inside the L's box but outside the L lets rays through to the wall, and so do the
@@ -378,7 +380,7 @@ def test_an_imposter_card_shows_its_texels_the_right_way_round(tmp_path):
     # The mesh holds what the views show (as every baked imposter's does): cards are tested inside it.
     pack = make_pack(tmp_path / "corner.lodpack", [box_mesh((-0.9, -0.4, -0.9), (0.9, 1.4, 0.9))], errors=[0.0],
                      imposter=imposter_entry((0.0, 0.5, 0.0), 0.9, alpha))
-    sc = scene_with(tmp_path, (pack, 0.0))
+    sc = scene_with(tracer, tmp_path, (pack, 0.0))
     cam = Camera.look_at([0.0, -20.0, 0.5], [0.0, 0.0, 0.5], width=16, height=16)
     sc.update(cam, LodSettings(mode="full"))
     sc.set_levels([np.array([0], np.int16), np.array([1], np.int16)])  # the wall at LOD0, the card

@@ -317,3 +317,37 @@ def test_a_hit_needs_the_same_key_and_the_pack_the_record_describes(tmp_path):
     assert cache.check_hit(out, "a.lodpack", k)[:2] == (False, "pack is missing")
     shutil.rmtree(out / cache.CACHE_DIR)
     assert cache.check_hit(out, "a.lodpack", k)[:2] == (False, "not baked before")
+
+
+def test_a_copied_pack_changed_past_its_first_mebibyte_is_a_miss(tmp_path):
+    """A new file (a restored or copied folder) is compared with the record by its whole content: a
+    2 MiB pack whose last byte differs, at the same size, is a miss; the same bytes are a hit."""
+    import os  # noqa: PLC0415
+
+    import numpy as np  # noqa: PLC0415
+
+    from packs import make_pack  # noqa: PLC0415
+
+    src = obj_asset(tmp_path / "src")
+    out = tmp_path / "out"
+    out.mkdir()
+    pack = out / "a.lodpack"
+    quad = (np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32), np.array([[0, 1, 2], [0, 2, 3]]),
+            np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32))
+    mats = [{"name": "m", "base_color_factor": [1, 1, 1, 1], "alpha_mode": "OPAQUE", "alpha_cutoff": 0.5,
+             "double_sided": False, "base_color_texture": "textures/0"}]
+    tex = np.random.default_rng(5).integers(0, 256, (512, 1024, 4), dtype=np.uint8)  # 2 MiB, stored raw
+    make_pack(pack, [quad], errors=[0.0], materials=mats, textures={"textures/0": tex})
+    data = pack.read_bytes()
+    assert len(data) > 2 << 20
+    assert cache.file_sha256(pack) == hashlib.sha256(data).hexdigest()
+    k = key(src)
+    cache.write_record(out, "a.lodpack", k, cache.pack_identity(os.stat(pack), cache.file_sha256(pack)),
+                       source=src.name, levels=[])
+    assert cache.check_hit(out, "a.lodpack", k)[:2] == (True, "")
+    for changed, want in ((data[:-1] + bytes([data[-1] ^ 0xFF]), (False, "pack changed since it was baked")),
+                          (data, (True, ""))):
+        pack.unlink()
+        pack.write_bytes(changed)
+        os.utime(pack, ns=(1, 1))
+        assert cache.check_hit(out, "a.lodpack", k)[:2] == want
