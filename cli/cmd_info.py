@@ -26,13 +26,14 @@ def command(pack: str, limits, as_json: bool):
     click.echo(f"bounds: centre ({', '.join(f'{x:.4g}' for x in b['center'])}), radius {b['radius']:.4g}; "
                f"up {info['up_axis']}; {len(info['materials'])} materials")
     click.echo(f"{'level':>5} {'triangles':>10} {'vertices':>10} {'error_max':>11} {'error_rms':>11} "
-               f"{'max/radius':>10} {'area':>6} {'tris (asked)':>14}  uvs")
+               f"{'max/radius':>10} {'cover/radius':>12} {'area':>6} {'tris (asked)':>14}  uvs")
     partial = info["partial"]
     held = None if partial is None else set(partial["levels_held"])
     for lv in info["levels"]:
         asked = "(-)" if lv["ratio"] is None else f"({lv['ratio']:.0%})"
         click.echo(f"{lv['index']:>5} {lv['triangles']:>10} {lv['vertices']:>10} {lv['error_max']:>11.4g} "
-                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['area_ratio']:>6.1%} "
+                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['coverage_loss_rel']:>12.2%} "
+                   f"{lv['area_ratio']:>6.1%} "
                    f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}"
                    + ("" if held is None or lv["index"] in held else "  (not held)"))
     imp = info["imposter"]

@@ -321,6 +321,18 @@ class PackLevels:
         return int(self.errors.size)
 
 
+def traceable_box(pack, levels: PackLevels) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) float64, object units: a box every level of ``pack`` and its imposter lie in.
+    LOD0's box grown by the largest measured level error (every level's vertices lie inside), and
+    for a pack with an imposter two of its texels more (a baked view's partly covered edge texels and
+    its depth, the nearest of a texel's samples, may lie that far out).  The proxies of the compiled
+    tracer and the scene's box (which far rays are clipped to) are this box."""
+    grow = float(levels.geometric.max()) + 1e-6 * max(float(pack.radius), 1e-12)
+    if levels.has_imposter:
+        grow += 2.0 * (2.0 * float(pack.imposter.half_extent) / int(pack.imposter.tile))
+    return (np.asarray(pack.bbox_min, dtype=np.float64) - grow, np.asarray(pack.bbox_max, dtype=np.float64) + grow)
+
+
 def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParams,
                   settings: LodSettings, current: np.ndarray | None = None) -> np.ndarray:
     """Choose each instance's level (vectorised; the module docstring gives the rules).

@@ -28,6 +28,7 @@ import numpy as np
 
 from instlod.runtime.errors import InstlodError
 from instlod.runtime.hits import RawHits
+from instlod.runtime.lod import traceable_box
 from instlod.runtime.materials import ALPHA_CODES, pack_look
 
 #: Where ``setup.py`` puts the compiled library: ``instlod/runtime/_native<EXT_SUFFIX>``.
@@ -519,15 +520,9 @@ class NativeArrangement:
             key = id(g.pack)
             if key not in self._pids:
                 p = g.pack
-                grow = float(g.levels.geometric.max()) + 1e-6 * max(p.radius, 1e-12)
-                lo = np.asarray(p.bbox_min, dtype=np.float64) - grow
-                hi = np.asarray(p.bbox_max, dtype=np.float64) + grow
                 # Cards too are tested only for rays that enter this box: a ray that misses the box
-                # cannot hit the object the imposter stands for (docs/runtime.md).  Two texels more:
-                # a baked view's partly covered edge texels.
-                if g.levels.has_imposter:
-                    texel = 2.0 * p.imposter.half_extent / p.imposter.tile
-                    lo, hi = lo - 2.0 * texel, hi + 2.0 * texel
+                # cannot hit the object the imposter stands for (docs/runtime.md).
+                lo, hi = traceable_box(p, g.levels)
                 size = np.abs(hi - lo).max() + np.abs(lo).max() + np.abs(hi).max()
                 lo = lo - 8 * _F32_EPS * size
                 hi = hi + 8 * _F32_EPS * size

@@ -592,7 +592,9 @@ class Pack:
         the command prints (``instlod info``, ``bake`` and batch ``--json``; ``docs/cli.md``).
 
         Keys: ``index``, ``triangles``, ``vertices``, ``error_max``, ``error_rms`` (object units),
-        ``error_max_rel`` (error_max / bounding-sphere radius), ``area_ratio`` (surface area / LOD0's),
+        ``error_max_rel`` (error_max / bounding-sphere radius), ``coverage_loss`` (object units: the
+        side of the square of on-screen area it loses or adds in its worst imposter view, 0 where not
+        recorded) and ``coverage_loss_rel`` (/ radius), ``area_ratio`` (surface area / LOD0's),
         ``uv_source``, ``ratio`` (the requested fraction of LOD0's triangles; None where nothing was
         requested, e.g. the convex-hull level) and ``ratio_achieved`` (triangles / LOD0's triangles).
         """
@@ -603,6 +605,8 @@ class Pack:
             out.append({"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
                         "error_max": lv.error_max, "error_rms": lv.error_rms,
                         "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
+                        "coverage_loss": lv.coverage_loss,
+                        "coverage_loss_rel": lv.coverage_loss / self.radius if self.radius > 0 else 0.0,
                         "area_ratio": lv.area_ratio, "uv_source": lv.uv_source,
                         "ratio": float(ratio) if _finite(ratio) else None,
                         "ratio_achieved": lv.triangles / n0 if n0 > 0 else 0.0})

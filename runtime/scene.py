@@ -20,7 +20,7 @@ from instlod.runtime.arrangement import CARD_REACH, Arrangement, PeeledArrangeme
 from instlod.runtime.embree import default_threads
 from instlod.runtime.errors import PlanMissWarning
 from instlod.runtime.lod import (LodSettings, PackLevels, apply_rotations, check_rotations, frustum_visible,
-                                 held_level_map, select_levels, up_rotation, up_vector, yaw_matrices)
+                                 held_level_map, select_levels, traceable_box, up_rotation, up_vector, yaw_matrices)
 from instlod.runtime.pack import Pack, held_text
 from instlod.runtime.render import render
 from instlod.runtime.trace import occluded, trace
@@ -272,9 +272,7 @@ class Scene:
             g.centres = np.ascontiguousarray(centres.T.astype(np.float32))
             g.radius_world = g.pack.radius * (g.scale if np.ndim(g.scale) == 0 else g.scale)
             # LOD0 box grown by the largest measured level error: every level's vertices lie inside.
-            grow = float(g.levels.geometric.max()) + 1e-6 * max(g.pack.radius, 1e-12)
-            b_lo = g.pack.bbox_min - grow
-            b_hi = g.pack.bbox_max + grow
+            b_lo, b_hi = traceable_box(g.pack, g.levels)
             bc, bh = (b_lo + b_hi) / 2.0, (b_hi - b_lo) / 2.0
             cw = rel + s[:, None] * apply_rotations(rot, bc)
             hw = s[:, None] * apply_rotations(np.abs(rot), bh)

@@ -135,6 +135,15 @@ struct Imposter {
   float thickness = 0.0f;               // the largest of ``thick`` (object units)
   std::vector<float> thick;             // (V, T, T) how far behind its depth each texel is solid
   std::vector<uint8_t> solid;           // (V, T, T) 255 where the texel and its 4 neighbours are opaque
+  // (V, T, T) the plane of a solid texel's surface: depth at the texel centre and its slopes (object
+  // units per texel along columns and rows); plane_ok 0 where the neighbours do not continue it (a
+  // step in depth): that texel is a slab.
+  std::vector<float> plane_z, plane_gi, plane_gj;
+  std::vector<uint8_t> plane_ok;
+  float texel = 0.0f;                   // a texel's width (object units)
+  float plane_reach = 0.0f;             // how far a plane stands in front of / behind its texel's depth
+  std::vector<int> opposite;            // (V,) the view facing view k from the other side (same elevation)
+  float top_sin = 1.0f;                 // sin of the highest view elevation
   bool relief = false;                  // depth given: the parallax-corrected (relief) intersection
 };
 
@@ -355,7 +364,8 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
   const float dc = (dx * r[0] + dy * r[1] + dz * r[2]) * im.inv_half * halfT;
   const float r0 = (1.0f - (qx * u[0] + qy * u[1] + qz * u[2]) * im.inv_half) * halfT;
   const float dr = -(dx * u[0] + dy * u[1] + dz * u[2]) * im.inv_half * halfT;
-  float t0 = (im.zmin[k] - Z0) / dZ, t1 = (im.zmax[k] + im.thickness - Z0) / dZ;
+  float t0 = (im.zmin[k] - im.plane_reach - Z0) / dZ;
+  float t1 = (im.zmax[k] + std::max(im.thickness, im.plane_reach + im.texel) - Z0) / dZ;
   if (t0 < tnear) t0 = tnear;
   if (t1 > tfar) t1 = tfar;
   // Clip to the tile in both tile axes.
@@ -389,14 +399,37 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
     const float t_out = std::min(std::min(ti, tj), t1);
     const size_t idx = base + static_cast<size_t>(j) * T_i + i;
     const uint8_t ab = interior ? im.solid[idx] : im.alpha[idx];
-    if (ab) {
+    if (ab && im.plane_ok[idx]) {
+      // A solid texel whose neighbours continue its surface: the ray against the surface's plane
+      // inside the texel's column (covered from the plane to its slab's depth behind it, at least a
+      // texel: the solid's inside; no gaps between the planes of a curved surface).
+      // A box around the plane (a slab) would stand out of the surface by up to half the texel's
+      // depth range, and seen from another direction that is the silhouette grown by it.
+      const float ci = c0 + dc * t_in - (static_cast<float>(i) + 0.5f);
+      const float ri = r0 + dr * t_in - (static_cast<float>(j) + 0.5f);
+      const float co = c0 + dc * t_out - (static_cast<float>(i) + 0.5f);
+      const float ro = r0 + dr * t_out - (static_cast<float>(j) + 0.5f);
+      const float pz = im.plane_z[idx], gi = im.plane_gi[idx], gj = im.plane_gj[idx];
+      const float f_in = Z0 + dZ * t_in - (pz + gi * ci + gj * ri);
+      const float f_out = Z0 + dZ * t_out - (pz + gi * co + gj * ro);
+      if (f_out >= 0.0f && f_in <= std::max(im.texel, im.thick[idx])) {
+        float th = t_in;
+        if (f_in < 0.0f) th = t_in + (t_out - t_in) * (-f_in / (f_out - f_in));
+        if (th > t_out) th = t_out;
+        if (!(th >= tnear && th < tfar)) return false;
+        const float x = (c0 + dc * th) / halfT - 1.0f, y = 1.0f - (r0 + dr * th) / halfT;
+        *out = CardHit{th, v[0], v[1], v[2], x, y, k};
+        return true;
+      }
+    } else if (ab) {
       const float D = im.depth[idx];
       const float zi = Z0 + dZ * t_in, zo = Z0 + dZ * t_out;
       if (zo >= D && zi <= D + im.thick[idx]) {  // the ray is inside this texel's slab
         float th = (D - Z0) / dZ;
         if (th < t_in) th = t_in;
         if (draw < static_cast<double>(BYTE_ALPHA.v[ab])) {
-          if (!(th > tnear && th < tfar)) return false;
+          // (th = t_in = tnear: the ray starts inside the slab, as one clipped to the scene's box may.)
+          if (!(th >= tnear && th < tfar)) return false;
           const float x = (c0 + dc * th) / halfT - 1.0f, y = 1.0f - (r0 + dr * th) / halfT;
           *out = CardHit{th, v[0], v[1], v[2], x, y, k};  // the normal faces the view's camera
           return true;
@@ -427,7 +460,8 @@ inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, 
 
 // The relief imposter (docs/imposters.md, "Relief"): the ray against the view nearest to it, and where
 // that view has nothing, against the second nearest's opaque interior texels (an opaque texel whose 4
-// neighbours are opaque too: the inside of a solid surface, never a strut or a leaf's edge).  A solid
+// neighbours are opaque too: the inside of a solid surface, never a strut or a leaf's edge), and for a
+// ray steeper than the highest views, the opposite view's too.  A solid
 // object seen between two views shows surfaces that one view saw at a grazing angle or not at all (a
 // roof from 25 degrees up, a truck's far side from above); the second view fills them, while thin
 // parts, whose coverage only the nearest view gets right, are taken from it alone.
@@ -446,10 +480,19 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   float c1, c2;
   two_nearest_views(im, -dx * il, -dy * il, -dz * il, &k1, &c1, &k2, &c2);
   CardHit h1, h2;
+  const bool steep = -dy * il > im.top_sin;
   const bool b1 = relief_view(im, k1, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h1, false);
   const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true);
   if (b2) { *out = h2; return true; }
   if (b1) { *out = h1; return true; }
+  // Seen from above the highest views, the far side of the object (what the nearest views saw least
+  // of) is the opposite view's: its opaque interior too.
+  const int k3 = im.opposite[k1];
+  if (steep && k3 != k1 && k3 != k2 &&
+      relief_view(im, k3, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h2, true)) {
+    *out = h2;
+    return true;
+  }
   return false;
 }
 
@@ -1157,6 +1200,18 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
   const size_t per = static_cast<size_t>(tile) * tile;
   im.alpha.assign(alpha, alpha + n_views * per);
   im.relief = depth != nullptr;
+  im.opposite.assign(n_views, 0);
+  im.top_sin = -1.0f;
+  for (int k = 0; k < n_views; ++k) {
+    const float* v = &views[3 * k];
+    im.top_sin = std::max(im.top_sin, v[1]);
+    float best = -2.0f;
+    for (int m = 0; m < n_views; ++m) {  // nearest to (-vx, vy, -vz): the other side, same height
+      const float* w = &views[3 * m];
+      const float c = -v[0] * w[0] + v[1] * w[1] - v[2] * w[2];
+      if (c > best) { best = c; im.opposite[k] = m; }
+    }
+  }
   im.zmin.assign(n_views, std::numeric_limits<float>::infinity());
   im.zmax.assign(n_views, -std::numeric_limits<float>::infinity());
   if (depth) {
@@ -1202,6 +1257,41 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
             all = ni[m] >= 0 && ni[m] < tile && nj[m] >= 0 && nj[m] < tile &&
                   im.alpha[k * per + static_cast<size_t>(nj[m]) * tile + ni[m]] == 255;
           im.solid[idx] = all ? 255 : 0;
+        }
+    // The planes of solid texels.  Depth is the nearest of a texel's 4 x 4 sub-texel centres (at
+    // +-1/8 and +-3/8 of a texel): on a plane of slopes (gi, gj) that is the centre's depth minus
+    // 3/8 (|gi| + |gj|), the same for every texel of the plane, so differences between neighbours
+    // are the slopes.  A slope takes the mean of the two sides that continue the surface (a step of
+    // at most join_opaque_texels), else the one that does; a texel with neither along an axis is no plane.
+    im.texel = texel;
+    im.plane_reach = 0.0f;
+    im.plane_z.assign(n_views * per, 0.0f);
+    im.plane_gi.assign(n_views * per, 0.0f);
+    im.plane_gj.assign(n_views * per, 0.0f);
+    im.plane_ok.assign(n_views * per, 0);
+    for (int k = 0; k < n_views; ++k)
+      for (int j = 1; j + 1 < tile; ++j)
+        for (int i = 1; i + 1 < tile; ++i) {
+          const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
+          if (!im.solid[idx]) continue;
+          const float D = im.depth[idx];
+          float g[2];
+          bool ok = true;
+          for (int a = 0; a < 2 && ok; ++a) {
+            const size_t step = a == 0 ? 1 : static_cast<size_t>(tile);
+            const float lo = D - im.depth[idx - step], hi = im.depth[idx + step] - D;
+            const bool lo_ok = std::fabs(lo) <= cap_full, hi_ok = std::fabs(hi) <= cap_full;
+            if (lo_ok && hi_ok) g[a] = 0.5f * (lo + hi);
+            else if (lo_ok) g[a] = lo;
+            else if (hi_ok) g[a] = hi;
+            else ok = false;
+          }
+          if (!ok) continue;
+          im.plane_gi[idx] = g[0];
+          im.plane_gj[idx] = g[1];
+          im.plane_z[idx] = D + 0.375f * (std::fabs(g[0]) + std::fabs(g[1]));
+          im.plane_ok[idx] = 1;
+          im.plane_reach = std::max(im.plane_reach, 0.875f * (std::fabs(g[0]) + std::fabs(g[1])));
         }
   }
   p->has_imp = true;
