@@ -286,16 +286,51 @@ class ViewParams:
 
 @dataclass
 class PackLevels:
-    """What selection needs to know of a pack: measured errors and radius (object units)."""
+    """What selection needs to know of a pack: the errors it holds each level to, and its radius
+    (object units).
 
-    errors: np.ndarray  # (L,) float64 error_max per level, object units (0 for LOD0)
+    ``errors`` (L,) float64: per level the larger of its measured geometric error (``error_max``) and
+    its coverage loss (``coverage_loss``: the side of the square of on-screen area it loses or adds in
+    its worst view; 0 where the pack does not record it): a level is chosen only where both project
+    within the pixel budget.  ``geometric`` (L,): ``error_max`` alone (how far its surface can lie from
+    LOD0's; what bounding boxes grow by).  0 for LOD0.
+    """
+
+    errors: np.ndarray
     radius: float
     has_imposter: bool
     triangles: np.ndarray = field(default=None)  # (L,) int64
+    geometric: np.ndarray = field(default=None)
+
+    def __post_init__(self):
+        if self.geometric is None:
+            self.geometric = np.asarray(self.errors, dtype=np.float64)
+
+    @classmethod
+    def measured(cls, error_max, coverage_loss, radius: float, has_imposter: bool, triangles=None) -> "PackLevels":
+        """The selection's view of a pack from what its bake measured per level: ``error_max`` (L,) and
+        ``coverage_loss`` (L,) (zeros where not recorded), object units.  The one place the rule
+        "both must fit the budget" is made (the scene, the plan and the bake's plan all use it)."""
+        em = np.asarray(error_max, dtype=np.float64)
+        cl = np.asarray(coverage_loss, dtype=np.float64)
+        return cls(np.maximum(em, cl), float(radius), bool(has_imposter),
+                   None if triangles is None else np.asarray(triangles, dtype=np.int64), em)
 
     @property
     def n_levels(self) -> int:
         return int(self.errors.size)
+
+
+def traceable_box(pack, levels: PackLevels) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) float64, object units: a box every level of ``pack`` and its imposter lie in.
+    LOD0's box grown by the largest measured level error (every level's vertices lie inside), and
+    for a pack with an imposter two of its texels more (a baked view's partly covered edge texels and
+    its depth, the nearest of a texel's samples, may lie that far out).  The proxies of the compiled
+    tracer and the scene's box (which far rays are clipped to) are this box."""
+    grow = float(levels.geometric.max()) + 1e-6 * max(float(pack.radius), 1e-12)
+    if levels.has_imposter:
+        grow += 2.0 * (2.0 * float(pack.imposter.half_extent) / int(pack.imposter.tile))
+    return (np.asarray(pack.bbox_min, dtype=np.float64) - grow, np.asarray(pack.bbox_max, dtype=np.float64) + grow)
 
 
 def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParams,

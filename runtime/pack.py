@@ -71,6 +71,8 @@ MAX_LEVELS = 64
 MAX_DIM = 1 << 31
 #: Longest ``partial.scene`` path and ``partial.pack`` name a reader accepts, characters.
 MAX_PARTIAL_TEXT = 4096
+#: Most views a level's ``projected_area`` may list.
+MAX_AREA_VIEWS = 1024
 
 _NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
 _DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
@@ -533,6 +535,9 @@ class Level:
         self.uv_source: str = entry.get("uv_source", "none")
         #: surface area / LOD0's surface area (thin parts that collapse lower it); 1.0 if not recorded
         self.area_ratio: float = float(entry.get("area_ratio", 1.0))
+        #: (format 1.2) the side of the square of area the level loses or adds, against LOD0, in its
+        #: worst imposter view, object units; 0 where not recorded (older packs)
+        self.coverage_loss: float = float(entry.get("coverage_loss", 0.0))
         self.groups: list[tuple[int, int, int]] = [(g["material"], g["first"], g["count"])
                                                   for g in entry["groups"]]
         self._checked = False
@@ -681,7 +686,9 @@ class Pack:
         the command prints (``instlod info``, ``bake`` and batch ``--json``; ``docs/cli.md``).
 
         Keys: ``index``, ``triangles``, ``vertices``, ``error_max``, ``error_rms`` (object units),
-        ``error_max_rel`` (error_max / bounding-sphere radius), ``area_ratio`` (surface area / LOD0's),
+        ``error_max_rel`` (error_max / bounding-sphere radius), ``coverage_loss`` (object units: the
+        side of the square of on-screen area it loses or adds in its worst imposter view, 0 where not
+        recorded) and ``coverage_loss_rel`` (/ radius), ``area_ratio`` (surface area / LOD0's),
         ``uv_source``, ``ratio`` (the requested fraction of LOD0's triangles; None where nothing was
         requested, e.g. the convex-hull level) and ``ratio_achieved`` (triangles / LOD0's triangles).
         """
@@ -692,6 +699,8 @@ class Pack:
             out.append({"index": lv.index, "triangles": lv.triangles, "vertices": lv.vertices,
                         "error_max": lv.error_max, "error_rms": lv.error_rms,
                         "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
+                        "coverage_loss": lv.coverage_loss,
+                        "coverage_loss_rel": lv.coverage_loss / self.radius if self.radius > 0 else 0.0,
                         "area_ratio": lv.area_ratio, "uv_source": lv.uv_source,
                         "ratio": float(ratio) if _finite(ratio) else None,
                         "ratio_achieved": lv.triangles / n0 if n0 > 0 else 0.0})
@@ -801,6 +810,12 @@ def _check_manifest(path: Path, m: dict, version: tuple[int, int] = FORMAT_VERSI
         for key in ("error_max", "error_rms"):
             need(_finite(e.get(key)) and e[key] >= 0, f"level {i}: bad {key!r}")
         need(_finite(e.get("area_ratio", 1.0)) and e.get("area_ratio", 1.0) >= 0, f"level {i}: bad 'area_ratio'")
+        need(_finite(e.get("coverage_loss", 0.0)) and e.get("coverage_loss", 0.0) >= 0,
+             f"level {i}: bad 'coverage_loss'")  # optional (format 1.2)
+        pa = e.get("projected_area")  # optional (format 1.2): one area per imposter view
+        need(pa is None or (isinstance(pa, list) and len(pa) <= MAX_AREA_VIEWS
+                            and all(type(x) in (int, float) and _finite(x) and x >= 0 for x in pa)),
+             f"level {i}: bad 'projected_area'")
         need(e.get("ratio") is None or _finite(e["ratio"]), f"level {i}: bad 'ratio'")
         need(e.get("uv_source", "none") in ("source", "decimated", "xatlas", "none"), f"level {i}: bad 'uv_source'")
         arrays = e.get("arrays")

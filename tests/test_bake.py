@@ -70,7 +70,8 @@ def test_lod0_in_the_pack_equals_the_cleaned_source(sphere_obj, tmp_path, geomet
         assert _triangles_per_group(lv0.positions, lv0.normals, lv0.indices, lv0.groups) == \
             _triangles_per_group(src.positions, src.normals, src.indices, src.groups)
     assert lv0.error_max == 0.0 and lv0.error_rms == 0.0
-    assert pack.version == ((1, 1) if geometry == "raw" else (1, 4)) and "quantization" not in pack.manifest
+    # raw: 1.2 (the levels' coverage_loss and projected_area), quantized: 1.4 (meshopt)
+    assert pack.version == ((1, 2) if geometry == "raw" else (1, 4)) and "quantization" not in pack.manifest
 
 
 def test_lod0_in_a_quantized_pack_is_the_cleaned_source_snapped_to_its_grids(sphere_obj, sphere_pack):
@@ -301,7 +302,7 @@ def test_cli_info_table_and_progress(sphere_obj, tmp_path):
     out = tmp_path / "s.lodpack"
     r = CliRunner().invoke(main, ["bake", str(sphere_obj), "-o", str(out), "--no-imposter"])
     assert r.exit_code == 0
-    assert [l.split()[0] for l in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "write"]
+    assert [l.split()[0] for l in r.stderr.splitlines()] == ["load", "LOD1", "LOD2", "coverage", "write"]
     r = CliRunner().invoke(main, ["info", str(out)])
     assert r.exit_code == 0 and "error_max" in r.stdout and "imposter: none" in r.stdout
 

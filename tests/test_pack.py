@@ -110,12 +110,13 @@ def test_a_level_with_coverage_loss_or_projected_area_is_written_as_1_2(tmp_path
     """Format 1.2's optional per-level keys: the writer labels the file 1.2 (the lowest version that
     describes it) and today's reader opens it, the key kept in the level's manifest entry."""
     m, arrays = _manifest()
-    m["levels"][1][key] = 0.125
+    value = 0.125 if key == "coverage_loss" else [0.125, 0.25]  # projected_area: one area per view
+    m["levels"][1][key] = value
     write_pack(tmp_path / "a.lodpack", m, arrays)
     assert _header_version(tmp_path / "a.lodpack") == (1, 2)
     pack = load_pack(tmp_path / "a.lodpack")
     assert pack.version == (1, 2) and pack.manifest["version"] == "1.2"
-    assert pack.manifest["levels"][1][key] == 0.125
+    assert pack.manifest["levels"][1][key] == value
     np.testing.assert_array_equal(pack.levels[1].positions, arrays["levels/1/positions"])
 
 
@@ -143,7 +144,7 @@ def test_the_writer_labels_a_file_with_the_lowest_version_that_describes_it(tmp_
 
 def test_the_writer_refuses_a_version_below_what_the_content_needs(tmp_path):
     m, arrays = _manifest()
-    m["levels"][0]["projected_area"] = 2.0
+    m["levels"][0]["projected_area"] = [2.0]
     with pytest.raises(ValueError, match=r"level 0's 'projected_area' needs format 1.2, not 1.1"):
         write_pack(tmp_path / "a.lodpack", m, arrays, version=(1, 1))
     _make_partial(m, arrays)
