@@ -141,6 +141,15 @@ struct Imposter {
   std::vector<float> plane_z, plane_gi, plane_gj;
   std::vector<uint8_t> plane_ok;
   float texel = 0.0f;                   // a texel's width (object units)
+  // (V, 4) per view the texel rectangle [i0, i1) x [j0, j1) holding every texel with alpha (rect_a)
+  // and every opaque interior texel (rect_s); i0 >= i1 where there is none.  A ray is walked only
+  // across it.
+  std::vector<int> rect_a, rect_s;
+  // (V, NB, NB) per block of BLOCK x BLOCK texels the depth range [bmin, bmax] within which a ray can
+  // meet one of its texels with alpha (_a) or its opaque interior texels (_s); +inf, -inf where it
+  // holds none.  The walk skips a block whose range the ray's depth across it misses.
+  std::vector<float> bmin_a, bmax_a, bmin_s, bmax_s;
+  int nb = 0;
   float plane_reach = 0.0f;             // how far a plane stands in front of / behind its texel's depth
   std::vector<int> opposite;            // (V,) the view facing view k from the other side (same elevation)
   float top_sin = 1.0f;                 // sin of the highest view elevation
@@ -342,6 +351,9 @@ __attribute__((always_inline)) inline bool card_intersect(const Pack* p, float o
   return true;
 }
 
+constexpr int BLOCK_SHIFT = 3;  // blocks of 8 x 8 texels
+constexpr int BLOCK = 1 << BLOCK_SHIFT;
+
 // View k of the imposter as the surface it saw, seen from the ray's own direction (relief mapping):
 // view k's texel (i, j) stands for the surface point centre + h (x r + y u) + depth f; a ray meets it
 // where, inside that texel's column, its distance along f is within the texel's slab [depth, depth +
@@ -368,15 +380,18 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
   float t1 = (im.zmax[k] + std::max(im.thickness, im.plane_reach + im.texel) - Z0) / dZ;
   if (t0 < tnear) t0 = tnear;
   if (t1 > tfar) t1 = tfar;
-  // Clip to the tile in both tile axes.
-  const float lim[2][3] = {{c0, dc, T}, {r0, dr, T}};
+  // Clip to the view's rectangle of texels that can be met (within the tile) in both tile axes.
+  const int* rect = &(interior ? im.rect_s : im.rect_a)[4 * static_cast<size_t>(k)];
+  if (rect[0] >= rect[1] || rect[2] >= rect[3]) return false;
+  const float lim[2][4] = {{c0, dc, static_cast<float>(rect[0]), static_cast<float>(rect[1])},
+                           {r0, dr, static_cast<float>(rect[2]), static_cast<float>(rect[3])}};
   for (int a = 0; a < 2; ++a) {
-    const float s0 = lim[a][0], ds = lim[a][1];
+    const float s0 = lim[a][0], ds = lim[a][1], lo = lim[a][2], hi = lim[a][3];
     if (ds == 0.0f) {
-      if (!(s0 >= 0.0f && s0 < T)) return false;
+      if (!(s0 >= lo && s0 < hi)) return false;
       continue;
     }
-    float ta = (0.0f - s0) / ds, tb = (T - s0) / ds;
+    float ta = (lo - s0) / ds, tb = (hi - s0) / ds;
     if (ta > tb) std::swap(ta, tb);
     if (ta > t0) t0 = ta;
     if (tb < t1) t1 = tb;
@@ -395,7 +410,37 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
   float tj = dr != 0.0f ? t0 + ((dr > 0.0f ? (j + 1) - rr : rr - j) * ddj) : inf;
   float t_in = t0;
   const size_t base = static_cast<size_t>(k) * T_i * T_i;
+  const size_t bbase = static_cast<size_t>(k) * im.nb * im.nb;
+  const float* bmin = interior ? im.bmin_s.data() : im.bmin_a.data();
+  const float* bmax = interior ? im.bmax_s.data() : im.bmax_a.data();
+  int cur_bi = -1, cur_bj = -1;
   for (int steps = 0; steps < 4 * T_i + 4; ++steps) {
+    const int bi = i >> BLOCK_SHIFT, bj = j >> BLOCK_SHIFT;
+    if (bi != cur_bi || bj != cur_bj) {  // a new block: skip it if nothing in it can be met
+      cur_bi = bi;
+      cur_bj = bj;
+      const size_t b = bbase + static_cast<size_t>(bj) * im.nb + bi;
+      const float tbi = dc > 0.0f ? ((bi + 1) * BLOCK - c0) / dc : dc < 0.0f ? (bi * BLOCK - c0) / dc : inf;
+      const float tbj = dr > 0.0f ? ((bj + 1) * BLOCK - r0) / dr : dr < 0.0f ? (bj * BLOCK - r0) / dr : inf;
+      const float tbe = std::min(std::min(tbi, tbj), t1);
+      if (!(bmin[b] <= Z0 + dZ * tbe && bmax[b] >= Z0 + dZ * t_in)) {
+        if (tbe >= t1) return false;
+        t_in = tbe;
+        if (tbi <= tbj) {
+          i = dc > 0.0f ? (bi + 1) * BLOCK : bi * BLOCK - 1;
+          j = std::min(std::max(static_cast<int>(std::floor(r0 + dr * tbe)), bj * BLOCK),
+                       std::min(bj * BLOCK + BLOCK, T_i) - 1);
+        } else {
+          j = dr > 0.0f ? (bj + 1) * BLOCK : bj * BLOCK - 1;
+          i = std::min(std::max(static_cast<int>(std::floor(c0 + dc * tbe)), bi * BLOCK),
+                       std::min(bi * BLOCK + BLOCK, T_i) - 1);
+        }
+        if (i < 0 || i >= T_i || j < 0 || j >= T_i) return false;
+        ti = dc != 0.0f ? ((dc > 0.0f ? i + 1 : i) - c0) / dc : inf;
+        tj = dr != 0.0f ? ((dr > 0.0f ? j + 1 : j) - r0) / dr : inf;
+        continue;
+      }
+    }
     const float t_out = std::min(std::min(ti, tj), t1);
     const size_t idx = base + static_cast<size_t>(j) * T_i + i;
     const uint8_t ab = interior ? im.solid[idx] : im.alpha[idx];
@@ -1258,6 +1303,25 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
                   im.alpha[k * per + static_cast<size_t>(nj[m]) * tile + ni[m]] == 255;
           im.solid[idx] = all ? 255 : 0;
         }
+    // The rectangles of texels with alpha and of opaque interior texels, per view.
+    im.rect_a.assign(4 * static_cast<size_t>(n_views), 0);
+    im.rect_s.assign(4 * static_cast<size_t>(n_views), 0);
+    for (int k = 0; k < n_views; ++k) {
+      int a[4] = {tile, 0, tile, 0}, b[4] = {tile, 0, tile, 0};
+      for (int j = 0; j < tile; ++j)
+        for (int i = 0; i < tile; ++i) {
+          const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
+          int* r = im.alpha[idx] ? a : nullptr;
+          for (int pass = 0; pass < 2; ++pass) {
+            if (r) {
+              r[0] = std::min(r[0], i); r[1] = std::max(r[1], i + 1);
+              r[2] = std::min(r[2], j); r[3] = std::max(r[3], j + 1);
+            }
+            r = im.solid[idx] ? b : nullptr;
+          }
+        }
+      for (int m = 0; m < 4; ++m) { im.rect_a[4 * k + m] = a[m]; im.rect_s[4 * k + m] = b[m]; }
+    }
     // The planes of solid texels.  Depth is the nearest of a texel's 4 x 4 sub-texel centres (at
     // +-1/8 and +-3/8 of a texel): on a plane of slopes (gi, gj) that is the centre's depth minus
     // 3/8 (|gi| + |gj|), the same for every texel of the plane, so differences between neighbours
@@ -1292,6 +1356,31 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
           im.plane_z[idx] = D + 0.375f * (std::fabs(g[0]) + std::fabs(g[1]));
           im.plane_ok[idx] = 1;
           im.plane_reach = std::max(im.plane_reach, 0.875f * (std::fabs(g[0]) + std::fabs(g[1])));
+        }
+  }
+  if (depth) {
+    // The blocks' depth ranges: a texel's hit lies within [depth, depth + thick] (a slab) or, a
+    // plane, within half its slopes of the plane's centre depth, up to its slab behind it.
+    im.nb = (tile + BLOCK - 1) / BLOCK;
+    const size_t nbb = static_cast<size_t>(n_views) * im.nb * im.nb;
+    const float inf = std::numeric_limits<float>::infinity();
+    im.bmin_a.assign(nbb, inf); im.bmax_a.assign(nbb, -inf);
+    im.bmin_s.assign(nbb, inf); im.bmax_s.assign(nbb, -inf);
+    for (int k = 0; k < n_views; ++k)
+      for (int j = 0; j < tile; ++j)
+        for (int i = 0; i < tile; ++i) {
+          const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
+          if (!im.alpha[idx]) continue;
+          float lo = im.depth[idx], hi = im.depth[idx] + im.thick[idx];
+          if (im.plane_ok[idx]) {
+            const float half = 0.5f * (std::fabs(im.plane_gi[idx]) + std::fabs(im.plane_gj[idx]));
+            lo = std::min(lo, im.plane_z[idx] - half);
+            hi = std::max(hi, im.plane_z[idx] + half + std::max(im.texel, im.thick[idx]));
+          }
+          const size_t b = static_cast<size_t>(k) * im.nb * im.nb + static_cast<size_t>(j >> BLOCK_SHIFT) * im.nb +
+                           (i >> BLOCK_SHIFT);
+          im.bmin_a[b] = std::min(im.bmin_a[b], lo); im.bmax_a[b] = std::max(im.bmax_a[b], hi);
+          if (im.solid[idx]) { im.bmin_s[b] = std::min(im.bmin_s[b], lo); im.bmax_s[b] = std::max(im.bmax_s[b], hi); }
         }
   }
   p->has_imp = true;
