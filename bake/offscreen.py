@@ -383,7 +383,7 @@ def build_scene(level: LevelData, materials: Sequence[MaterialData], *,
         pm = pyrender.MetallicRoughnessMaterial(
             baseColorFactor=factor, baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=1.0,
             alphaMode=m.alpha_mode, alphaCutoff=float(np.clip(m.alpha_cutoff, 0.0, 1.0)),
-            doubleSided=bool(m.double_sided))
+            doubleSided=True)  # the runtime's rays meet both sides of every triangle (Embree culls none)
         # One primitive per group, with the vertices it uses, so groups draw in their own state.
         tri = idx[first:first + count]
         used, inverse = np.unique(tri.reshape(-1), return_inverse=True)

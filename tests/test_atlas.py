@@ -612,3 +612,27 @@ def test_resampling_keeps_the_total_alpha_and_takes_the_nearest_depth():
     assert a.shape == (2, 5, 5, 4) and n.shape == (2, 5, 5, 4) and d.shape == (2, 5, 5)
     assert np.isinf(d[a[..., 3] == 0]).all() or (a[..., 3] > 0).all()
     assert np.nanmin(np.where(np.isfinite(d), d, np.nan)) == pytest.approx(depth[np.isfinite(depth)].min())
+
+
+def test_a_single_sided_card_shows_in_the_views_behind_it_as_the_runtime_traces_it(tmp_path):
+    """The compiled tracer (and embreex) meet both sides of every triangle, whatever a material's
+    ``double_sided`` says, so the views must show a card from behind as from the front: a
+    single-sided OPAQUE card facing +Z covers the same texels in view (e, a) as in its mirror image
+    through the card's plane (e, 180 - a), mirrored left-right.  (Before, back faces
+    were culled: a triangle soup's imposter covered 17 % too little.)"""
+    mat = MaterialData(name="one-sided", alpha_mode="OPAQUE", double_sided=False)
+    pack = make_pack(tmp_path / "c.lodpack", level(card(0.5)), [mat], center=np.zeros(3), radius=0.75)
+    imp = load_pack(pack.path).imposter
+    az = list(AZIMUTHS_DEG)
+    for k in range(16):
+        e, a = divmod(k, len(az))
+        f, _, _ = imp.basis(k)
+        if abs(f[2]) < 0.05:
+            continue
+        m = e * len(az) + az.index((180.0 - az[a]) % 360.0)  # the view mirrored through z = 0
+        alpha, mirrored = imp.albedo[k][..., 3].astype(int), imp.albedo[m][..., 3].astype(int)[:, ::-1]
+        assert (alpha > 127).sum() > 100, f"view {k} ({'front' if f[2] < 0 else 'back'}): the card is missing"
+        # Texel for texel up to the rasteriser's fill rule at the card's edges (at most one of an
+        # edge texel's 16 sub-samples, 16/255), and in total within 0.5 %.
+        assert np.abs(alpha - mirrored).max() <= 16, (k, m)
+        assert abs(alpha.sum() - mirrored.sum()) <= 0.005 * alpha.sum(), (k, m)
