@@ -13,7 +13,8 @@ reader cannot disagree).  Stages, called in order by :func:`bake_imposter`:
    the centre plane (+inf where alpha == 0);
 4. :func:`dilate` -- push colour and normals into transparent texels (4 exact rings, then
    pull-push), per tile;
-5. :func:`to_atlas` -- 16 tiles -> one image per channel; :func:`alpha_bounds` per view.
+5. :func:`to_atlas` -- the tiles (16, or 64 in the dense layout) -> one image per channel;
+   :func:`alpha_bounds` per view.
 
 Runs in the calling thread and process; OSMesa is not thread-safe, so parallel bakes use processes.
 Deterministic: the same input gives byte-identical arrays.
@@ -36,6 +37,21 @@ ELEVATIONS_DEG = (10.0, 45.0)
 #: Eight azimuths every 45 degrees, offset 22.5 so no view looks along a symmetry plane of a
 #: four-fold object (a lattice mast's legs would hide each other).
 AZIMUTHS_DEG = tuple(22.5 + 45.0 * k for k in range(8))
+
+#: The dense layout (``instlod bake --imposter-layout dense``): 4 elevations x 16 azimuths = 64 views,
+#: the compiled tracer's limit.  5 and 20 degrees split the ground-level range (-5 to +20) the default's
+#: 10-degree ring serves alone; 40 serves elevated cameras (30 to 55); 70 the steep ones (60 degrees
+#: down and more), which the default sees only through its 45-degree ring and its opposite views.
+DENSE_ELEVATIONS_DEG = (5.0, 20.0, 40.0, 70.0)
+#: Sixteen azimuths every 22.5 degrees, offset 11.25 (half a step, as the default's 22.5 is half of 45):
+#: no view on a symmetry plane of a four-fold (or eight-fold) object.
+DENSE_AZIMUTHS_DEG = tuple(11.25 + 22.5 * k for k in range(16))
+
+#: Imposter layouts by name: (elevations, azimuths), degrees.  "default" is the design's 8 x 2.
+LAYOUTS = {"default": (ELEVATIONS_DEG, AZIMUTHS_DEG), "dense": (DENSE_ELEVATIONS_DEG, DENSE_AZIMUTHS_DEG)}
+#: Most bytes of one atlas blob the bake writes: the reader's default ``blob_bytes`` limit
+#: (``instlod.runtime.limits``), so every pack the bake writes opens without ``--limit``.
+MAX_ATLAS_BYTES = 256 << 20
 
 BLOB_NAMES = {"albedo": "imposter/albedo", "normal": "imposter/normal", "depth": "imposter/depth"}
 
@@ -235,9 +251,10 @@ def alpha_bounds(alpha: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.ndarray, radius: float,
-                  tile: int = 128, step: Callable[[int, int], None] | None = None, render_tile: int | None = None
-                  ) -> tuple[dict, dict[str, np.ndarray], dict[str, bool]]:
-    """Bake the imposter of ``lod0``: 2 elevations x 8 azimuths, orthographic, three channels.
+                  tile: int = 128, step: Callable[[int, int], None] | None = None, render_tile: int | None = None,
+                  layout: str = "default") -> tuple[dict, dict[str, np.ndarray], dict[str, bool]]:
+    """Bake the imposter of ``lod0``: 2 elevations x 8 azimuths (``layout="dense"``: 4 x 16),
+    orthographic, three channels.
 
     Parameters
     ----------
@@ -246,12 +263,15 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     center : (3,) float64 object-space centre of the bounding sphere (the pack's ``bounds.center``).
     radius : bounding-sphere radius, object units; enlarged to the farthest vertex if that is farther.
     tile : texels on a side of each view, 8 to 4096 (default 128).
-    step : called as ``step(views done, 16)`` while the views render (for a progress bar).
+    step : called as ``step(views done, views)`` while the views render (for a progress bar).
     render_tile : render the views as tiles of this many texels (with that tile's own window) and
         area-resample them to ``tile`` (:func:`resample`): the small atlas then holds the coverage of
         the large one (a lattice's sub-texel struts alias differently at each tile size: at 4 samples a
         texel its total alpha moves by several per cent between sizes).  Scene-aware bakes render at
         the full bake's tile and resample to the plan's (``docs/imposters.md``).  None: ``tile``.
+    layout : a key of :data:`LAYOUTS`: ``"default"`` (10 and 45 degrees x 8 azimuths, 16 views) or
+        ``"dense"`` (5, 20, 40 and 70 degrees x 16 azimuths, 64 views; tiles of at most 1024 texels, so
+        that an atlas stays within :data:`MAX_ATLAS_BYTES`).
 
     Returns
     -------
@@ -272,7 +292,12 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
     render_tile = tile if render_tile is None else render_tile
     if type(render_tile) is not int or not 8 <= render_tile <= 4096:
         raise ValueError(f"render_tile must be an integer in [8, 4096], not {render_tile!r}")
-    views = view_directions(ELEVATIONS_DEG, AZIMUTHS_DEG)
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
+    elevations, azimuths = LAYOUTS[layout]
+    if len(elevations) * len(azimuths) * tile * tile * 4 > MAX_ATLAS_BYTES:
+        raise ValueError(f"a {layout} atlas of {tile}-texel tiles would exceed {MAX_ATLAS_BYTES >> 20} MiB a blob")
+    views = view_directions(elevations, azimuths)
     sphere, half_extent = frame(lod0.positions, center, radius, tile)
     _, he_render = frame(lod0.positions, center, radius, render_tile)
     albedo_pm, normal_pm, eye_depth = render_views(lod0, materials, views, center=center, sphere=sphere,
@@ -287,15 +312,15 @@ def bake_imposter(lod0: LevelData, materials: list[MaterialData], *, center: np.
         color, alpha, normals, depth[one] = straighten(albedo_pm[one], normal_pm[one], eye_depth[one])
         albedo[one], normal[one] = encode(color, alpha, normals, views[one])
     alpha = albedo[..., 3]
-    rows, cols = len(ELEVATIONS_DEG), len(AZIMUTHS_DEG)
+    rows, cols = len(elevations), len(azimuths)
     arrays = {BLOB_NAMES["albedo"]: to_atlas(albedo, rows, cols),
               BLOB_NAMES["normal"]: to_atlas(normal, rows, cols),
               BLOB_NAMES["depth"]: to_atlas(depth, rows, cols)}
     entry: dict[str, Any] = {
         "version": IMPOSTER_VERSION,
         "tile": tile,
-        "elevations_deg": [float(e) for e in ELEVATIONS_DEG],
-        "azimuths_deg": [float(a) for a in AZIMUTHS_DEG],
+        "elevations_deg": [float(e) for e in elevations],
+        "azimuths_deg": [float(a) for a in azimuths],
         "center": [float(c) for c in center],
         "half_extent": float(half_extent),
         "sphere_radius": float(sphere),
@@ -322,8 +347,10 @@ AREA_TILE = 96
 
 def projected_areas(levels: Sequence[tuple[LevelData, Sequence[MaterialData]]], *, center: np.ndarray,
                     radius: float, tile: int = AREA_TILE) -> np.ndarray:
-    """(L, V) float64: the area each level covers in each of the 16 imposter views, object units
-    squared (orthographic: the area of its silhouette, alpha cut-outs and blending honoured).
+    """(L, V) float64: the area each level covers in each of the 16 imposter views of the default
+    layout, object units squared (orthographic: the area of its silhouette, alpha cut-outs and blending
+    honoured).  Always the default layout's views, whatever layout the atlas is baked in: a level's
+    ``coverage_loss`` (and so LOD selection) does not depend on the imposter layout.
 
     The difference to LOD0's is what a level loses (or adds) on screen where its Hausdorff error does
     not show it: thin parts collapsed onto a line keep their distance to LOD0 small and lose their area.

@@ -40,6 +40,8 @@ DEFAULT_RATIOS = (0.5, 0.1)
 #: in meshoptimizer's codecs (format 1.4), "lossless" stores the decimator's floats in the same codecs,
 #: "raw" stores plain arrays (format 1.1 as instlod 0.2 did, 1.3 for a partial pack).
 GEOMETRY = ("quantized", "lossless", "raw")
+#: The imposter layouts a bake offers (``instlod.bake.atlas.LAYOUTS``, named here without importing it).
+IMPOSTER_LAYOUTS = ("default", "dense")
 #: Positions are snapped to multiples of a power of two such that the largest extent of LOD0's box
 #: spans at most this many steps (16 bits; 2^16 - 2, so that the offset's rounding still fits).
 POSITION_STEPS = 65534
@@ -75,6 +77,9 @@ class BakeSettings:
         that would exceed it.  Alone, levels halve the triangle count until then; with ``ratios``, the
         levels are those ratios, cut short at the limit (gltfpack's ``-si`` with ``-se``).
     imposter, imposter_tile_px : bake the 8x2-view atlas, tiles of ``imposter_tile_px`` texels a side.
+    imposter_layout : "default" (2 elevations x 8 azimuths) or "dense" (4 x 16 = 64 views, tiles of at
+        most 1024 texels; ``instlod.bake.atlas.LAYOUTS``).  Recorded in the settings (and so the cache
+        key) only when not "default", so a default bake's pack and key are what they were before it.
     hausdorff_samples : face samples each way for the measured error (vertices and edges are added).
     reunwrap : for textured sources, "auto": each reduced level is decimated twice, keeping UVs and on
         positions alone; the positions-only level (re-unwrapped with xatlas, LOD0's colour baked onto it)
@@ -103,6 +108,7 @@ class BakeSettings:
     error_max_rel: float | None = None
     imposter: bool = True
     imposter_tile_px: int = 128
+    imposter_layout: str = "default"
     hausdorff_samples: int = 30_000
     reunwrap: str = "auto"
     hull: bool = False
@@ -128,12 +134,20 @@ class BakeSettings:
             raise UsageError(f"--baked-texture-px must be between 16 and 8192, not {self.baked_texture_px}")
         if not (8 <= self.imposter_tile_px <= 2048):
             raise UsageError(f"--imposter-tile-px must be between 8 and 2048 texels, not {self.imposter_tile_px}")
+        if self.imposter_layout not in IMPOSTER_LAYOUTS:
+            raise UsageError(f"--imposter-layout must be one of {', '.join(IMPOSTER_LAYOUTS)}, "
+                             f"not {self.imposter_layout!r}")
+        if self.imposter_layout == "dense" and self.imposter_tile_px > 1024:
+            raise UsageError(f"--imposter-tile-px must be at most 1024 texels with --imposter-layout dense "
+                             f"(64 views: a larger atlas exceeds 256 MiB a blob), not {self.imposter_tile_px}")
         if not (type(self.hausdorff_samples) is int and self.hausdorff_samples >= 1):
             raise UsageError(f"--error-samples must be an integer >= 1, not {self.hausdorff_samples!r}")
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["ratios"] = None if self.ratios is None else list(self.ratios)
+        if self.imposter_layout == "default":  # absent: a default bake's manifest and cache key as before
+            del d["imposter_layout"]
         return d
 
 
@@ -149,7 +163,7 @@ class BuiltLevel:
     seconds_reunwrap: float = 0.0
     rebake: bool | None = None  # appearance deferred (build_levels(appearance=False)): the re-bake flag
     coverage_loss: float = 0.0  # sqrt of the area it loses or adds in its worst view, object units
-    projected_area: list | None = None  # (16,) its silhouette's area in each imposter view
+    projected_area: list | None = None  # (16,) its silhouette's area in each default-layout imposter view
 
 
 #: ``progress(stage, seconds, detail)``: called once at the end of each stage (load, LOD1, ...,
@@ -696,9 +710,11 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
         # so that its coverage is the full atlas's (bake/atlas.py: resample).
         rt = tile if pack_plan is None else max(tile, settings.imposter_tile_px)
         imposter = bake_imposter(levels[0].data, materials, center=np.asarray(bounds["center"]),
-                                 radius=bounds["radius"], tile=tile, step=views, render_tile=rt)
+                                 radius=bounds["radius"], tile=tile, step=views, render_tile=rt,
+                                 layout=settings.imposter_layout)
         seconds["imposter"] = time.perf_counter() - t
-        say("imposter", seconds["imposter"], f"16 views, {tile} px tiles"
+        n_views = len(imposter[0]["alpha_bounds"])
+        say("imposter", seconds["imposter"], f"{n_views} views, {tile} px tiles"
             + ("" if pack_plan is None else f" (rendered at {rt} px; the plan's largest imposter: "
                                             f"{pack_plan.imposter_px_max:.1f} px)"))
     if pack_plan is not None:

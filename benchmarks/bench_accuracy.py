@@ -20,8 +20,15 @@ ray-facing cards of before (``INSTLOD_FLAT_CARDS=1``), same packs, same run: at 
 
     .venv/bin/python benchmarks/bench_accuracy.py [--only NAME,...] [--cameras ground,low,...]
         [--width 320 --height 180] [--instances 400] [-o out/bench-accuracy] [--rebake] [--no-flat]
+        [--imposter-layout default|dense]
 
-Writes ``OUT/accuracy.md`` and ``OUT/accuracy.json`` and prints the table.
+``--imposter-layout dense`` bakes the packs with the dense imposter layout (``instlod bake
+--imposter-layout dense``: 4 x 16 views) into ``out/bench-accuracy-dense`` by default, so its packs never
+clash with the default layout's.  Every bake's wall time is kept beside its pack (``NAME.bake.json``,
+read again when the pack is cached), and each row records the pack's atlas bytes (the imposter blobs as
+stored) and that bake time.
+
+Writes ``OUT/accuracy.json`` and prints the table.
 """
 from __future__ import annotations
 
@@ -62,16 +69,33 @@ BIAS_MAX = 0.03
 ERROR_OVER_FLOOR_MAX = 0.03
 
 
-def bake(name: str, src: Path, out: Path, rebake: bool) -> Path:
+def bake(name: str, src: Path, out: Path, rebake: bool, layout: str = "default") -> tuple[Path, dict]:
+    """The pack (baked if missing or ``rebake``) and its record: ``bake_s`` (wall seconds of the bake
+    that made it; None if it was made elsewhere), ``imposter_s`` (its imposter stage), ``atlas_bytes``
+    (the imposter blobs as stored), ``file_bytes``, ``layout``."""
     from instlod.bake.pipeline import BakeSettings, bake_file
+    from instlod.runtime.pack import load_pack
 
     pack = out / f"{name}.lodpack"
+    side = out / f"{name}.bake.json"
     if rebake or not pack.exists():
         out.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
-        bake_file(src, pack, BakeSettings())
-        print(f"baked {name} in {time.perf_counter() - t:.1f} s", file=sys.stderr)
-    return pack
+        summary = bake_file(src, pack, BakeSettings(imposter_layout=layout))
+        wall = time.perf_counter() - t
+        side.write_text(json.dumps({"bake_s": wall, "imposter_s": summary["seconds"].get("imposter"),
+                                    "layout": layout}) + "\n")
+        print(f"baked {name} ({layout} imposter layout) in {wall:.1f} s", file=sys.stderr)
+    rec = json.loads(side.read_text()) if side.exists() else {"bake_s": None, "imposter_s": None}
+    p = load_pack(pack)
+    imp = p.imposter
+    got = "none" if imp is None else ("dense" if imp.n_views == 64 else "default")
+    if got != layout:
+        raise SystemExit(f"{pack}: holds the {got} imposter layout, not {layout} (--rebake, or another -o)")
+    parts = p.parts()
+    rec.update(layout=layout, atlas_bytes=parts["atlas"]["bytes"], atlas_decoded_bytes=parts["atlas"]["decoded_bytes"],
+               file_bytes=p.info()["file_bytes"])
+    return pack, rec
 
 
 def scene_file(folder: Path, name: str, pack: Path, camera: str, *, radius_m: float, instances: int,
@@ -137,14 +161,18 @@ def main(argv=None):
     ap.add_argument("--instances", type=int, default=400)
     ap.add_argument("--radius-m", type=float, default=6.0)
     ap.add_argument("--frames", type=int, default=3)
-    ap.add_argument("-o", "--out", default=str(ROOT / "out" / "bench-accuracy"))
+    ap.add_argument("-o", "--out", default=None,
+                    help="output folder [out/bench-accuracy; out/bench-accuracy-dense with --imposter-layout dense]")
+    ap.add_argument("--imposter-layout", choices=("default", "dense"), default="default",
+                    help="the imposter layout the packs are baked with (instlod bake --imposter-layout)")
     ap.add_argument("--rebake", action="store_true")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat-card comparison")
     ap.add_argument("--no-demo", action="store_true")
     args = ap.parse_args(argv)
     only = {s for s in args.only.split(",") if s}
     cams = [c for c in args.cameras.split(",") if c]
-    out = Path(args.out)
+    out = Path(args.out or ROOT / "out" / ("bench-accuracy" if args.imposter_layout == "default"
+                                            else f"bench-accuracy-{args.imposter_layout}"))
     results = []
     print(f"{'asset':<16} {'class':<20} {'camera':<7} | {'bias':>7} {'error':>7} {'floor':>7} {'ok':>3} | "
           f"{'flat bias':>9} {'flat err':>8} | {'trace ms':>8} {'flat ms':>7} {'ratio':>5} | levels")
@@ -154,7 +182,10 @@ def main(argv=None):
         if not src.exists():
             print(f"skip {name}: {src} is missing", file=sys.stderr)
             continue
-        pack = bake(name, src, out / "packs", args.rebake)
+        pack, baked = bake(name, src, out / "packs", args.rebake, args.imposter_layout)
+        bs = "-" if baked["bake_s"] is None else f"{baked['bake_s']:.1f}"
+        print(f"{name:<16} pack: atlas {baked['atlas_bytes']} bytes, file {baked['file_bytes']} bytes, "
+              f"bake {bs} s ({baked['layout']} layout)", flush=True)
         for cam in cams:
             sc = scene_file(out / "scenes", name, pack, cam, radius_m=args.radius_m, instances=args.instances,
                             width=args.width, height=args.height)
@@ -162,7 +193,7 @@ def main(argv=None):
             f = None if args.no_flat else measure(sc, width=args.width, height=args.height, flat=True,
                                                   frames=args.frames)
             ok = verdict(r["bias"], r["error"], r["floor"])
-            results.append({"asset": name, "class": klass, "camera": cam, **r, "ok": ok,
+            results.append({"asset": name, "class": klass, "camera": cam, **r, "ok": ok, "pack": baked,
                             "flat": None if f is None else {k: f[k] for k in ("bias", "error", "floor", "trace_ms")}})
             fb = "-" if f is None else f"{f['bias']:+.2%}"
             fe = "-" if f is None else f"{f['error']:.4f}"

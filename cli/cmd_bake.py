@@ -59,9 +59,13 @@ def _is_folder_output(output: str | None) -> bool:
 @click.option("--error-max-rel", type=click.FloatRange(0, 10, min_open=True, max_open=True), default=None,
               help="Keep every level's measured error within this fraction of the bounding-sphere radius "
                    "(e.g. 0.01 = 1 %). Alone: halve the triangles per level while it holds.")
-@click.option("--imposter/--no-imposter", default=True, show_default=True, help="Bake the 8x2-view imposter atlas.")
+@click.option("--imposter/--no-imposter", default=True, show_default=True, help="Bake the imposter atlas (views: --imposter-layout).")
 @click.option("--imposter-tile-px", type=click.IntRange(8, 2048), default=128, show_default=True,
               help="Imposter tile size, texels a side.")
+@click.option("--imposter-layout", type=click.Choice(["default", "dense"]), default="default", show_default=True,
+              help="Imposter views: default (2 elevations x 8 azimuths, 16 views) or dense (4 x 16 = 64 views: "
+                   "closer to LOD0 between views, 4x the atlas bytes and the imposter's bake time; tiles up "
+                   "to 1024). See docs/imposters.md.")
 @click.option("--error-samples", "hausdorff_samples", type=click.IntRange(min=1), default=30_000,
               show_default=True, help="Face samples each way for the measured Hausdorff error.")
 @click.option("--reunwrap", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
@@ -92,8 +96,8 @@ def _is_folder_output(output: str | None) -> bool:
 @options.limit
 @options.as_json
 @options.verbosity
-def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, hausdorff_samples, reunwrap, hull,
-            baked_texture_px, geometry, jobs, force, scheduler, timeout_s, max_memory, for_scene, limits, as_json,
+def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, imposter_layout, hausdorff_samples,
+            reunwrap, hull, baked_texture_px, geometry, jobs, force, scheduler, timeout_s, max_memory, for_scene, limits, as_json,
             quiet, verbose):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
     rep = options.reporter(quiet, verbose)
@@ -119,7 +123,8 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, h
     from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
 
     settings = BakeSettings(ratios=ratios, error_max_rel=error_max_rel, imposter=imposter,
-                            imposter_tile_px=imposter_tile_px, hausdorff_samples=hausdorff_samples,
+                            imposter_tile_px=imposter_tile_px, imposter_layout=imposter_layout,
+                            hausdorff_samples=hausdorff_samples,
                             reunwrap=reunwrap, hull=hull, baked_texture_px=baked_texture_px, geometry=geometry)
     if batch:
         from instlod.bake.batch import run_batch, scene_output_folder  # noqa: PLC0415

@@ -9,7 +9,8 @@ textures with straight alpha) is already glTF's.
 
 The imposter (``docs/export.md``): its three atlases go into the file as images, described in the
 node's ``extras`` (``instlod.imposter``); and it becomes the last level: a quad standing upright through
-the imposter's centre, facing the side view (view 0: elevation 10 degrees, azimuth 22.5 degrees),
+the imposter's centre, facing the side view (view 0: the lowest elevation's first azimuth; 10 and 22.5
+degrees in the default layout, 5 and 11.25 in the dense one),
 textured with that view's albedo and its normals turned into the quad's tangent space, so an engine
 that knows nothing of instlod shows the object's side at a distance (an engine that billboards it
 about +Y shows it from every side).
@@ -26,7 +27,8 @@ from instlod.export.gltf import CLAMP_TO_EDGE, Document
 from instlod.export.png import encode_png
 
 MSFT_LOD = "MSFT_lod"
-#: The imposter view the quad shows: view 0, the 10-degree ring at azimuth 22.5 degrees.
+#: The imposter view the quad shows: view 0, the lowest ring's first azimuth (default layout: 10 degrees,
+#: azimuth 22.5; dense: 5 degrees, azimuth 11.25).
 QUAD_VIEW = 0
 #: Depth atlas as a 16-bit PNG: d = (v / DEPTH_SCALE * 2 - 1) * half_extent; DEPTH_NONE: no surface.
 DEPTH_SCALE, DEPTH_NONE = 65534, 65535

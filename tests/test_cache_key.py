@@ -32,6 +32,7 @@ CHANGES = {
     "hull": [True],
     "baked_texture_px": [256, 511],
     "geometry": ["lossless", "raw"],
+    "imposter_layout": ["dense"],  # recorded only when not "default" (the default key is as before)
 }
 
 

@@ -77,6 +77,7 @@ def sphere(tmp_path_factory) -> Path:
     ("--ratios", "2", "each ratio must be a fraction of LOD0's triangles in (0, 1), not '2'"),
     ("--ratios", "0.5,x", "expected comma-separated numbers such as 0.5,0.1, not '0.5,x'"),
     ("--imposter-tile-px", "0", "0 is not in the range 8<=x<=2048."),
+    ("--imposter-layout", "sparse", "'sparse' is not one of 'default', 'dense'."),
     ("--error-max-rel", "-1", "-1.0 is not in the range 0<x<10."),
     ("--error-samples", "-5", "-5 is not in the range x>=1."),
     ("--baked-texture-px", "8", "8 is not in the range 16<=x<=8192."),
