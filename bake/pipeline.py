@@ -42,6 +42,8 @@ DEFAULT_RATIOS = (0.5, 0.1)
 GEOMETRY = ("quantized", "lossless", "raw")
 #: The imposter layouts a bake offers (``instlod.bake.atlas.LAYOUTS``, named here without importing it).
 IMPOSTER_LAYOUTS = ("default", "dense")
+#: The largest imposter tile of the dense layout (64 views: a larger atlas exceeds the reader's 256 MiB a blob).
+DENSE_MAX_TILE_PX = 1024
 #: Positions are snapped to multiples of a power of two such that the largest extent of LOD0's box
 #: spans at most this many steps (16 bits; 2^16 - 2, so that the offset's rounding still fits).
 POSITION_STEPS = 65534
@@ -137,7 +139,7 @@ class BakeSettings:
         if self.imposter_layout not in IMPOSTER_LAYOUTS:
             raise UsageError(f"--imposter-layout must be one of {', '.join(IMPOSTER_LAYOUTS)}, "
                              f"not {self.imposter_layout!r}")
-        if self.imposter_layout == "dense" and self.imposter_tile_px > 1024:
+        if self.imposter_layout == "dense" and self.imposter_tile_px > DENSE_MAX_TILE_PX:
             raise UsageError(f"--imposter-tile-px must be at most 1024 texels with --imposter-layout dense "
                              f"(64 views: a larger atlas exceeds 256 MiB a blob), not {self.imposter_tile_px}")
         if not (type(self.hausdorff_samples) is int and self.hausdorff_samples >= 1):
@@ -701,6 +703,10 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
 
     imposter = None
     tile = settings.imposter_tile_px if pack_plan is None else pack_plan.atlas_tile_px
+    if tile is not None and settings.imposter_layout == "dense" and tile > DENSE_MAX_TILE_PX:
+        warnings.append(f"{src}: the plan asks for {tile} px imposter tiles; the dense layout holds at most "
+                        f"{DENSE_MAX_TILE_PX}: {DENSE_MAX_TILE_PX} px tiles")
+        tile = DENSE_MAX_TILE_PX
     if settings.imposter and tile is not None:
         from instlod.bake.atlas import bake_imposter  # noqa: PLC0415 (pyrender/OSMesa)
 

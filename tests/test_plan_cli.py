@@ -308,3 +308,21 @@ def test_towers_2_5_to_4_5_km_away_need_the_imposter_alone_in_a_fraction_of_the_
     for a, b in zip(full.levels, part.levels):  # every level still measured (same numbers, to float32)
         assert (a.triangles, a.vertices) == (b.triangles, b.vertices)
         assert b.error_max == pytest.approx(a.error_max, rel=1e-5, abs=1e-7)
+
+
+def test_a_dense_scene_aware_bake_clamps_the_plans_tile_to_the_layouts_largest(sphere_src, tmp_path, monkeypatch):
+    """The dense layout holds tiles of at most DENSE_MAX_TILE_PX (1024; 32 here, so that the plan's
+    40 px tile is over it): the bake clamps the tile and says so in one warning, instead of failing."""
+    from instlod.bake import pipeline
+
+    monkeypatch.setattr(pipeline, "DENSE_MAX_TILE_PX", 32)
+    scene = ball_scene(tmp_path / "d", camera_y=-3000.0)
+    out = tmp_path / "d" / "ball.lodpack"
+    r = run("bake", sphere_src, "-o", out, "--for-scene", scene, "--imposter-layout", "dense",
+            "--imposter-tile-px", "32", *FAST, "--json")
+    assert r.exit_code == 0, r.output
+    doc = json.loads(r.stdout)
+    assert f"{sphere_src}: the plan asks for 40 px imposter tiles; the dense layout holds at most 32: 32 px tiles" \
+        in doc["warnings"]
+    p = load_pack(out)
+    assert p.imposter.tile == 32 and p.imposter.n_views == 64
