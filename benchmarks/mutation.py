@@ -73,6 +73,7 @@ CLASS_TESTS = {
 
 M = Mutant
 LOD, CAM, PACK, IMP = "runtime/lod.py", "runtime/camera.py", "runtime/pack.py", "runtime/imposter.py"
+PACK_CHECKS = "runtime/pack_checks.py"  # the manifest checks (split out of pack.py)
 PLAN = "runtime/plan.py"
 DEC, PIPE, MAT, CACHE = "bake/decimate.py", "bake/pipeline.py", "runtime/materials.py", "bake/cache.py"
 SRC = "bake/sources.py"
@@ -143,32 +144,32 @@ MUTANTS = [
       "distance mode divided by the scale"),
 
     # --- the pack reader (runtime/pack.py, runtime/imposter.py) -----------------------------------
-    M("P1", "pack", PACK, 'and 0 <= g["material"] < len(mats),', 'and 0 <= g["material"] <= len(mats),',
+    M("P1", "pack", PACK_CHECKS, 'and 0 <= g["material"] < len(mats),', 'and 0 <= g["material"] <= len(mats),',
       "off by one: a material index equal to the number of materials"),
-    M("P2", "pack", PACK, 'and 0 <= g["material"] < len(mats),', 'and -1 <= g["material"] < len(mats),',
+    M("P2", "pack", PACK_CHECKS, 'and 0 <= g["material"] < len(mats),', 'and -1 <= g["material"] < len(mats),',
       "off by one: material index -1"),
     M("P3", "pack", PACK, "if idx.size and int(idx.max()) >= pos.shape[0]:",
       "if idx.size and int(idx.max()) > pos.shape[0]:", "off by one: a vertex index equal to the count"),
-    M("P4", "pack", PACK, "isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS",
+    M("P4", "pack", PACK_CHECKS, "isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS",
       "isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS + 1", "off by one: 65 levels"),
-    M("P5", "pack", PACK, "isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS",
+    M("P5", "pack", PACK_CHECKS, "isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS",
       "isinstance(levels, list) and 1 <= len(levels) < MAX_LEVELS", "off by one: 64 levels refused"),
     M("P6", "pack", PACK, "or len(shape) > 4", "or len(shape) > 5", "off by one: 5-dimensional blobs"),
     M("P7", "pack", PACK, "if data_start + offset + nbytes > file_size:", "if data_start + offset + nbytes >= file_size:",
       "< vs <=: a blob ending at the end of the file"),
     M("P8", "pack", PACK, "if data_start + offset + nbytes > file_size:", "if data_start + offset > file_size:",
       "a blob's length ignored in the extent check"),
-    M("P9", "pack", PACK, 'need(e["triangles"] <= levels[i - 1]["triangles"]',
+    M("P9", "pack", PACK_CHECKS, 'need(e["triangles"] <= levels[i - 1]["triangles"]',
       'need(e["triangles"] < levels[i - 1]["triangles"]', "< vs <=: a level keeping the previous count"),
-    M("P10", "pack", PACK, 'need(expect == e["triangles"]', 'need(expect <= e["triangles"]',
+    M("P10", "pack", PACK_CHECKS, 'need(expect == e["triangles"]', 'need(expect <= e["triangles"]',
       "groups covering too few triangles"),
-    M("P11", "pack", PACK, 'and g["first"] == expect and', 'and g["first"] <= expect and',
+    M("P11", "pack", PACK_CHECKS, 'and g["first"] == expect and', 'and g["first"] <= expect and',
       "overlapping groups"),
-    M("P12", "pack", PACK, 'need(type(e.get("index")) is int and e["index"] == i',
+    M("P12", "pack", PACK_CHECKS, 'need(type(e.get("index")) is int and e["index"] == i',
       'need(type(e.get("index")) is int and e["index"] >= i', "a level with a wrong index"),
     # Texture shapes are checked when the pack is opened, from the blob table (the arrays read later
     # have exactly those shapes, so the same check on first use can no longer fail): the bug there.
-    M("P13", "pack", PACK, 't["shape"][2] == 4\n                 and t["shape"][0] >= 1 and t["shape"][1] >= 1,',
+    M("P13", "pack", PACK_CHECKS, 't["shape"][2] == 4\n                 and t["shape"][0] >= 1 and t["shape"][1] >= 1,',
       't["shape"][2] == 4,', "empty textures accepted (the bug fixed in this branch)"),
     M("P14", "pack", PACK, "                if not np.isfinite(a).all():  # texture lookups index with them\n",
       "                if False:\n", "non-finite UVs accepted (the bug fixed in this branch)"),
@@ -196,9 +197,9 @@ MUTANTS = [
       "off by one: offset or size -1"),
     M("P32", "pack", PACK, "if mlen > MAX_MANIFEST_BYTES or HEADER.size + mlen > size:", "if HEADER.size + mlen > size:",
       "no manifest size limit"),
-    M("P26", "pack", PACK, 'b["radius"] >= 0, "bounds.radius', 'b["radius"] > 0, "bounds.radius',
+    M("P26", "pack", PACK_CHECKS, 'b["radius"] >= 0, "bounds.radius', 'b["radius"] > 0, "bounds.radius',
       "< vs <=: radius 0 refused"),
-    M("P27", "pack", PACK, 'need(mat["alpha_mode"] in ("OPAQUE", "MASK", "BLEND"),',
+    M("P27", "pack", PACK_CHECKS, 'need(mat["alpha_mode"] in ("OPAQUE", "MASK", "BLEND"),',
       'need(mat["alpha_mode"] in ("OPAQUE", "BLEND"),', "MASK materials refused"),
     M("P28", "pack", PACK, 'for key, width in (("normals", 3), ("uvs", 2)):', 'for key, width in (("normals", 3),):',
       "UVs not checked"),
@@ -224,9 +225,9 @@ MUTANTS = [
     M("E9", "error", DEC, "u[flip], v[flip] = 1 - u[flip], 1 - v[flip]", "u[flip], v[flip] = u[flip], v[flip]",
       "samples off the triangles"),
     M("E10", "error", DEC, "self.maxdist = 4.0 * (", "self.maxdist = 0.25 * (", "distances clipped short"),
-    M("E11", "error", PIPE, '"error_max": lv.error.max, "error_rms": lv.error.rms,\n',
+    M("E11", "error", "bake/packing.py", '"error_max": lv.error.max, "error_rms": lv.error.rms,\n',
       '"error_max": lv.error.rms, "error_rms": lv.error.max,\n', "stored max and rms swapped"),
-    M("E12", "error", PIPE, '"error_samples": lv.error.samples,', '"error_samples": lv.error.samples // 2,',
+    M("E12", "error", "bake/packing.py", '"error_samples": lv.error.samples,', '"error_samples": lv.error.samples // 2,',
       "stored sample count per side"),
     M("E13", "error", PIPE, "        if err.max > limit:\n", "        if err.max >= limit:\n",
       "< vs <=: error_max_rel at exactly the limit"),
@@ -315,7 +316,7 @@ MUTANTS = [
     M("K10", "cache", CACHE, 'body = {"cache_format": CACHE_FORMAT, ', 'body = {', "cache format left out"),
     M("K19", "cache", CACHE, "        return dep.resolve().relative_to(src.resolve().parent).as_posix()\n",
       "        return dep.name\n", "dependency names without their folder"),
-    M("K20", "cache", "runtime/pack.py", "return json.dumps(obj, sort_keys=True,", "return json.dumps(obj, sort_keys=False,",
+    M("K20", "cache", "runtime/pack_write.py", "return json.dumps(obj, sort_keys=True,", "return json.dumps(obj, sort_keys=False,",
       "canonical JSON not sorted"),
     M("K21", "cache", CACHE, '    if rec["key"] != key.key:\n', "    if False:\n", "a record of another key is a hit"),
     M("K22", "cache", CACHE, 'TOOLCHAIN = ("numpy", "pymeshlab", "trimesh",', 'TOOLCHAIN = ("numpy", "trimesh",',
@@ -333,11 +334,13 @@ MUTANTS = [
       "hit test: a grown pack is a hit"),
     M("K28", "cache", CACHE, "        for chunk in iter(lambda: f.read(1 << 20), b\"\"):\n            h.update(chunk)\n",
       "        h.update(f.read(1 << 20))\n", "hit test: a copied pack compared by its first MiB only"),
-    *[M(f"K{31 + i}", "cache", PIPE, '        d["ratios"] = None if self.ratios is None else list(self.ratios)\n        return d',
-        f'        d["ratios"] = None if self.ratios is None else list(self.ratios)\n        d.pop("{name}")\n        return d',
+    *[M(f"K{31 + i}", "cache", PIPE, '        d["ratios"] = None if self.ratios is None else list(self.ratios)\n        if self',
+        f'        d["ratios"] = None if self.ratios is None else list(self.ratios)\n        d.pop("{name}")\n        if self',
         f"setting {name} left out")
       for i, name in enumerate(["imposter_tile_px", "hull", "reunwrap", "baked_texture_px", "hausdorff_samples",
-                                "error_max_rel", "imposter", "ratios"])],
+                                "error_max_rel", "imposter", "ratios", "geometry"])],
+    M("K40", "cache", PIPE, 'if self.imposter_layout == "default":  # absent',
+      'if True:  # absent', "setting imposter_layout left out"),
 
     # --- the camera (runtime/camera.py) -----------------------------------------------------------
     M("C1", "camera", CAM, "t = math.tan(math.radians(self.fov_y_deg) / 2.0) if not self.orthographic else self.half_height",

@@ -216,9 +216,14 @@ def measure_trimesh(scene_file, path: list, *, samples: int, accuracy_frames, se
     rmi = RayMeshIntersector(mesh)
     starts = np.asarray(starts, dtype=np.int64)
     faces, vertices = mesh.faces, mesh.vertices
+    # What RayMeshIntersector.intersects_first does, on its embreex scene built once: the method itself
+    # re-hashes the whole mesh to validate that cache on every call (seconds a call at 27 M triangles
+    # without xxhash), which is not tracing, and the accuracy frames make hundreds of calls.
+    from trimesh.ray.ray_pyembree import _embree_dtype  # noqa: PLC0415
+    scene = rmi._scene
 
     def first_hit(o, d):
-        return rmi.intersects_first(o, d)
+        return scene.run(np.array(o, dtype=_embree_dtype), trimesh.util.unitize(np.array(d, dtype=_embree_dtype)))
 
     first_frame_s, trace_s, hit_trace_s = _time_path(
         first_hit, path, t0, hit_samples=hit_samples, samples=samples, accuracy_frames=accuracy_frames,

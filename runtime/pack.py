@@ -1,4 +1,6 @@
-"""The .lodpack format: one module, both reader and writer (numpy only).
+"""The .lodpack format: the reader, and the one import for the writer and the format's constants
+(:mod:`instlod.runtime.pack_write`, :mod:`instlod.runtime.pack_checks`, :mod:`instlod.runtime.pack_format`;
+numpy only).
 
 The byte layout and the manifest are documented in ``docs/pack-format.md``; this module is its
 reference implementation.  Summary::
@@ -20,15 +22,11 @@ canonical JSON), so the same content gives byte-identical files.
 """
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
-import math
 import os
 import re
 import stat
-import struct
-import tempfile
 import threading
 import zlib
 from dataclasses import dataclass
@@ -38,241 +36,16 @@ from typing import Any, Mapping
 import numpy as np
 
 from instlod.runtime import limits as _limits
-from instlod.runtime.errors import LevelNotHeldError, OutputError, PackFormatError, PackNotFoundError, printable
+from instlod.runtime.errors import LevelNotHeldError, PackFormatError, PackNotFoundError
 from instlod.runtime.limits import Limits
-
-FORMAT_NAME = "instlod-pack"
-#: (major, minor) this module reads and writes.  1.0: levels and materials.  1.1: adds the optional
-#: imposter atlas.  1.2: optional per-level ``coverage_loss`` and ``projected_area``.  1.3: adds the
-#: optional ``partial`` key: a pack baked for one scene, holding only the levels that scene's camera can
-#: select.  1.4: the ``meshopt`` blob encoding (:mod:`instlod.runtime.codec`).  Every 1.x file up to
-#: this one is read; the writer labels a file with the lowest version that describes it
-#: (:func:`lowest_version`; ``docs/pack-format.md``).
-FORMAT_VERSION = (1, 4)
-#: The first version with per-level ``coverage_loss`` / ``projected_area`` keys.
-LEVEL_AREA_VERSION = (1, 2)
-#: The first version whose packs may be partial.
-PARTIAL_VERSION = (1, 3)
-#: The first minor version with the ``meshopt`` encoding.
-MESHOPT_VERSION = (1, 4)
-#: The version of a pack that uses none of the above (the optional imposter atlas is 1.1's).
-BASE_VERSION = (1, 1)
-#: The per-level keys that make a pack 1.2.
-LEVEL_AREA_KEYS = ("coverage_loss", "projected_area")
-MAGIC = b"LODPACK\x00"
-HEADER = struct.Struct("<8sHHIQ32s")  # magic, major, minor, flags, manifest length, manifest sha256
-ALIGN = 64
-
-#: Fixed limits that keep a hostile file from costing unbounded memory or time (the inflated size of
-#: blobs is bounded by ``Limits.blob_bytes`` and ``Limits.pack_bytes``: ``instlod.runtime.limits``).
-MAX_MANIFEST_BYTES = 16 << 20
-MAX_BLOBS = 100_000
-MAX_LEVELS = 64
-MAX_DIM = 1 << 31
-#: Longest ``partial.scene`` path and ``partial.pack`` name a reader accepts, characters.
-MAX_PARTIAL_TEXT = 4096
-#: Most views a level's ``projected_area`` may list.
-MAX_AREA_VIEWS = 1024
-
-_NAME_RE = re.compile(r"^[a-z0-9_]{1,64}(/[a-z0-9_]{1,64}){0,7}$")
-_DTYPES = {"<f4": np.float32, "<u4": np.uint32, "<u1": np.uint8, "<f2": np.float16, "<i4": np.int32,
-           "<f8": np.float64, "<u2": np.uint16}
-_ENCODINGS = ("raw", "zlib", "meshopt")
-
-
-def _finite(x: Any) -> bool:
-    """A JSON number (not a bool) that is finite as a float (huge integers are not)."""
-    if type(x) not in (int, float):
-        return False
-    try:
-        return math.isfinite(float(x))
-    except OverflowError:
-        return False
-
-
-def _refuse_constant(name: str) -> None:
-    raise ValueError(f"{name} is not a JSON number")
-
-
-def _count(x: Any, lo: int = 0, hi: int = MAX_DIM) -> bool:
-    """An integer (not a bool) in [lo, hi)."""
-    return type(x) is int and lo <= x < hi
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` (parsed JSON) with every non-finite float made None, so that it prints as valid JSON
-    (a manifest may hold ``1e999``, which parses as inf, in a key nothing checks)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [json_safe(v) for v in value]
-    return value
-
-
-# ----------------------------------------------------------------------------------------------
-# Writing
-# ----------------------------------------------------------------------------------------------
-
-def canonical_json(obj: Any) -> bytes:
-    """Sorted keys, no whitespace, ASCII, no NaN: the same value always gives the same bytes (the pack
-    manifest, the batch's cache keys and records)."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False).encode("utf-8")
-
-
-def _dtype_code(arr: np.ndarray) -> str:
-    code = arr.dtype.newbyteorder("<").str if arr.dtype.byteorder not in "<=|" else arr.dtype.str
-    code = code.replace("|", "<")
-    if code not in _DTYPES:
-        raise TypeError(f"unsupported array dtype {arr.dtype} for a pack blob")
-    return code
-
-
-def atomic_write(path: Path, chunks) -> None:
-    """Write ``chunks`` (bytes) to a temporary file in ``path``'s folder, fsync, rename over ``path``:
-    readers see the old file or the new one, never a partial one; a failure leaves no temporary file."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".tmp-", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            for chunk in chunks:
-                f.write(chunk)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def check_writable(path: str | os.PathLike, what: str = "pack") -> None:
-    """Raise :class:`OutputError` now, before any work, if ``path`` (a file to write, or with ``what``
-    "folder" a folder to create) could not be written: its nearest existing ancestor is not a folder
-    in which a file can be created (read-only, a file in the way, no permission).  Leaves nothing
-    behind."""
-    p = Path(path)
-    if p.is_dir() and what != "folder":
-        raise OutputError(f"{p}: cannot write the {what} (it is a folder)")
-    parent = p if what == "folder" else p.parent
-    anc = parent if str(parent) else Path(".")
-    while not anc.exists():
-        if anc.parent == anc:
-            break
-        anc = anc.parent
-    if not anc.is_dir():
-        raise OutputError(f"{p}: cannot write the {what} ({anc} is not a folder)")
-    if not os.access(anc, os.W_OK | os.X_OK):
-        try:
-            read_only = bool(os.statvfs(anc).f_flag & os.ST_RDONLY)
-        except (OSError, AttributeError):
-            read_only = False
-        raise OutputError(f"{p}: cannot write the {what} ({anc} is "
-                          f"{'on a read-only file system' if read_only else 'not writable'})")
-    try:  # access() says yes to root everywhere: try it (an unnamed file, gone when closed)
-        tempfile.TemporaryFile(dir=anc).close()
-    except OSError as err:
-        why = ("the disk is full" if err.errno in (errno.ENOSPC, errno.EDQUOT) else
-               f"{anc} is on a read-only file system" if err.errno == errno.EROFS else f"{anc} is not writable")
-        raise OutputError(f"{p}: cannot write the {what} ({why})") from err
-
-
-#: ``write_pack``'s ``compress`` values: how a blob is stored.
-COMPRESSIONS = ("zlib", "meshopt", "meshopt_triangles")
-
-
-def _encode(name: str, arr: np.ndarray, how: Any) -> tuple[str, bytes, dict | None]:
-    """(encoding, stored bytes, meshopt entry or None) of one blob."""
-    if how is True:
-        how = "zlib"
-    if how in (None, False):
-        return "raw", arr.tobytes(), None
-    if how not in COMPRESSIONS:
-        raise ValueError(f"blob {name!r}: compress must be one of {', '.join(COMPRESSIONS)} or a bool, not {how!r}")
-    if how == "zlib":
-        return "zlib", zlib.compress(arr.tobytes(), 6), None
-    if arr.size == 0:  # nothing to encode: an empty array is stored as it is
-        return "raw", b"", None
-    from instlod.runtime import codec  # noqa: PLC0415 (meshoptimizer, only where streams are written)
-
-    data, entry = codec.encode_triangles(arr) if how == "meshopt_triangles" else codec.encode_vertices(arr)
-    return "meshopt", data, entry
-
-
-def lowest_version(manifest: Mapping[str, Any], blobs: Mapping[str, Mapping[str, Any]]) -> tuple[tuple[int, int], str]:
-    """(the lowest format version that describes a pack, what needs it): 1.4 if any blob is
-    meshopt-encoded, else 1.3 if the manifest has a ``partial`` entry, else 1.2 if any level entry has a
-    ``coverage_loss`` or ``projected_area`` key, else 1.1."""
-    meshopt = sorted(name for name, b in blobs.items() if b.get("encoding") == "meshopt")
-    if meshopt:
-        return MESHOPT_VERSION, f"the meshopt encoding (blob {meshopt[0]!r})"
-    if manifest.get("partial") is not None:
-        return PARTIAL_VERSION, "manifest key 'partial'"
-    levels = manifest.get("levels")
-    for i, lv in enumerate(levels if isinstance(levels, (list, tuple)) else ()):
-        keys = [k for k in LEVEL_AREA_KEYS if isinstance(lv, Mapping) and k in lv]
-        if keys:
-            return LEVEL_AREA_VERSION, f"level {i}'s {keys[0]!r}"
-    return BASE_VERSION, "a pack"
-
-
-def write_pack(path: str | os.PathLike, manifest: Mapping[str, Any],
-               arrays: Mapping[str, np.ndarray], *, compress: Mapping[str, Any] | None = None,
-               version: tuple[int, int] | None = None) -> None:
-    """Write a pack atomically and deterministically.
-
-    Parameters
-    ----------
-    path : output file; written as ``<path>.tmp-*`` in the same folder, fsynced, then renamed.
-    manifest : JSON-serialisable dict (without ``format``, ``version`` and ``blobs``, which this adds).
-      Blob names referenced from it must be keys of ``arrays``.
-    arrays : blob name -> numpy array (C-contiguous copy made here, little endian).
-    compress : blob name -> how to store it: ``True`` or ``"zlib"`` zlib-compressed (level 6,
-      deterministic); ``"meshopt"`` a vertex array (n, k) in meshoptimizer's vertex codec, as exact
-      integers where its values allow (``docs/pack-format.md``); ``"meshopt_triangles"`` (m, 3) uint32
-      triangles in its index codec; absent or ``False``: raw.  Both meshopt encodings are lossless.
-    version : the format version written; default: the lowest that describes the file
-      (:func:`lowest_version`).  A version below one a feature needs (meshopt, ``partial``, a level's
-      ``coverage_loss``/``projected_area``) is a ``ValueError``; 1.0 and 1.1 are the caller's choice.
-    """
-    compress = compress or {}
-    blobs: dict[str, dict[str, Any]] = {}
-    payloads: list[bytes] = []
-    offset = 0
-    for name in sorted(arrays):
-        if not _NAME_RE.fullmatch(name):
-            raise ValueError(f"bad blob name {name!r}")
-        arr = np.ascontiguousarray(arrays[name])
-        code = _dtype_code(arr)
-        arr = arr.astype(np.dtype(code), copy=False)
-        encoding, data, mentry = _encode(name, arr, compress.get(name))
-        blobs[name] = {"offset": offset, "nbytes": len(data), "raw_nbytes": arr.nbytes, "dtype": code,
-                       "shape": list(arr.shape), "encoding": encoding,
-                       "sha256": hashlib.sha256(data).hexdigest()}
-        if mentry is not None:
-            blobs[name]["meshopt"] = mentry
-        pad = (-len(data)) % ALIGN
-        payloads.append(data + b"\x00" * pad)
-        offset += len(data) + pad
-    needed, why = lowest_version(manifest, blobs)
-    if version is None:
-        version = needed
-    elif tuple(version) < needed and needed > BASE_VERSION:  # a version the file's content contradicts
-        raise ValueError(f"{why} needs format {needed[0]}.{needed[1]}, not {version[0]}.{version[1]}")
-    full = dict(manifest)
-    full["format"] = FORMAT_NAME
-    full["version"] = f"{version[0]}.{version[1]}"
-    full["blobs"] = blobs
-    mbytes = canonical_json(full)
-    header = HEADER.pack(MAGIC, version[0], version[1], 0, len(mbytes), hashlib.sha256(mbytes).digest())
-    head = header + mbytes
-    head += b"\x00" * ((-len(head)) % ALIGN)
-
-    atomic_write(Path(path), [head, *payloads])
+from instlod.runtime.pack_format import (FORMAT_NAME, FORMAT_VERSION, LEVEL_AREA_VERSION, PARTIAL_VERSION,
+                                         MESHOPT_VERSION, BASE_VERSION, LEVEL_AREA_KEYS, MAGIC, HEADER,
+                                         ALIGN, MAX_MANIFEST_BYTES, MAX_BLOBS, MAX_LEVELS, MAX_DIM,
+                                         MAX_PARTIAL_TEXT, MAX_AREA_VIEWS, _NAME_RE, _DTYPES, _ENCODINGS,
+                                         _fail, _finite, _refuse_constant, _count, json_safe)  # noqa: F401  (re-exported)
+from instlod.runtime.pack_write import (COMPRESSIONS, atomic_write, canonical_json, check_writable,  # noqa: F401
+                                        lowest_version, write_pack)
+from instlod.runtime.pack_checks import _PARTIAL_KEYS, _check_manifest, _check_partial  # noqa: F401
 
 
 # ----------------------------------------------------------------------------------------------
@@ -287,10 +60,6 @@ def _open_regular(path: Path):
         os.close(fd)
         raise _fail(path, "not a regular file")
     return os.fdopen(fd, "rb")
-
-
-def _fail(path: Path, problem: str) -> PackFormatError:
-    return PackFormatError(printable(f"{path}: {problem}"))
 
 
 class _BlobReader:
@@ -756,127 +525,6 @@ class Pack:
 
     def __repr__(self) -> str:
         return f"Pack({str(self.path)!r}, levels={len(self.levels)}, version={self.manifest['version']})"
-
-
-def _check_manifest(path: Path, m: dict, version: tuple[int, int] = FORMAT_VERSION) -> None:
-    """Structural checks on the manifest, so that later code can index it without surprises."""
-    def need(cond: bool, problem: str) -> None:
-        if not cond:
-            raise _fail(path, problem)
-
-    blobs = m["blobs"]
-    for key in ("generator", "units"):
-        need(m.get(key) is None or isinstance(m[key], str), f"manifest {key!r} must be a string")
-    src = m.get("source")
-    need(src is None or (isinstance(src, dict) and all(isinstance(v, str) for v in src.values())),
-         "manifest 'source' must be an object of strings")
-    need(m.get("up_axis", "+Y") in ("+X", "+Y", "+Z", "-X", "-Y", "-Z"), "manifest 'up_axis' must be an axis such as '+Y'")
-    b = m.get("bounds")
-    need(isinstance(b, dict), "manifest has no 'bounds'")
-    for key, n in (("center", 3), ("min", 3), ("max", 3)):
-        v = b.get(key)
-        need(isinstance(v, list) and len(v) == n and all(_finite(x) for x in v),
-             f"bounds.{key} must be {n} finite numbers")
-    need(_finite(b.get("radius")) and b["radius"] >= 0, "bounds.radius must be a finite number >= 0")
-    mats = m.get("materials")
-    need(isinstance(mats, list) and len(mats) <= 4096, "manifest 'materials' must be a list")
-    for i, mat in enumerate(mats):
-        need(isinstance(mat, dict), f"material {i} is not an object")
-        for key in ("name", "base_color_factor", "alpha_mode", "alpha_cutoff", "double_sided"):
-            need(key in mat, f"material {i} lacks {key!r}")
-        need(mat["alpha_mode"] in ("OPAQUE", "MASK", "BLEND"), f"material {i}: bad alpha_mode")
-        need(isinstance(mat["base_color_factor"], list) and len(mat["base_color_factor"]) == 4
-             and all(_finite(x) for x in mat["base_color_factor"]),
-             f"material {i}: base_color_factor must be 4 finite numbers")
-        need(_finite(mat["alpha_cutoff"]), f"material {i}: alpha_cutoff must be a finite number")
-        need(isinstance(mat["name"], str), f"material {i}: name must be a string")
-        need(isinstance(mat["double_sided"], bool), f"material {i}: double_sided must be true or false")
-        tex = mat.get("base_color_texture")
-        need(tex is None or (isinstance(tex, str) and tex in blobs), f"material {i}: texture blob {tex!r} missing")
-        if tex is not None:  # from the blob table: an empty or misshapen texture is refused before use
-            t = blobs[tex]
-            need(t["dtype"] == "<u1" and len(t["shape"]) == 3 and t["shape"][2] == 4
-                 and t["shape"][0] >= 1 and t["shape"][1] >= 1,
-                 f"material {i}: texture must be (H, W, 4) uint8 with H, W >= 1, found {t['shape']} {t['dtype']}")
-    levels = m.get("levels")
-    need(isinstance(levels, list) and 1 <= len(levels) <= MAX_LEVELS,
-         f"manifest must list 1 to {MAX_LEVELS} levels")
-    held = _check_partial(path, m, len(levels), version)
-    for i, e in enumerate(levels):
-        need(isinstance(e, dict), f"level {i} is not an object")
-        need(type(e.get("index")) is int and e["index"] == i, f"level {i} has index {e.get('index')!r}")
-        for key in ("triangles", "vertices"):
-            need(type(e.get(key)) is int and 0 <= e[key] < MAX_DIM, f"level {i}: bad {key!r}")
-        for key in ("error_max", "error_rms"):
-            need(_finite(e.get(key)) and e[key] >= 0, f"level {i}: bad {key!r}")
-        need(_finite(e.get("area_ratio", 1.0)) and e.get("area_ratio", 1.0) >= 0, f"level {i}: bad 'area_ratio'")
-        need(_finite(e.get("coverage_loss", 0.0)) and e.get("coverage_loss", 0.0) >= 0,
-             f"level {i}: bad 'coverage_loss'")  # optional (format 1.2)
-        pa = e.get("projected_area")  # optional (format 1.2): one area per imposter view
-        need(pa is None or (isinstance(pa, list) and len(pa) <= MAX_AREA_VIEWS
-                            and all(type(x) in (int, float) and _finite(x) and x >= 0 for x in pa)),
-             f"level {i}: bad 'projected_area'")
-        need(e.get("ratio") is None or _finite(e["ratio"]), f"level {i}: bad 'ratio'")
-        need(e.get("uv_source", "none") in ("source", "decimated", "xatlas", "none"), f"level {i}: bad 'uv_source'")
-        arrays = e.get("arrays")
-        if arrays is None and held is not None:  # a level a partial pack does not hold
-            need(i not in held, f"level {i}: partial.levels_held lists it but it names no arrays")
-            arrays = {}
-        else:
-            need(isinstance(arrays, dict) and "positions" in arrays and "indices" in arrays,
-                 f"level {i}: arrays must name positions and indices")
-            need(held is None or i in held, f"level {i}: names arrays but partial.levels_held leaves it out")
-        for key, name in arrays.items():
-            need(key in ("positions", "indices", "normals", "uvs"), f"level {i}: unknown array {key!r}")
-            need(isinstance(name, str) and name in blobs, f"level {i}: blob {name!r} missing")
-        groups = e.get("groups")
-        need(isinstance(groups, list), f"level {i}: groups must be a list")
-        expect = 0
-        for g in groups:
-            need(isinstance(g, dict) and type(g.get("material")) is int and 0 <= g["material"] < len(mats),
-                 f"level {i}: group names a material out of range")
-            need(type(g.get("first")) is int and g["first"] == expect and type(g.get("count")) is int
-                 and g["count"] >= 0,
-                 f"level {i}: groups must tile the triangles in order")
-            expect += g["count"]
-        need(expect == e["triangles"], f"level {i}: groups cover {expect} of {e['triangles']} triangles")
-        if i > 0:
-            need(e["triangles"] <= levels[i - 1]["triangles"], f"level {i} has more triangles than level {i - 1}")
-    imp = m.get("imposter")
-    need(imp is None or isinstance(imp, dict), "manifest 'imposter' must be an object or null")
-    need(held is None or held or imp is not None,
-         "partial.levels_held is empty and there is no imposter: the pack holds nothing to draw")
-
-
-_HEX64 = re.compile(r"[0-9a-f]{64}")
-_PARTIAL_KEYS = ("scene", "scene_sha256", "pack", "inputs_sha256", "levels_held")
-
-
-def _check_partial(path: Path, m: dict, n_levels: int, version: tuple[int, int]) -> set[int] | None:
-    """The ``partial`` entry (format 1.3): None for a full pack, else the set of held level indices."""
-    p = m.get("partial")
-    if p is None:
-        return None
-    if tuple(version) < PARTIAL_VERSION:
-        raise _fail(path, f"manifest key 'partial' needs format {PARTIAL_VERSION[0]}.{PARTIAL_VERSION[1]}, "
-                          f"the pack says {version[0]}.{version[1]}")
-    if not isinstance(p, dict):
-        raise _fail(path, "manifest 'partial' must be an object or null")
-    for key in _PARTIAL_KEYS:
-        if key not in p:
-            raise _fail(path, f"partial lacks {key!r}")
-    for key in ("scene", "pack"):
-        v = p[key]
-        if not (isinstance(v, str) and 0 < len(v) <= MAX_PARTIAL_TEXT and v.isprintable()):
-            raise _fail(path, f"partial.{key} must be a printable string of 1 to {MAX_PARTIAL_TEXT} characters")
-    for key in ("scene_sha256", "inputs_sha256"):
-        if not (isinstance(p[key], str) and _HEX64.fullmatch(p[key])):
-            raise _fail(path, f"partial.{key} must be 64 lowercase hex digits")
-    held = p["levels_held"]
-    if (not isinstance(held, list) or not all(type(i) is int and 0 <= i < n_levels for i in held)
-            or any(b <= a for a, b in zip(held, held[1:]))):
-        raise _fail(path, f"partial.levels_held must be increasing level indices in 0..{n_levels - 1}")
-    return set(held)
 
 
 def held_text(levels_held, imposter: bool) -> str:

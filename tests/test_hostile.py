@@ -460,12 +460,12 @@ class TestBadInputIsOneLineNeverATraceback:
     def test_a_full_disk_while_writing_is_an_output_error(self, tmp_path, monkeypatch):
         """Without a tmpfs to fill: the write itself fails with ENOSPC (simulated)."""
         from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
-        from instlod.runtime import pack as pack_module  # noqa: PLC0415
+        from instlod.runtime import pack_write  # noqa: PLC0415
         from instlod.runtime.errors import OutputError  # noqa: PLC0415
 
         def full(path, chunks):
             raise OSError(errno.ENOSPC, "No space left on device")
-        monkeypatch.setattr(pack_module, "atomic_write", full)
+        monkeypatch.setattr(pack_write, "atomic_write", full)
         src = H.write_obj(tmp_path / "a.obj")
         with pytest.raises(OutputError) as info:
             bake_file(src, tmp_path / "out" / "a.lodpack", BakeSettings(imposter=False, hausdorff_samples=500))
