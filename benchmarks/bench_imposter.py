@@ -6,8 +6,8 @@ rays through the texel centres, orthographic, along the view's forward f from fa
 plane (origins = ``Imposter.texel_points(k) - 3 R f``; the convention itself is checked by the tests).
 Rays honour the materials as the bake should: OPAQUE stops a ray; MASK stops it where texture alpha x
 factor alpha >= cutoff and is passed through elsewhere; BLEND multiplies the transmittance by
-(1 - alpha) and goes on (opacity = 1 - prod(1 - alpha)); back faces of single-sided materials are
-passed through (``--no-cull`` to hit them).  Textures are sampled nearest at full resolution,
+(1 - alpha) and goes on (opacity = 1 - prod(1 - alpha)); back faces are hit too, as the runtime's
+tracers and the imposter's views do (``--cull`` passes through those of single-sided materials, as glTF says).  Textures are sampled nearest at full resolution,
 ``row = (1 - v) H``, repeat wrap.  Reported per mesh, min and mean over the 16 views:
 
 * IoU>0: imposter alpha > 0 against centre-ray opacity > 0 (what the brief asked; MSAA coverage of
@@ -90,7 +90,7 @@ class Imp:
 class RayCaster:
     """LOD0 in an embreex scene (rebased on ``center``), traced with the materials' alpha."""
 
-    def __init__(self, lod0, materials, center, radius, *, cull=True):
+    def __init__(self, lod0, materials, center, radius, *, cull=False):
         from embreex import rtcore_scene
         from embreex.mesh_construction import TriangleMesh
 
@@ -129,7 +129,7 @@ class RayCaster:
         object-space ``origins`` along ``direction``.  OPAQUE stops a ray; MASK stops it where alpha >=
         cutoff and is skipped elsewhere; BLEND multiplies the transmittance by (1 - alpha) and goes on.
         With ``cull``, back faces (Ng . direction > 0) of single-sided materials are skipped, as glTF
-        (and the imposter's rasteriser) does."""
+        says; by default they are not, as the runtime's tracers and the imposter's views do."""
         n = len(origins)
         o = origins - self.center
         trans = np.ones(n)
@@ -216,7 +216,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--only", default="")
     ap.add_argument("--no-sweep", action="store_true")
-    ap.add_argument("--no-cull", action="store_true", help="ground-truth rays hit back faces too")
+    ap.add_argument("--cull", action="store_true",
+                    help="ground-truth rays pass through back faces of single-sided materials (glTF's rule)")
     args = ap.parse_args(argv)
     only = {s for s in args.only.split(",") if s}
 
@@ -248,7 +249,7 @@ def main(argv=None):
             continue
         seconds, (entry, arrays, _) = timed_bake(lod0, mats, center, radius, args.tile, args.repeat)
         imp = Imp(entry, arrays).imp
-        caster = RayCaster(lod0, mats, center, radius, cull=not args.no_cull)
+        caster = RayCaster(lod0, mats, center, radius, cull=args.cull)
         centre, ray_depth, cover = ray_silhouettes(caster, imp)
         _, _, cover64 = ray_silhouettes(caster, imp, supersample=8)
         alpha = imp.albedo[..., 3]

@@ -336,7 +336,7 @@ class Level:
                 r.check_declared(arrays[role], (self.vertices, columns), "<f4", f"level {self.index}: {role}")
         pos = r.get(arrays["positions"])
         idx = r.get(arrays["indices"])
-        if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3 or pos.shape[0] != self.vertices:
+        if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3:  # (the count: check_declared)
             raise _fail(path, f"level {self.index}: positions must be ({self.vertices}, 3) float32, "
                               f"found {pos.shape} {pos.dtype}")
         if idx.dtype != np.uint32 or idx.ndim != 2 or idx.shape[1] != 3 or idx.shape[0] != self.triangles:
