@@ -172,6 +172,9 @@ class Imposter:
             raise self._fail("blobs must name albedo, normal and depth")
         self.version = version
         self.tile = tile
+        #: The tile the views were rendered at (a scene-aware atlas is area-resampled from a larger
+        #: render; else ``tile``).
+        self.rendered_tile = rendered
         self.elevations_deg = elev
         self.azimuths_deg = azim
         self.views = view_directions(elev, azim)

@@ -320,12 +320,16 @@ class NativeScene:
         up = _c(imp._up, np.float32)
         alpha = _c(imp.albedo[..., 3], np.uint8)
         depth = _c(imp.depth, np.float32) if relief else None
+        # The joins are lengths of the views as rendered: an atlas resampled from a larger render
+        # (scene-aware) joins over as much of the object as the full one, not over its coarser texels
+        # (joins of 2 coarse texels made the far towers' imposters cover 7.6 % more than the full pack's).
+        scale = float(imp.tile) / float(getattr(imp, "rendered_tile", imp.tile))
         st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
                                         _ptr(views, ctypes.c_float), _ptr(right, ctypes.c_float),
                                         _ptr(up, ctypes.c_float), _ptr(_c(imp.center, np.float32), ctypes.c_float),
                                         float(imp.half_extent), _ptr(alpha, ctypes.c_uint8),
                                         None if depth is None else _ptr(depth, ctypes.c_float),
-                                        RELIEF_JOIN_TEXELS, RELIEF_JOIN_OPAQUE_TEXELS)
+                                        RELIEF_JOIN_TEXELS * scale, RELIEF_JOIN_OPAQUE_TEXELS * scale)
         _check(self.lib, st, "cannot hand the imposter to the tracer")
 
     def build_level(self, pid: int, pack, level: int) -> None:

@@ -370,3 +370,30 @@ print("ok")
                             capture_output=True, text=True, env={**os.environ, "INSTLOD_NATIVE": "0"})
     assert forced.returncode == 1
     assert "NativeError: arrangement 'native' is not available here: INSTLOD_NATIVE=0" in forced.stderr
+
+
+def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
+    """The relief's joins (RELIEF_JOIN_TEXELS, RELIEF_JOIN_OPAQUE_TEXELS) are lengths of the views as
+    rendered: a scene-aware atlas of 40 texels area-resampled from a 128-texel render joins over
+    40/128 of its own texels (as much of the object as the full atlas), a plain atlas over the
+    constants themselves."""
+    from types import SimpleNamespace
+
+    from instlod.runtime import native
+
+    calls = []
+
+    class Lib:
+        def inl_pack_imposter(self, *args):
+            calls.append(args)
+            return 0
+
+    v = np.zeros((16, 3), np.float32)
+    for tile, rendered in ((40, 128), (40, 40)):
+        imp = SimpleNamespace(views=v, _right=v, _up=v, albedo=np.zeros((16, tile, tile, 4), np.uint8),
+                              depth=np.zeros((16, tile, tile), np.float32), tile=tile, rendered_tile=rendered,
+                              n_views=16, center=np.zeros(3), half_extent=1.0)
+        native.NativeScene.attach_imposter(SimpleNamespace(lib=Lib(), handle=None), 0, imp)
+        join, join_opaque = calls[-1][-2:]
+        assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered, rel=1e-12)
+        assert join_opaque == pytest.approx(native.RELIEF_JOIN_OPAQUE_TEXELS * tile / rendered, rel=1e-12)
