@@ -34,6 +34,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from instlod.runtime.pack_format import _finite  # a JSON number, finite as a float (huge integers are not)
+
 #: First byte of a meshopt stream: codec in the high nibble, version in the low one.
 VERTEX_CODEC, INDEX_CODEC = 0xA0, 0xE0
 #: The stream versions this reader decodes (meshoptimizer 0.22+ decodes vertex 0-1, index 0-1).
@@ -237,7 +239,7 @@ def encode_triangles(arr: np.ndarray) -> tuple[bytes, dict]:
 # ----------------------------------------------------------------------------------------------
 
 def _is_power_of_two(x: Any) -> bool:
-    if type(x) not in (int, float) or not math.isfinite(x) or x <= 0:
+    if not _finite(x) or x <= 0:
         return False
     m, _ = math.frexp(float(x))
     return m == 0.5
@@ -311,7 +313,7 @@ def _check_quantized(where: str, q: Any, shape, dtype: str, stride: int, fail: F
         if not _is_power_of_two(st) or not 2.0 ** -149 <= st <= 2.0 ** 127:
             raise fail(f"{where} quantized steps must be powers of two a float32 holds (2^-149 to 2^127), "
                        f"not {step}")
-        if type(o) not in (int, float) or not math.isfinite(o):
+        if not _finite(o):
             raise fail(f"{where} quantized offsets must be finite numbers")
         if abs(o) + st * top > FLOAT32_MAX:
             raise fail(f"{where} quantized values would exceed float32 (offset {offset}, step {step})")

@@ -603,6 +603,11 @@ MESHOPT_DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     "meshopt_step_not_power_of_two": ("open", "quantized steps must be powers of two a float32 holds",
                                       _edit(_m_quantized(_POS, step=[3.0, 2.0, 2.0]))),
     "meshopt_offset_infinite": ("open", "quantized offsets must be finite numbers", _offset_infinite),
+    # JSON integers too large for a float (found by benchmarks/fuzz_pack.py: an OverflowError)
+    "meshopt_step_huge_integer": ("open", "quantized steps must be powers of two a float32 holds",
+                                  _edit(_m_quantized(_POS, step=[10 ** 400, 2.0, 2.0]))),
+    "meshopt_offset_huge_integer": ("open", "quantized offsets must be finite numbers",
+                                    _edit(_m_quantized(_POS, offset=[10 ** 400, 0.0, 0.0]))),
     "meshopt_step_below_float32": ("open", "quantized steps must be powers of two a float32 holds",
                                    _edit(_m_quantized(_POS, step=[2.0 ** -160, 2.0, 2.0]))),
     # the stream (caught when the level is used)
