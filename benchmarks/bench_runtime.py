@@ -21,13 +21,14 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import resource
 import statistics
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from instlod.harness.tradeoff import _median_time, _peak_rss_bytes as _peak, _rss_bytes as _rss  # the harness's own
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD = ROOT / "out"  # the packs make demo bakes (the demo scene files point at ../out/)
@@ -74,24 +75,6 @@ def build_scene(kind: str, arrangement: str, n_masts: int = 2000, threads: int =
 # ----------------------------------------------------------------------------------------------
 # Measurements (each in a fresh process)
 # ----------------------------------------------------------------------------------------------
-
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-def _peak() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
-
-def _median_time(fn, repeat):
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
 
 def measure_ours(kind, arrangement, mode, n_masts, threads, repeat):
     import instlod.runtime.embree  # noqa: F401  (imports before the baseline)

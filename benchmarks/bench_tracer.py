@@ -37,7 +37,6 @@ import dataclasses
 import json
 import multiprocessing as mp
 import os
-import resource
 import statistics
 import subprocess
 import sys
@@ -45,6 +44,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from instlod.harness.peers import _Placements, mitsuba_scene
+from instlod.harness.tradeoff import _median_time, _peak_rss_bytes as _peak, _rss_bytes as _rss  # the harness's own
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "out"
@@ -121,24 +123,6 @@ def build(kind: str, tracer: str | None, threads: int):
 # Measurements (each in a fresh process)
 # ----------------------------------------------------------------------------------------------
 
-def _rss() -> int:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
-
-
-def _peak() -> int:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-
-
-def _median(fn, repeat):
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
-
 def measure_instlod(kind, tracer, mode, threads, repeat):
     import instlod.runtime  # noqa: F401  (imports before the baseline)
     from instlod.runtime import LodSettings
@@ -152,9 +136,9 @@ def measure_instlod(kind, tracer, mode, threads, repeat):
     arr = sc.arrangement_snapshot()
     trace_camera(arr, cam, threads=threads, attributes=False)
     first = time.perf_counter() - t0
-    trace = _median(lambda: trace_camera(arr, cam, threads=threads, attributes=False), repeat)
+    trace = _median_time(lambda: trace_camera(arr, cam, threads=threads, attributes=False), repeat)
     o, d = cam.rays()
-    given = _median(lambda: sc.trace(o, d, threads=threads, attributes=False), repeat)
+    given = _median_time(lambda: sc.trace(o, d, threads=threads, attributes=False), repeat)
     h = sc.trace(o, d, threads=threads, attributes=False)
     st = sc.stats()
     alpha = _alpha_hits(sc, h)
@@ -192,40 +176,7 @@ def measure_mitsuba(kind, threads, repeat):
     t0 = time.perf_counter()
     sc, cam, _ = build(kind, "combined", threads)
     origin = sc.origin
-    doc = {"type": "scene"}
-    first_of = []
-    for gi, g in enumerate(sc.groups):
-        lv = g.pack.levels[0]
-        mesh = mi.Mesh(f"m{gi}", lv.vertices, lv.triangles)
-        prm = mi.traverse(mesh)
-        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(lv.positions).ravel())
-        prm["faces"] = mi.UInt(np.ascontiguousarray(lv.indices).ravel())
-        prm.update()
-        sg = mi.load_dict({"type": "shapegroup", "m": mesh})
-        doc[f"sg{gi}"] = sg
-        idx = np.arange(g.n)
-        lin = g.rotations(idx, sc.up) * g.scales(idx)[:, None, None]
-        for i in range(g.n):
-            m = np.eye(4)
-            m[:3, :3] = lin[i]
-            m[:3, 3] = g.positions[i] - origin
-            doc[f"i{g.first + i}"] = {"type": "instance", "shapegroup": sg, "to_world": mi.ScalarTransform4f(m)}
-        first_of.append(g.first)
-    if sc.terrain is not None:
-        verts, idx = sc.terrain.mesh(origin)
-        tm = mi.Mesh("terrain", len(verts), len(idx))
-        prm = mi.traverse(tm)
-        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, dtype=np.float32).ravel())
-        prm["faces"] = mi.UInt(np.ascontiguousarray(idx, dtype=np.uint32).ravel())
-        prm.update()
-        doc["terrain"] = tm
-    scene = mi.load_dict(doc)
-    reg = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), dtype=np.int64)
-    table = np.full(int(reg.max()) + 1 if reg.size else 1, -1, np.int64)
-    for r, s in zip(reg, scene.shapes()):
-        name = s.id()
-        if name.startswith("i") and name[1:].isdigit():
-            table[r] = int(name[1:])
+    scene, table = mitsuba_scene(_Placements(sc))
     o, d = cam.rays()
     o32 = (o - origin).astype(np.float32)
     d32 = d.astype(np.float32)
@@ -241,7 +192,7 @@ def measure_mitsuba(kind, threads, repeat):
 
     go()
     first = time.perf_counter() - t0
-    trace = _median(go, repeat)
+    trace = _median_time(go, repeat)
     t, r = go()
     inst = np.where((r > 0) & (r < table.size), table[np.clip(r, 0, table.size - 1)], -1)
     inst = np.where(np.isfinite(t), inst, -1)
@@ -268,7 +219,7 @@ def measure_scaling(n, tracer, threads):
     sc.update(cam, lod)
     first = time.perf_counter() - t
     arr = sc.arrangement_snapshot()
-    trace = _median(lambda: trace_camera(arr, cam, threads=threads, attributes=False), 3)
+    trace = _median_time(lambda: trace_camera(arr, cam, threads=threads, attributes=False), 3)
     moves, changed = [], []
     for k in range(1, 6):
         c = dataclasses.replace(cam, position=cam.position + [0.0, 10.0 * k, 0.0])

@@ -19,15 +19,13 @@ executions per second, the slowest execution and the peak resident memory (bound
 from __future__ import annotations
 
 import argparse
-import collections
 import importlib.util
 import random
-import resource
 import sys
 import tempfile
-import time
-import traceback
 from pathlib import Path
+
+from fuzzing import Tally
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,11 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     mc = _load_corpus_module()
     small = _small_limits()
     rng = random.Random(args.seed)
-    outcomes = collections.Counter()
-    by_kind = collections.Counter()
-    findings: dict[tuple, dict] = {}
-    slowest = (0.0, "")
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tally = Tally(args.runs, args.seconds)
     with tempfile.TemporaryDirectory(prefix="instlod-fuzz-") as tmp:
         bases = []
         if args.base in ("raw", "both"):
@@ -72,44 +66,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.base in ("meshopt", "both"):
             bases.append(mc.base_pack_meshopt(Path(tmp) / "base14.lodpack"))
         path = Path(tmp) / "case.lodpack"
-        t_end = time.perf_counter() + args.seconds
-        n = 0
-        t0 = time.perf_counter()
-        while (args.runs is None or n < args.runs) and (args.runs is not None or time.perf_counter() < t_end):
-            kind, data = mc.mutate(bases[n % len(bases)], rng)
+        tally.start()
+        while tally.more():
+            kind, data = mc.mutate(bases[tally.n % len(bases)], rng)
             path.write_bytes(data)
-            t = time.perf_counter()
             limits = small if rng.random() < 1 / 3 else None
-            try:
-                outcome = mc.exercise(path, imposter=not args.no_imposter, limits=limits)
-            except Exception as err:  # noqa: BLE001 (every other exception is what we are looking for)
-                tb = traceback.extract_tb(err.__traceback__)[-1]
-                where = (type(err).__name__, Path(tb.filename).name, tb.lineno)
-                outcome = "finding"
-                f = findings.setdefault(where, {"count": 0, "kind": kind, "message": str(err)[:200],
-                                                "data": data})
-                f["count"] += 1
-            dt = time.perf_counter() - t
-            if dt > slowest[0]:
-                slowest = (dt, kind)
-            outcomes[outcome] += 1
-            by_kind[kind] += 1
-            n += 1
-        elapsed = time.perf_counter() - t0
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-
-    print(f"executions: {n} in {elapsed:.1f} s ({n / elapsed:.0f}/s), seed {args.seed}, base {args.base}")
-    print("outcomes:   " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
-    print("mutations:  " + ", ".join(f"{k} {v}" for k, v in sorted(by_kind.items())))
-    print(f"slowest:    {slowest[0] * 1000:.1f} ms ({slowest[1]}); peak RSS {rss1 / 1024:.0f} MiB "
-          f"(+{(rss1 - rss0) / 1024:.0f} MiB during the run)")
-    print(f"findings:   {len(findings)} distinct")
-    for (etype, fname, line), f in sorted(findings.items(), key=lambda kv: -kv[1]["count"]):
-        print(f"  {etype} at {fname}:{line} x{f['count']} (mutation {f['kind']}): {f['message']}")
-        if args.save:
-            args.save.mkdir(parents=True, exist_ok=True)
+            tally.run(kind, lambda: mc.exercise(path, imposter=not args.no_imposter, limits=limits), data=data)
+    status = tally.report(f", seed {args.seed}, base {args.base}")
+    if args.save:
+        args.save.mkdir(parents=True, exist_ok=True)
+        for (etype, fname, line), f in tally.sorted_findings():
             (args.save / f"{etype}-{fname}-{line}.lodpack").write_bytes(f["data"])
-    return 1 if findings else 0
+    return status
 
 
 if __name__ == "__main__":

@@ -27,21 +27,18 @@ second, the slowest execution and the peak resident memory.
 from __future__ import annotations
 
 import argparse
-import collections
 import copy
 import importlib.util
 import json
 import random
-import resource
 import shutil
 import struct
 import sys
 import tempfile
-import time
-import traceback
 from pathlib import Path
 
 import numpy as np
+from fuzzing import Tally
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -222,50 +219,20 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     rng = random.Random(args.seed)
-    outcomes, by_kind = collections.Counter(), collections.Counter()
-    findings: dict[tuple, dict] = {}
-    slowest = (0.0, "")
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tally = Tally(args.runs, args.seconds)
     with tempfile.TemporaryDirectory(prefix="instlod-fuzz-scene-") as tmp:
         folder = Path(tmp)
         path = base_scene(folder)
         base_doc = json.loads(path.read_text())
         arrays = {name: np.load(folder / name) for name in ("pos.npy", "yaw.npy", "heights.npy")}
         assert exercise(path) == "valid"
-        n, t0 = 0, time.perf_counter()
-        t_end = t0 + args.seconds
-        while (args.runs is None or n < args.runs) and (args.runs is not None or time.perf_counter() < t_end):
+        tally.start()
+        while tally.more():
             kind, limits = mutate(folder, base_doc, arrays, rng)
-            t = time.perf_counter()
-            try:
-                outcome = exercise(path, limits)
-            except Exception as err:  # noqa: BLE001 (every other exception is what we are looking for)
-                tb = traceback.extract_tb(err.__traceback__)[-1]
-                where = (type(err).__name__, Path(tb.filename).name, tb.lineno)
-                outcome = "finding"
-                f = findings.setdefault(where, {"count": 0, "kind": kind, "message": str(err)[:200]})
-                f["count"] += 1
-                if args.save and f["count"] == 1:
-                    dest = args.save / f"{where[0]}-{where[1]}-{where[2]}"
-                    shutil.copytree(folder, dest, dirs_exist_ok=True)
-            dt = time.perf_counter() - t
-            if dt > slowest[0]:
-                slowest = (dt, kind)
-            outcomes[outcome] += 1
-            by_kind[kind] += 1
-            n += 1
-        elapsed = time.perf_counter() - t0
-    rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-
-    print(f"executions: {n} in {elapsed:.1f} s ({n / elapsed:.0f}/s), seed {args.seed}")
-    print("outcomes:   " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
-    print("mutations:  " + ", ".join(f"{k} {v}" for k, v in sorted(by_kind.items())))
-    print(f"slowest:    {slowest[0] * 1000:.1f} ms ({slowest[1]}); peak RSS {rss1 / 1024:.0f} MiB "
-          f"(+{(rss1 - rss0) / 1024:.0f} MiB during the run)")
-    print(f"findings:   {len(findings)} distinct")
-    for (etype, fname, line), f in sorted(findings.items(), key=lambda kv: -kv[1]["count"]):
-        print(f"  {etype} at {fname}:{line} x{f['count']} (mutation {f['kind']}): {f['message']}")
-    return 1 if findings else 0
+            new = tally.run(kind, lambda: exercise(path, limits))
+            if args.save and new:
+                shutil.copytree(folder, args.save / "-".join(str(x) for x in new["where"]), dirs_exist_ok=True)
+    return tally.report(f", seed {args.seed}")
 
 
 if __name__ == "__main__":

@@ -17,20 +17,17 @@ from __future__ import annotations
 
 import argparse
 import base64
-import collections
 import copy
 import importlib.util
 import json
 import random
-import resource
 import shutil
 import sys
 import tempfile
-import time
-import traceback
 from pathlib import Path
 
 import numpy as np
+from fuzzing import Tally
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -183,44 +180,19 @@ def main(argv: list[str] | None = None) -> int:
 
     limits = Limits(triangles=10_000, pixels=1 << 16, source_bytes=1 << 22)
     rng = random.Random(args.seed)
-    outcomes, by_kind = collections.Counter(), collections.Counter()
-    findings: dict[tuple, dict] = {}
-    slowest = (0.0, "")
+    tally = Tally(args.runs, args.seconds)
     with tempfile.TemporaryDirectory(prefix="instlod-fuzz-source-") as tmp:
         folder = Path(tmp)
         base = base_sources(folder)
         for name in ("a.gltf", "m.obj", "p.ply"):
             assert exercise(folder / name, limits) == "valid", name
-        n, t0 = 0, time.perf_counter()
-        while (args.runs is None or n < args.runs) and (args.runs is not None or time.perf_counter() < t0 + args.seconds):
+        tally.start()
+        while tally.more():
             kind, name = mutate(folder, base, rng)
-            t = time.perf_counter()
-            try:
-                outcome = exercise(folder / name, limits)
-            except Exception as err:  # noqa: BLE001
-                tb = traceback.extract_tb(err.__traceback__)[-1]
-                where = (type(err).__name__, Path(tb.filename).name, tb.lineno)
-                outcome = "finding"
-                f = findings.setdefault(where, {"count": 0, "kind": kind, "message": str(err)[:200]})
-                f["count"] += 1
-                if args.save and f["count"] == 1:
-                    shutil.copytree(folder, args.save / f"{where[0]}-{where[1]}-{where[2]}", dirs_exist_ok=True)
-            dt = time.perf_counter() - t
-            if dt > slowest[0]:
-                slowest = (dt, kind)
-            outcomes[outcome] += 1
-            by_kind[kind] += 1
-            n += 1
-        elapsed = time.perf_counter() - t0
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(f"executions: {n} in {elapsed:.1f} s ({n / elapsed:.0f}/s), seed {args.seed}")
-    print("outcomes:   " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())))
-    print("mutations:  " + ", ".join(f"{k} {v}" for k, v in sorted(by_kind.items())))
-    print(f"slowest:    {slowest[0] * 1000:.1f} ms ({slowest[1]}); peak RSS {rss / 1024:.0f} MiB")
-    print(f"findings:   {len(findings)} distinct")
-    for (etype, fname, line), f in sorted(findings.items(), key=lambda kv: -kv[1]["count"]):
-        print(f"  {etype} at {fname}:{line} x{f['count']} (mutation {f['kind']}): {f['message']}")
-    return 1 if findings else 0
+            new = tally.run(kind, lambda: exercise(folder / name, limits))
+            if args.save and new:
+                shutil.copytree(folder, args.save / "-".join(str(x) for x in new["where"]), dirs_exist_ok=True)
+    return tally.report(f", seed {args.seed}")
 
 
 if __name__ == "__main__":

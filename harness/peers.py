@@ -66,6 +66,48 @@ class _Placements:
         return np.searchsorted(self.first, instance, side="right") - 1
 
 
+def mitsuba_scene(pl: "_Placements"):
+    """(Mitsuba 3 scene, table) of the placements' LOD0 with true instancing (a ``shapegroup`` per
+    pack, an ``instance`` per placement, scene-relative float32) and the terrain; ``table[registry id]``
+    is the instance number of a top-level shape (-1: the terrain).  ``mi.set_variant`` first."""
+    import drjit as dr  # noqa: PLC0415
+    import mitsuba as mi  # noqa: PLC0415
+
+    origin = pl.scene.origin
+    doc = {"type": "scene"}
+    for gi, g in enumerate(pl.groups):
+        lv = g.pack.levels[0]
+        mesh = mi.Mesh(f"m{gi}", lv.vertices, lv.triangles)
+        prm = mi.traverse(mesh)
+        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(lv.positions, dtype=np.float32).ravel())
+        prm["faces"] = mi.UInt(np.ascontiguousarray(lv.indices, dtype=np.uint32).ravel())
+        prm.update()
+        sg = mi.load_dict({"type": "shapegroup", "m": mesh})
+        doc[f"sg{gi}"] = sg
+        for i in range(g.n):
+            m = np.eye(4)
+            m[:3, :3] = pl.linear[gi][i]
+            m[:3, 3] = g.positions[i] - origin
+            doc[f"i{g.first + i}"] = {"type": "instance", "shapegroup": sg, "to_world": mi.ScalarTransform4f(m)}
+    if pl.scene.terrain is not None:
+        verts, idx = pl.scene.terrain.mesh(origin)
+        tm = mi.Mesh("terrain", len(verts), len(idx))
+        prm = mi.traverse(tm)
+        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, dtype=np.float32).ravel())
+        prm["faces"] = mi.UInt(np.ascontiguousarray(idx, dtype=np.uint32).ravel())
+        prm.update()
+        doc["terrain"] = tm
+    scene = mi.load_dict(doc)
+    # Registry ids of the top-level shapes -> instance numbers (-1: the terrain).
+    reg = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), dtype=np.int64)
+    table = np.full(int(reg.max()) + 1 if reg.size else 1, -1, np.int64)
+    for r, s in zip(reg, scene.shapes()):
+        name = s.id()
+        if name.startswith("i") and name[1:].isdigit():
+            table[r] = int(name[1:])
+    return scene, table
+
+
 def _sample_rays(camera, samples: int, seed: int):
     from instlod.harness.tradeoff import stratified_offsets  # noqa: PLC0415
 
@@ -299,38 +341,8 @@ def measure_mitsuba(scene_file, path: list, *, samples: int, accuracy_frames, se
     sf = load_scene_file(scene_file)
     pl = _Placements(sf.scene)
     origin = sf.scene.origin
-    doc = {"type": "scene"}
-    for gi, g in enumerate(pl.groups):
-        lv = g.pack.levels[0]
-        mesh = mi.Mesh(f"m{gi}", lv.vertices, lv.triangles)
-        prm = mi.traverse(mesh)
-        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(lv.positions, dtype=np.float32).ravel())
-        prm["faces"] = mi.UInt(np.ascontiguousarray(lv.indices, dtype=np.uint32).ravel())
-        prm.update()
-        sg = mi.load_dict({"type": "shapegroup", "m": mesh})
-        doc[f"sg{gi}"] = sg
-        for i in range(g.n):
-            m = np.eye(4)
-            m[:3, :3] = pl.linear[gi][i]
-            m[:3, 3] = g.positions[i] - origin
-            doc[f"i{g.first + i}"] = {"type": "instance", "shapegroup": sg, "to_world": mi.ScalarTransform4f(m)}
-    if sf.scene.terrain is not None:
-        verts, idx = sf.scene.terrain.mesh(origin)
-        tm = mi.Mesh("terrain", len(verts), len(idx))
-        prm = mi.traverse(tm)
-        prm["vertex_positions"] = mi.Float(np.ascontiguousarray(verts, dtype=np.float32).ravel())
-        prm["faces"] = mi.UInt(np.ascontiguousarray(idx, dtype=np.uint32).ravel())
-        prm.update()
-        doc["terrain"] = tm
-    scene = mi.load_dict(doc)
+    scene, table = mitsuba_scene(pl)
     extent = float(np.abs(np.asarray(scene.bbox().max) - np.asarray(scene.bbox().min)).max())
-    # Registry ids of the top-level shapes -> instance numbers (-1: the terrain).
-    reg = np.array(dr.reinterpret_array(mi.UInt32, scene.shapes_dr()), dtype=np.int64)
-    ids = [s.id() for s in scene.shapes()]
-    table = np.full(int(reg.max()) + 1 if reg.size else 1, -1, np.int64)
-    for r, name in zip(reg, ids):
-        if name.startswith("i") and name[1:].isdigit():
-            table[r] = int(name[1:])
 
     def intersect(o, d):
         o32 = np.ascontiguousarray((o - origin).astype(np.float32))

@@ -545,6 +545,17 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
 // The proxy: bounds, intersect, occluded
 // ------------------------------------------------------------------------------------------------
 
+// Lane i of an N-wide ray (object space) against pack p's imposter: the relief, or the flat card
+// (INSTLOD_FLAT_CARDS); the same for intersect and occluded queries.
+__attribute__((always_inline)) inline bool imposter_hit(const Pack* p, RTCRayN* ray, unsigned N, unsigned i,
+                                                        uint64_t seed, int64_t inst, CardHit* c) {
+  const float ox = RTCRayN_org_x(ray, N, i), oy = RTCRayN_org_y(ray, N, i), oz = RTCRayN_org_z(ray, N, i);
+  const float dx = RTCRayN_dir_x(ray, N, i), dy = RTCRayN_dir_y(ray, N, i), dz = RTCRayN_dir_z(ray, N, i);
+  const float tnear = RTCRayN_tnear(ray, N, i), tfar = RTCRayN_tfar(ray, N, i);
+  return p->imp.relief ? relief_intersect(p, ox, oy, oz, dx, dy, dz, tnear, tfar, seed, inst, c)
+                       : card_intersect(p, ox, oy, oz, dx, dy, dz, tnear, tfar, seed, inst, c);
+}
+
 void proxy_bounds(const RTCBoundsFunctionArguments* a) {
   const Pack* p = static_cast<const Pack*>(a->geometryUserPtr);
   RTCBounds* b = a->bounds_o;
@@ -579,13 +590,7 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
       if (a->valid[i] == 0) continue;
       unsigned rid = RTCRayN_id(ray, N, i);
       CardHit c;
-      const bool found = p->imp.relief
-          ? relief_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
-                             RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
-                             RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c)
-          : card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
-                           RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
-                           RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c);
+      const bool found = imposter_hit(p, ray, N, i, ctx->seeds[rid], inst, &c);
       if (!found) continue;
       RTCRayN_tfar(ray, N, i) = c.t;
       RTCHitN_Ng_x(hit, N, i) = c.nx; RTCHitN_Ng_y(hit, N, i) = c.ny; RTCHitN_Ng_z(hit, N, i) = c.nz;
@@ -679,13 +684,7 @@ void proxy_occluded(const RTCOccludedFunctionNArguments* a) {
       if (a->valid[i] == 0) continue;
       CardHit c;
       unsigned rid = RTCRayN_id(ray, N, i);
-      const bool found = p->imp.relief
-          ? relief_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
-                             RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
-                             RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c)
-          : card_intersect(p, RTCRayN_org_x(ray, N, i), RTCRayN_org_y(ray, N, i), RTCRayN_org_z(ray, N, i),
-                           RTCRayN_dir_x(ray, N, i), RTCRayN_dir_y(ray, N, i), RTCRayN_dir_z(ray, N, i),
-                           RTCRayN_tnear(ray, N, i), RTCRayN_tfar(ray, N, i), ctx->seeds[rid], inst, &c);
+      const bool found = imposter_hit(p, ray, N, i, ctx->seeds[rid], inst, &c);
       if (found) RTCRayN_tfar(ray, N, i) = -std::numeric_limits<float>::infinity();
     }
     return;
