@@ -299,7 +299,7 @@ def _check_quantized(where: str, q: Any, shape, dtype: str, stride: int, fail: F
     code, comps, step, offset = q.get("dtype"), q.get("components"), q.get("step"), q.get("offset")
     if dtype != "<f4":
         raise fail(f"{where} quantized stream must decode to float32, not {dtype}")
-    if code not in QUANTIZED_DTYPES:
+    if not isinstance(code, str) or code not in QUANTIZED_DTYPES:  # (a JSON object is no key)
         raise fail(f"{where} quantized dtype must be one of {', '.join(QUANTIZED_DTYPES)}, not {code!r}")
     k = shape[1]
     if type(comps) is not int or not k <= comps <= 64 or comps * _ITEMSIZE[code] != stride:

@@ -598,6 +598,8 @@ MESHOPT_DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
                                       _edit(lambda m: m["blobs"][_POS].update(dtype="<f8", raw_nbytes=192))),
     "meshopt_quantized_dtype_unknown": ("open", "quantized dtype must be one of <u1, <u2, <u4, not '<f4'",
                                         _edit(_m_quantized(_POS, dtype="<f4"))),
+    "meshopt_quantized_dtype_object": ("open", "quantized dtype must be one of <u1, <u2, <u4, not {'a': 1}",
+                                       _edit(_m_quantized(_POS, dtype={"a": 1}))),  # found by fuzz_pack.py
     "meshopt_components_disagree": ("open", "3 components of <u1 are not 4 bytes for 3 values",
                                     _edit(_m_quantized(_POS, components=3))),
     "meshopt_step_not_power_of_two": ("open", "quantized steps must be powers of two a float32 holds",
