@@ -13,7 +13,10 @@ Per scene and configuration, 640 x 360 primary rays, 1 sample a pixel:
   makes them in compiled code), Mitsuba ``ray_intersect_preliminary`` on the same rays built once in
   numpy (its fastest path: the rays are already evaluated);
 * ``trace, given rays``: instlod ``Scene.trace`` on those prebuilt rays (the harness's ``hit-ray`` path);
-* ``memory``: peak resident size above the size after imports.
+* ``memory``: peak resident size above the size after imports;
+* ``nothing drawn`` (compiled tracer): the same scene and rays with no instance drawn
+  (``Scene.set_levels`` all -1): ray generation, the top level's instance boxes, the terrain, the
+  outputs.  No choice of levels can trace below it: it bounds what LOD can buy on the scene.
 
 Hits are compared ray by ray with the compiled tracer at full detail: the same instance (or both
 nothing) on the fraction reported; Mitsuba does not alpha-test, so rays it ends on a MASK or BLEND
@@ -133,6 +136,8 @@ def measure_instlod(kind, tracer, mode, threads, repeat):
     if mode == "full":
         lod = LodSettings(mode="full")
     upd = sc.update(cam, lod)
+    if mode == "none":
+        sc.set_levels([np.full(g.n, -1) for g in sc.groups])
     arr = sc.arrangement_snapshot()
     trace_camera(arr, cam, threads=threads, attributes=False)
     first = time.perf_counter() - t0
@@ -277,7 +282,7 @@ def main(argv=None) -> int:
     rows, scaling = [], []
     for kind in [s for s in a.scenes.split(",") if s]:
         ref = None
-        for tracer, mode in [("native", "full"), ("native", "lod")] + (
+        for tracer, mode in [("native", "full"), ("native", "lod"), ("native", "none")] + (
                 [] if a.no_embreex else [("combined", "full"), ("combined", "lod")]):
             print(f"{kind}: instlod {tracer} {mode}", file=sys.stderr, flush=True)
             r = run_isolated(measure_instlod, kind, tracer, mode, a.threads, a.repeat)
@@ -321,11 +326,20 @@ def report(rows, scaling, a, load) -> str:
         for r in rs:
             own = next(x for x in rs if x["who"] == r["who"] and x["mode"] == "full")
             vs_mi = f"{r['trace_s'] / mi['trace_s']:.2f}x" if mi else "-"
-            lv = "LOD0" if r["mode"] == "full" else "1 px / 16 px " + str(r["instances_per_level"])
+            lv = {"full": "LOD0", "none": "nothing drawn (the floor)"}.get(
+                r["mode"], "1 px / 16 px " + str(r["instances_per_level"]))
+            same = "-" if r["mode"] == "none" else f"{100 * r['same_hits']:.2f} %"
             out.append(f"| {r['who']} | {lv} | {r['triangles']:,} | {r['first_frame_s']:.2f} | "
                        f"{r['trace_s'] * 1e3:.1f} | {r['trace_given_s'] * 1e3:.1f} | {vs_mi} | "
-                       f"{own['trace_s'] / r['trace_s']:.2f}x faster | {100 * r['same_hits']:.2f} % | "
+                       f"{own['trace_s'] / r['trace_s']:.2f}x faster | {same} | "
                        f"{r['memory_bytes'] / 1e6:.0f} |")
+        floor = next((r for r in rs if r["mode"] == "none"), None)
+        if floor:
+            out.append(f"\nNothing drawn traces in {floor['trace_s'] / full['trace_s']:.2f} of LOD0's time: "
+                       f"3x faster than LOD0 ({full['trace_s'] * 1e3 / 3:.1f} ms) is "
+                       f"{'below' if full['trace_s'] / 3 < floor['trace_s'] else 'above'} that floor"
+                       + (f", half Mitsuba's ({mi['trace_s'] * 1e3 / 2:.1f} ms) "
+                          f"{'below' if mi['trace_s'] / 2 < floor['trace_s'] else 'above'} it." if mi else "."))
         out.append("")
     if scaling:
         out += ["**Scaling** (towers ~30 m apart, 1 px / 16 px)", "",

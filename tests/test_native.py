@@ -49,7 +49,7 @@ CAM = Camera.look_at([-4.0, -5.0, 3.0], [8.0, 8.0, 0.0], width=80, height=60, fo
 # ----------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("projection", ["perspective", "orthographic"])
-@pytest.mark.parametrize("samples,seed", [(1, 0), (16, 0), (9, 7)])
+@pytest.mark.parametrize("samples,seed", [(1, 0), (1, 5), (16, 0), (9, 7)])
 def test_camera_rays_made_in_compiled_code_are_camera_rays(tmp_path, projection, samples, seed):
     sc, _, _ = grid_scene(tmp_path, "native")
     cam = dataclasses.replace(CAM, projection=projection, half_height=6.0)

@@ -791,6 +791,8 @@ struct CameraRays {
   uint64_t jitter_seed;   // 0: the default jitter (render's); else an extra hash key
   const uint64_t* sample_seeds;  // (S,) or nullptr: alpha seeds pixel * S + sample
   double tmax;
+  const double* col_x = nullptr;  // (width,) x of each column's centre (the fast path's table)
+  const double* row_y = nullptr;  // (height,) y of each row's centre
 };
 
 struct Batch {
@@ -888,15 +890,25 @@ inline void miss(const Out& o, size_t j) {
   o.terrain[j] = 0;
 }
 
+// px / w for a pixel index px < 2^30 and a width w: by a float64 reciprocal and one correction.
+inline uint32_t row_of(uint32_t px, uint32_t w, double inv_w) {
+  uint32_t r = static_cast<uint32_t>(static_cast<double>(px) * inv_w);
+  if (r * w > px) --r;
+  else if ((r + 1) * w <= px) ++r;
+  return r;
+}
+
 void intersect_range(const Batch& b, size_t begin, size_t end) {
+  // A local copy: stores through the byte outputs may alias anything, and would reload b's pointers.
+  const Out out = b.out;
   const Scene* s = b.scene;
   const EmbreeApi& A = s->dev->api;
   QueryCtx ctx;
   rtcInitRayQueryContext(&ctx.base);
   ctx.scene = s;
   ctx.seeds = b.seeds;
-  ctx.out_level = b.out.level;
-  ctx.out_view = b.out.view;
+  ctx.out_level = out.level;
+  ctx.out_view = out.view;
   ctx.instance = -1;
   RTCIntersectArguments args;
   rtcInitIntersectArguments(&args);
@@ -916,45 +928,68 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
   }
   const float cam_tfar = (cam && cam->tmax > 3.0e38) ? std::numeric_limits<float>::infinity()
                                                      : static_cast<float>(cam ? cam->tmax : 0.0);
+  // The fast path's constants: the camera's axes, each column's x and each row's y (Camera.rays'
+  // operations, in its order: the same float64 values as per ray), and the packet's fields no trace
+  // changes (Embree writes only tfar and the hit).
+  const uint32_t W = cam ? static_cast<uint32_t>(cam->width) : 1u;
+  const double inv_w = 1.0 / static_cast<double>(W);
+  const double* cam_x = cam ? cam->col_x : nullptr;
+  const double* cam_y = cam ? cam->row_y : nullptr;
+  const uint64_t* seed0 = cam ? cam->sample_seeds : nullptr;
+  double f0 = 0, f1 = 0, f2 = 0, r0 = 0, r1 = 0, r2 = 0, u0 = 0, u1 = 0, u2 = 0;
+  if (fast) {
+    f0 = cam->fwd[0]; f1 = cam->fwd[1]; f2 = cam->fwd[2];
+    r0 = cam->right[0]; r1 = cam->right[1]; r2 = cam->right[2];
+    u0 = cam->up[0]; u1 = cam->up[1]; u2 = cam->up[2];
+    for (unsigned i = 0; i < 16; ++i) {
+      rh.ray.org_x[i] = cam_o[0]; rh.ray.org_y[i] = cam_o[1]; rh.ray.org_z[i] = cam_o[2];
+      rh.ray.tnear[i] = 0.0f; rh.ray.time[i] = 0.0f;
+      rh.ray.mask[i] = 0xFFFFFFFFu; rh.ray.flags[i] = 0;
+    }
+  }
   for (size_t base = begin; base < end; base += 16) {
     int any = 0;
     const unsigned m = static_cast<unsigned>(end - base < 16 ? end - base : 16);
     if (fast) {  // pixel-centre rays, 16 at a time: directions in SoA (vectorised), one shared origin
       double xs[16], ys[16], d0[16], d1[16], d2[16];
+      const int64_t* px16 = cam->pixels + base;
       for (unsigned i = 0; i < 16; ++i) {
-        const uint32_t px = static_cast<uint32_t>(cam->pixels[base + (i < m ? i : 0)]);
-        const uint32_t ir = px / static_cast<uint32_t>(cam->width);
-        const double col = static_cast<double>(px - ir * static_cast<uint32_t>(cam->width));
-        xs[i] = ((col + 0.5) * cam->sx - 1.0) * cam->aspect * cam->t;
-        ys[i] = (1.0 - (static_cast<double>(ir) + 0.5) * cam->sy) * cam->t;
+        const uint32_t px = static_cast<uint32_t>(px16[i < m ? i : 0]);
+        const uint32_t ir = row_of(px, W, inv_w);
+        xs[i] = cam_x[px - ir * W];
+        ys[i] = cam_y[ir];
       }
       for (unsigned i = 0; i < 16; ++i) {
-        d0[i] = cam->fwd[0] + xs[i] * cam->right[0] + ys[i] * cam->up[0];
-        d1[i] = cam->fwd[1] + xs[i] * cam->right[1] + ys[i] * cam->up[1];
-        d2[i] = cam->fwd[2] + xs[i] * cam->right[2] + ys[i] * cam->up[2];
+        d0[i] = f0 + xs[i] * r0 + ys[i] * u0;
+        d1[i] = f1 + xs[i] * r1 + ys[i] * u1;
+        d2[i] = f2 + xs[i] * r2 + ys[i] * u2;
       }
       for (unsigned i = 0; i < 16; ++i) {
         const double inv = 1.0 / std::sqrt(d0[i] * d0[i] + d1[i] * d1[i] + d2[i] * d2[i]);
         d0[i] *= inv; d1[i] *= inv; d2[i] *= inv;
       }
       for (unsigned i = 0; i < 16; ++i) {
-        const size_t j = base + i;
         valid[i] = i < m ? -1 : 0;
         shift[i] = 0.0;
-        rh.ray.org_x[i] = cam_o[0]; rh.ray.org_y[i] = cam_o[1]; rh.ray.org_z[i] = cam_o[2];
         rh.ray.dir_x[i] = static_cast<float>(d0[i]); rh.ray.dir_y[i] = static_cast<float>(d1[i]);
         rh.ray.dir_z[i] = static_cast<float>(d2[i]);
-        rh.ray.tnear[i] = 0.0f; rh.ray.time[i] = 0.0f; rh.ray.tfar[i] = cam_tfar;
-        rh.ray.mask[i] = 0xFFFFFFFFu; rh.ray.id[i] = static_cast<unsigned>(j); rh.ray.flags[i] = 0;
+        rh.ray.tfar[i] = cam_tfar;
+        rh.ray.id[i] = static_cast<unsigned>(base + i);
         rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
         rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
-        if (i < m) {  // the seed as get_ray makes it (one sample: pixel, or pixel 1000003 + seeds[0])
-          const uint64_t pxi = static_cast<uint64_t>(cam->pixels[base + i]);
-          b.seeds[j] = cam->sample_seeds ? pxi * 1000003ull + cam->sample_seeds[0] : pxi;
-          if (b.out.ray_o) {
-            for (int k = 0; k < 3; ++k) b.out.ray_o[3 * j + k] = cam->pos[k];
-            b.out.ray_d[3 * j] = d0[i]; b.out.ray_d[3 * j + 1] = d1[i]; b.out.ray_d[3 * j + 2] = d2[i];
-          }
+      }
+      // The seeds as get_ray makes them (one sample: pixel, or pixel 1000003 + seeds[0]).
+      uint64_t* seeds = b.seeds + base;
+      if (seed0 == nullptr) {
+        for (unsigned i = 0; i < m; ++i) seeds[i] = static_cast<uint64_t>(px16[i]);
+      } else {
+        for (unsigned i = 0; i < m; ++i) seeds[i] = static_cast<uint64_t>(px16[i]) * 1000003ull + *seed0;
+      }
+      if (out.ray_o) {
+        for (unsigned i = 0; i < m; ++i) {
+          const size_t j = base + i;
+          for (int k = 0; k < 3; ++k) out.ray_o[3 * j + k] = cam->pos[k];
+          out.ray_d[3 * j] = d0[i]; out.ray_d[3 * j + 1] = d1[i]; out.ray_d[3 * j + 2] = d2[i];
         }
       }
       any = m > 0;
@@ -967,8 +1002,8 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
         double o[3], d[3], tm;
         get_ray(b, j, o, d, &tm);
         p = prepare(s, o, d, tm);
-        if (b.out.ray_o) {  // camera rays: the caller gets them back (for attributes)
-          for (int k = 0; k < 3; ++k) { b.out.ray_o[3 * j + k] = o[k]; b.out.ray_d[3 * j + k] = d[k]; }
+        if (out.ray_o) {  // camera rays: the caller gets them back (for attributes)
+          for (int k = 0; k < 3; ++k) { out.ray_o[3 * j + k] = o[k]; out.ray_d[3 * j + k] = d[k]; }
         }
       }
       valid[i] = p.live ? -1 : 0;
@@ -989,34 +1024,34 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
     for (unsigned i = 0; i < m; ++i) {
       size_t j = base + i;
       if (valid[i] == 0 || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
-        miss(b.out, j);
+        miss(out, j);
         continue;
       }
-      b.out.t[j] = shift[i] + static_cast<double>(rh.ray.tfar[i]);
-      if (b.out.u) {  // attributes wanted: where on the triangle, and its normal
-        b.out.u[j] = rh.hit.u[i];
-        b.out.v[j] = rh.hit.v[i];
-        b.out.ng[3 * j] = rh.hit.Ng_x[i];
-        b.out.ng[3 * j + 1] = rh.hit.Ng_y[i];
-        b.out.ng[3 * j + 2] = rh.hit.Ng_z[i];
+      out.t[j] = shift[i] + static_cast<double>(rh.ray.tfar[i]);
+      if (out.u) {  // attributes wanted: where on the triangle, and its normal
+        out.u[j] = rh.hit.u[i];
+        out.v[j] = rh.hit.v[i];
+        out.ng[3 * j] = rh.hit.Ng_x[i];
+        out.ng[3 * j + 1] = rh.hit.Ng_y[i];
+        out.ng[3 * j + 2] = rh.hit.Ng_z[i];
       }
       if (rh.hit.instID[0][i] == RTC_INVALID_GEOMETRY_ID) {  // the terrain (the only non-instance)
-        b.out.terrain[j] = 1;
-        b.out.group[j] = -1;
-        b.out.inst[j] = -1;
-        b.out.tri[j] = rh.hit.primID[i];
-        b.out.level[j] = -1;
-        b.out.view[j] = -1;
+        out.terrain[j] = 1;
+        out.group[j] = -1;
+        out.inst[j] = -1;
+        out.tri[j] = rh.hit.primID[i];
+        out.level[j] = -1;
+        out.view[j] = -1;
       } else {  // the instance's level now; a card's view was written by the callback of this hit
         const unsigned gid = rh.hit.instID[0][i], ip = rh.hit.instPrimID[0][i];
         const Group* g = s->groups[gid];
         const int16_t lv = g->level[ip];
-        b.out.terrain[j] = 0;
-        b.out.group[j] = static_cast<int32_t>(gid);
-        b.out.inst[j] = ip;
-        b.out.tri[j] = rh.hit.primID[i];
-        b.out.level[j] = lv;
-        if (lv < g->pack->n_levels) b.out.view[j] = -1;
+        out.terrain[j] = 0;
+        out.group[j] = static_cast<int32_t>(gid);
+        out.inst[j] = ip;
+        out.tri[j] = rh.hit.primID[i];
+        out.level[j] = lv;
+        if (lv < g->pack->n_levels) out.view[j] = -1;
       }
     }
   }
@@ -1612,6 +1647,12 @@ INL_EXPORT int inl_trace_camera(void* scene, const double* cam_f64, int width, i
   c.width = width; c.height = height; c.ortho = ortho;
   c.pixels = pixels; c.samples = samples; c.jitter = jitter; c.jitter_seed = jitter_seed;
   c.sample_seeds = sample_seeds; c.tmax = tmax;
+  // Pixel-centre x and y per column and row, as get_ray computes them per ray.
+  std::vector<double> col_x(width), row_y(height);
+  for (int k = 0; k < width; ++k) col_x[k] = ((static_cast<double>(k) + 0.5) * c.sx - 1.0) * c.aspect * c.t;
+  for (int k = 0; k < height; ++k) row_y[k] = (1.0 - (static_cast<double>(k) + 0.5) * c.sy) * c.t;
+  c.col_x = col_x.data();
+  c.row_y = row_y.data();
   Batch b{s, n, nullptr, nullptr, nullptr, seeds_out,
           Out{t, group, inst, level, tri, u, v, ng, view, terrain, ray_o, ray_d}, nullptr, &c, 0, nullptr};
   parallel(b, threads, intersect_range);
