@@ -475,10 +475,9 @@ def read_scene_file(path, *, arrangement: str | None = None, open_packs: bool = 
             if count > 1 and not (np.diff(coords) > 0).all():  # samples that coincide in float64
                 raise rd.fail(f"terrain.spacing {steps[axis]:g} is too fine for an origin at {origin[axis]:g}: "
                               f"its samples coincide")
-        try:
-            terrain = Terrain(heights, origin=origin,
-                              spacing=spacing, up=up, stride=int(stride),
-                              **({"color": rd.vec(t["color"], "terrain.color")} if "color" in t else {}))
+        color = {"color": rd.vec(t["color"], "terrain.color")} if "color" in t else {}
+        try:  # (the file's own values are read above: their errors name the file once)
+            terrain = Terrain(heights, origin=origin, spacing=spacing, up=up, stride=int(stride), **color)
         except (ValueError, TypeError) as err:
             raise rd.fail(f"terrain: {err}") from None
 
@@ -496,8 +495,9 @@ def read_scene_file(path, *, arrangement: str | None = None, open_packs: bool = 
     if projection == "orthographic" and "half_height" not in c:
         raise rd.fail("camera.half_height is needed for an orthographic camera")
     cam_up = rd.vec(c["up"], "camera.up") if "up" in c else up_vector(up)
-    try:
-        camera = Camera.look_at(rd.vec(c["position"], "camera.position"), rd.vec(c["look_at"], "camera.look_at"),
+    position, look_at = rd.vec(c["position"], "camera.position"), rd.vec(c["look_at"], "camera.look_at")
+    try:  # (as for the terrain: only the camera's own checks are wrapped)
+        camera = Camera.look_at(position, look_at,
                                 cam_up, width=int(width), height=int(height), fov_y_deg=float(fov),
                                 projection=projection, half_height=float(half_height))
     except ValueError as err:

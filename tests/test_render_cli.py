@@ -113,6 +113,9 @@ def test_scene_file_places_instances_on_the_terrain(tmp_path):
     (lambda d: d["instances"][0].update(colour="red"), r"instances\[0\]: unknown key 'colour'"),
     (lambda d: d["camera"].pop("look_at"), r"camera.look_at is missing"),
     (lambda d: d["camera"].update(width=0), r"camera.width must be >= 1, not 0"),
+    (lambda d: d["camera"].update(position=[1e300, 0.0, 0.0]), r": camera.position must be <= 1e\+18, not 1e\+300$"),
+    (lambda d: d["camera"].update(look_at=d["camera"]["position"]), r": camera: .*"),
+    (lambda d: d["terrain"].update(color=[1.0, "red", 0.0]), r": terrain.color"),
     (lambda d: d["lod"].update(mode="magic"), r"lod: lod mode must be 'error', 'distance' or 'full', not 'magic'"),
     (lambda d: d["lod"].update(mode="distance"), r"lod: lod mode 'distance' needs a non-empty list of distances"),
     (lambda d: d.update(up="sideways"), r"up must be one of"),
@@ -126,6 +129,7 @@ def test_bad_scene_files_are_one_line_errors_naming_the_file(scene_dir, edit, me
     assert r.exit_code == 4
     lines = r.output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"instlod: error: {bad}: ")
+    assert lines[0].count(str(bad)) == 1, lines[0]  # the file is named once, however deep the check
     import re
     assert re.search(message, lines[0]), lines[0]
     assert not (scene_dir / "x.png").exists()
