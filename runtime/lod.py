@@ -101,6 +101,30 @@ def yaw_matrices(yaw_rad: np.ndarray, up: np.ndarray) -> np.ndarray:
     return out
 
 
+def yaw_up_rotations(yaw_rad: np.ndarray, up: str) -> np.ndarray:
+    """(N, 3, 3) float64 ``yaw_matrices(yaw_rad, up_vector(up)) @ up_rotation(up)``, built directly:
+    ``U`` is a signed permutation, so each column of the product is one column of the yaw matrix, maybe
+    negated (the same values as the product, without its (N, 3, 3) temporary and matrix pass; elements
+    that do not depend on the yaw are filled, not computed)."""
+    c = np.cos(yaw_rad)
+    s = np.sin(yaw_rad)
+    u = up_rotation(up)
+    w = up_vector(up)
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    ww = np.outer(w, w)
+    out = np.empty((c.shape[0], 3, 3))
+    for j in range(3):
+        src = int(np.flatnonzero(u[:, j])[0])  # the yaw matrix's column that U's column j picks
+        sign = u[src, j]
+        for i in range(3):
+            a, b, d = (i == src) - ww[i, src], k[i, src], ww[i, src]
+            if a == 0.0 and b == 0.0:
+                out[:, i, j] = sign * d
+            else:  # as yaw_matrices computes it
+                out[:, i, j] = (c * a + s * b + d) * sign
+    return out
+
+
 def apply_rotations(rot: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(N, 3) ``rot[n] @ v`` for (N, 3, 3) matrices and one (3,) vector (einsum: ~4x numpy's stacked
     matmul on small matrices)."""

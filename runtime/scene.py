@@ -20,7 +20,7 @@ from instlod.runtime.arrangement import CARD_REACH, Arrangement, PeeledArrangeme
 from instlod.runtime.embree import default_threads
 from instlod.runtime.errors import PlanMissWarning
 from instlod.runtime.lod import (LodSettings, PackLevels, apply_rotations, check_rotations, frustum_visible,
-                                 held_level_map, select_levels, traceable_box, up_rotation, up_vector, yaw_matrices)
+                                 held_level_map, select_levels, traceable_box, up_rotation, up_vector, yaw_up_rotations)
 from instlod.runtime.pack import Pack, held_text
 from instlod.runtime.render import render
 from instlod.runtime.trace import occluded, trace
@@ -48,7 +48,7 @@ def object_rotations(yaw_rad: np.ndarray | None, rotation: np.ndarray | None, n:
     if rotation is not None:
         return np.einsum("nij,jk->nik", rotation, u)
     if yaw_rad is not None:
-        return np.einsum("nij,jk->nik", yaw_matrices(yaw_rad, up_vector(up)), u)
+        return yaw_up_rotations(yaw_rad, up)
     return np.broadcast_to(u, (n, 3, 3)).copy()
 
 

@@ -451,3 +451,18 @@ def test_hysteresis_levels_is_one_schmitt_trigger_per_boundary(h):
     near = np.abs(x[:, None] - edges[None]).min(axis=1) < 1e-9
     assert [g for g, n in zip(got, near) if not n] == [w for w, n in zip(want, near) if not n]
     assert hysteresis_levels(x, b, None, h).tolist() == [raw(v) for v in x]
+
+
+@pytest.mark.parametrize("up", ["+Z", "-Z", "+Y", "-Y", "+X", "-X"])
+def test_yaw_and_up_rotations_built_directly_equal_the_product(up):
+    """yaw_up_rotations builds yaw_matrices(yaw, up) @ U column by column (U is a signed permutation):
+    the same numbers as the product, for any yaw (quarter turns, huge angles included)."""
+    from instlod.runtime.lod import up_rotation, up_vector, yaw_matrices, yaw_up_rotations
+    yaw = np.concatenate([np.random.default_rng(3).uniform(-20.0, 20.0, 500),
+                          [0.0, np.pi / 2, np.pi, -np.pi / 2, 1e6, -1e-300]])
+    got = yaw_up_rotations(yaw, up)
+    want = np.einsum("nij,jk->nik", yaw_matrices(yaw, up_vector(up)), up_rotation(up))
+    np.testing.assert_array_equal(got, want)
+    # ... and they are rotations taking object +Y to the world's up.
+    np.testing.assert_allclose(np.einsum("nij,nkj->nik", got, got), np.broadcast_to(np.eye(3), got.shape), atol=1e-12)
+    np.testing.assert_array_equal(got[:, :, 1], np.broadcast_to(up_vector(up), (len(yaw), 3)))
