@@ -142,6 +142,10 @@ MUTANTS = [
       "hysteresis_levels: the last level without hysteresis"),
     M("S31", "selection", LOD, "        raw = count_at_or_above(d, b)\n", "        raw = count_at_or_above(x, b)\n",
       "distance mode divided by the scale"),
+    M("S32", "selection", LOD, "                out[:, i, j] = sign * d\n", "                out[:, i, j] = d\n",
+      "yaw-and-up rotations: a constant element of a negated column of U kept positive"),
+    M("S33", "selection", LOD, "out[:, i, j] = (c * a + s * b + d) * sign", "out[:, i, j] = (c * a - s * b + d) * sign",
+      "yaw-and-up rotations: the yaw turned clockwise"),
 
     # --- the pack reader (runtime/pack.py, runtime/imposter.py) -----------------------------------
     M("P1", "pack", PACK_CHECKS, 'and 0 <= g["material"] < len(mats),', 'and 0 <= g["material"] <= len(mats),',
