@@ -86,14 +86,19 @@ def horizontal_axes(up: str) -> tuple[np.ndarray, np.ndarray]:
     return h1, h2
 
 
+def _rodrigues_terms(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, w w^T) (3, 3) float64 of the unit ``axis`` w: a rotation by t about it is
+    ``cos t (I - w w^T) + sin t K + w w^T`` (Rodrigues)."""
+    w = np.asarray(axis, dtype=np.float64)
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]]), np.outer(w, w)
+
+
 def yaw_matrices(yaw_rad: np.ndarray, up: np.ndarray) -> np.ndarray:
     """(N, 3, 3) float64 rotations by ``yaw_rad`` (N,) radians about the unit world axis ``up`` (3,),
     counter-clockwise seen from +up (right-hand rule)."""
     c = np.cos(yaw_rad)
     s = np.sin(yaw_rad)
-    w = np.asarray(up, dtype=np.float64)
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    ww = np.outer(w, w)
+    k, ww = _rodrigues_terms(up)
     out = np.empty((c.shape[0], 3, 3))
     for i in range(3):  # element by element: no (N, 3, 3) temporaries (1e6 instances: ~30 ms)
         for j in range(3):
@@ -109,9 +114,7 @@ def yaw_up_rotations(yaw_rad: np.ndarray, up: str) -> np.ndarray:
     c = np.cos(yaw_rad)
     s = np.sin(yaw_rad)
     u = up_rotation(up)
-    w = up_vector(up)
-    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    ww = np.outer(w, w)
+    k, ww = _rodrigues_terms(up_vector(up))
     out = np.empty((c.shape[0], 3, 3))
     for j in range(3):
         src = int(np.flatnonzero(u[:, j])[0])  # the yaw matrix's column that U's column j picks

@@ -22,7 +22,7 @@ import math
 import numpy as np
 import pytest
 
-from meshes import uv_sphere
+from meshes import uv_sphere, write_obj
 
 from instlod.bake.pipeline import BakeSettings, bake_file
 from instlod.harness import tradeoff as tr
@@ -51,14 +51,6 @@ EAGER = dict(move_threshold_world=0.0, turn_threshold_deg=0.0)
 # ----------------------------------------------------------------------------------------------
 # Tiny packs, baked once
 # ----------------------------------------------------------------------------------------------
-
-def write_obj(path, vertices, faces):
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64) + 1
-    text = "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in v)
-    text += "".join(f"f {a} {b} {c}\n" for a, b, c in f)
-    path.write_text(text)
-    return path
 
 
 def strut(radius, y0, y1, sides=8, segments=40):

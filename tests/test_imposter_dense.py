@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from conftest import NATIVE_OK
-from meshes import icosphere
+from meshes import icosphere, write_obj
 
 from instlod.bake import cache
 from instlod.bake.atlas import LAYOUTS
@@ -28,13 +28,6 @@ from instlod.runtime.scene import Scene
 TILE = 24
 DENSE_ELEVATIONS = [5.0, 20.0, 40.0, 70.0]
 DENSE_AZIMUTHS = [11.25 + 22.5 * k for k in range(16)]
-
-
-def write_obj(path, v, f):
-    text = "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in np.asarray(v, float))
-    text += "".join(f"f {a} {b} {c}\n" for a, b, c in np.asarray(f, int) + 1)
-    path.write_text(text)
-    return path
 
 
 @pytest.fixture(scope="module")

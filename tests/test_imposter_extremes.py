@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from meshes import box, icosphere
+from meshes import box, icosphere, write_obj
 
 from instlod.bake.pipeline import BakeSettings, bake_file
 from instlod.harness.tradeoff import accuracy_frame
@@ -24,13 +24,6 @@ from instlod.runtime.pack import load_pack
 from instlod.runtime.scene import Scene
 
 SPP = 64
-
-
-def write_obj(path, v, f):
-    text = "".join(f"v {a:.9g} {b:.9g} {c:.9g}\n" for a, b, c in np.asarray(v, float))
-    text += "".join(f"f {a} {b} {c}\n" for a, b, c in np.asarray(f, int) + 1)
-    path.write_text(text)
-    return path
 
 
 @pytest.fixture(scope="module")
