@@ -39,6 +39,8 @@ RELIEF_JOIN_TEXELS = 2.0
 #: ... and this many between two opaque texels (a solid surface seen at a grazing angle).
 RELIEF_JOIN_OPAQUE_TEXELS = 8.0
 _F32_EPS = 2.0 ** -23
+#: Transform rows checked for finiteness at a time (a small temporary at any scene size).
+FINITE_BLOCK = 1 << 16
 
 
 class NativeError(InstlodError, RuntimeError):
@@ -501,6 +503,10 @@ class NativeArrangement:
     """The compiled arrangement of a :class:`~instlod.runtime.scene.Scene` (see the module docstring)."""
 
     mode = "native"
+    #: Scene._finalize builds every group's (N, 12) float32 ``transforms`` for :meth:`prepare`.
+    needs_transforms = True
+    #: ... and keeps only the union of the instances' boxes (the proxies hold each pack's box).
+    needs_instance_boxes = False
 
     def __init__(self, scene):
         self.scene = scene
@@ -531,15 +537,12 @@ class NativeArrangement:
                 lo = lo - 8 * _F32_EPS * size
                 hi = hi + 8 * _F32_EPS * size
                 self._pids[key] = self.native.add_pack(p, lo, hi)
-            # Object -> scene frame, column-major 3x4 float32: (s R U) columns x, y, z, then p - origin.
-            sc = g.scales(np.arange(g.n))[:, None]
-            xfm = np.empty((g.n, 12), np.float32)
-            for j in range(3):
-                xfm[:, 3 * j:3 * j + 3] = g.rot_all[:, :, j] * sc
-            xfm[:, 9:12] = g.positions - s._origin
-            if not np.isfinite(xfm).all():
+            # Object -> scene frame, column-major 3x4 float32: (s R U) columns x, y, z, then p - origin
+            # (built by the scene, block by block: Scene._finalize).
+            xfm = g.transforms
+            if not all(np.isfinite(xfm[a:a + FINITE_BLOCK]).all() for a in range(0, g.n, FINITE_BLOCK)):
                 raise ValueError(f"group {g.name!r}: instance transforms must be finite (scale "
-                                 f"{float(np.max(sc)):.4g} overflows float32?)")
+                                 f"{float(np.max(g.scale)):.4g} overflows float32?)")
             self._gids.append(self.native.add_group(self._pids[key], xfm, g.first))
             self._user_counts.append(np.zeros(g.n_levels + 1, np.int64))
         self._snapshot = None

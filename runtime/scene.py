@@ -38,6 +38,8 @@ MAX_COORDINATE = 1e30
 MAX_INSTANCES = {"native": (1 << 31) - 1, "embreex_chunks": 512}
 #: float32 unit roundoff.
 _F32_EPS = 2.0 ** -23
+#: Instances a block when a scene is finalised (rotations, centres, boxes, transforms).
+FINALIZE_BLOCK = 1 << 16
 
 
 def object_rotations(yaw_rad: np.ndarray | None, rotation: np.ndarray | None, n: int, up: str) -> np.ndarray:
@@ -251,47 +253,70 @@ class Scene:
         if self._origin_given is not None:
             origin = self._origin_given
         elif self.groups:
-            allp = np.concatenate([g.positions for g in self.groups])
-            origin = (allp.min(axis=0) + allp.max(axis=0)) / 2.0
+            p_lo = np.min([g.positions.min(axis=0) for g in self.groups], axis=0)
+            p_hi = np.max([g.positions.max(axis=0) for g in self.groups], axis=0)
+            origin = (p_lo + p_hi) / 2.0
         elif self.terrain is not None:
             origin = self._terrain_frame
         else:
             origin = np.zeros(3)
         self._origin = np.asarray(origin, dtype=np.float64)
-        # World bounding-sphere centres (SoA float32, scene-relative) and level-independent boxes.
+        # World bounding-sphere centres (SoA float32, scene-relative) and level-independent boxes,
+        # computed in blocks of instances: the (k, 3, 3) rotations and every temporary stay a few MB
+        # (at 1e6 instances, whole-array temporaries were ~0.7 GB of fresh pages, most of the time).
         lo_all, hi_all = [], []
         cards_reach = getattr(self._backend, "needs_card_reach", False)
+        transforms = getattr(self._backend, "needs_transforms", False)
+        boxes = getattr(self._backend, "needs_instance_boxes", True)
         for g in self.groups:
-            idx = np.arange(g.n)
-            rot = g.rotations(idx, self.up)
-            g.rot_all = rot  # (N, 3, 3) for the arrangement's preparation, dropped after it
-            s = g.scales(idx)
-            c_obj = g.pack.center
-            rel = g.positions - self._origin
-            centres = sphere_centres(rel, rot, s, c_obj)
-            g.centres = np.ascontiguousarray(centres.T.astype(np.float32))
+            g.centres = np.empty((3, g.n), np.float32)
+            # Every instance's box is kept where the arrangement needs it (embreex), else only their union.
+            g.box_lo = g.box_hi = None
+            if boxes:
+                g.box_lo, g.box_hi = np.empty((g.n, 3)), np.empty((g.n, 3))
+            lo_g, hi_g = np.full(3, np.inf), np.full(3, -np.inf)
             g.radius_world = g.pack.radius * (g.scale if np.ndim(g.scale) == 0 else g.scale)
             # LOD0 box grown by the largest measured level error: every level's vertices lie inside.
             b_lo, b_hi = traceable_box(g.pack, g.levels)
             bc, bh = (b_lo + b_hi) / 2.0, (b_hi - b_lo) / 2.0
-            cw = rel + s[:, None] * apply_rotations(rot, bc)
-            hw = s[:, None] * apply_rotations(np.abs(rot), bh)
-            g.box_lo = cw - hw
-            g.box_hi = cw + hw
-            g.reach_lo, g.reach_hi = g.box_lo, g.box_hi
-            if g.levels.has_imposter and cards_reach:
-                # Any card of this instance lies within CARD_REACH half-extents of the imposter centre.
-                imp = g.pack.imposter
-                ic = rel + s[:, None] * apply_rotations(rot, imp.center)
-                reach = (CARD_REACH * imp.half_extent * s)[:, None]
-                g.reach_lo = np.minimum(g.box_lo, ic - reach)
-                g.reach_hi = np.maximum(g.box_hi, ic + reach)
+            imp = g.pack.imposter if g.levels.has_imposter and cards_reach else None
+            if imp is not None:
+                g.reach_lo, g.reach_hi = np.empty((g.n, 3)), np.empty((g.n, 3))
                 g.card_lo = np.zeros((g.n, 3), np.float32)
                 g.card_hi = np.zeros((g.n, 3), np.float32)
-            lo_all.append(g.reach_lo)
-            hi_all.append(g.reach_hi)
-        lo = np.concatenate(lo_all) if lo_all else np.zeros((0, 3))
-        hi = np.concatenate(hi_all) if hi_all else np.zeros((0, 3))
+            else:
+                g.reach_lo, g.reach_hi = g.box_lo, g.box_hi
+            if transforms:
+                # Object -> scene frame, column-major 3x4 float32: (s R U) columns x, y, z, then p - origin.
+                g.transforms = np.empty((g.n, 12), np.float32)
+            for a in range(0, g.n, FINALIZE_BLOCK):
+                idx = np.arange(a, min(a + FINALIZE_BLOCK, g.n))
+                rot = g.rotations(idx, self.up)
+                s = g.scales(idx)
+                rel = g.positions[a:a + len(idx)] - self._origin
+                g.centres[:, a:a + len(idx)] = sphere_centres(rel, rot, s, g.pack.center).T
+                cw = rel + s[:, None] * apply_rotations(rot, bc)
+                hw = s[:, None] * apply_rotations(np.abs(rot), bh)
+                lo_k, hi_k = cw - hw, cw + hw
+                if boxes:
+                    g.box_lo[a:a + len(idx)], g.box_hi[a:a + len(idx)] = lo_k, hi_k
+                if imp is not None:
+                    # Any card of this instance lies within CARD_REACH half-extents of the imposter centre.
+                    ic = rel + s[:, None] * apply_rotations(rot, imp.center)
+                    reach = (CARD_REACH * imp.half_extent * s)[:, None]
+                    lo_k, hi_k = np.minimum(lo_k, ic - reach), np.maximum(hi_k, ic + reach)
+                    g.reach_lo[a:a + len(idx)], g.reach_hi[a:a + len(idx)] = lo_k, hi_k
+                lo_g, hi_g = np.minimum(lo_g, lo_k.min(axis=0)), np.maximum(hi_g, hi_k.max(axis=0))
+                if transforms:
+                    x = g.transforms[a:a + len(idx)]
+                    for j in range(3):
+                        x[:, 3 * j:3 * j + 3] = rot[:, :, j] * s[:, None]
+                    x[:, 9:12] = rel
+            if g.n:
+                lo_all.append(lo_g)
+                hi_all.append(hi_g)
+        lo = np.array(lo_all).reshape(-1, 3)
+        hi = np.array(hi_all).reshape(-1, 3)
         del lo_all, hi_all
         if self.terrain is not None:
             t_lo, t_hi = self.terrain.bounds()
@@ -307,7 +332,9 @@ class Scene:
         self._margin = 8.0 * self._eps
         self._backend.prepare()
         for g in self.groups:
-            del g.reach_lo, g.reach_hi, g.rot_all
+            if hasattr(g, "reach_lo"):
+                del g.reach_lo, g.reach_hi
+            g.__dict__.pop("transforms", None)
         if self.terrain is not None:
             self._backend.prepare_terrain(self.terrain, self._terrain_frame)
         self._final = True

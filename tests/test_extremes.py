@@ -297,8 +297,11 @@ def test_a_small_instance_in_a_scene_1e5_of_its_radii_wide_is_unchanged(packs, e
 def far_trace(scene, origins, directions, margin):
     """Workaround for the general-ray bug (see test_general_rays_from_far_away_hit_flattened_levels):
     start far rays ``margin`` before the scene's box and add that distance back."""
-    lo = np.min([g.box_lo.min(axis=0) for g in scene.groups], axis=0) + scene.origin
-    hi = np.max([g.box_hi.max(axis=0) for g in scene.groups], axis=0) + scene.origin
+    if scene.groups[0].box_lo is None:  # the compiled tracer keeps only the union of the boxes
+        lo, hi = scene._box_lo + scene.origin, scene._box_hi + scene.origin
+    else:
+        lo = np.min([g.box_lo.min(axis=0) for g in scene.groups], axis=0) + scene.origin
+        hi = np.max([g.box_hi.max(axis=0) for g in scene.groups], axis=0) + scene.origin
     c = (lo + hi) / 2.0
     t0 = np.maximum(np.einsum("ki,ki->k", c - origins, directions) - margin, 0.0)
     h = scene.trace(origins + t0[:, None] * directions, directions)

@@ -275,3 +275,76 @@ def test_orthographic_camera_renders_parallel_rays(box):
     # allowed; LOD2 is the box shrunk by 2 %, its front face 0.49 in front of the centre.
     assert set(np.unique(r.level)) == {-1, 2}
     np.testing.assert_allclose(r.depth[10, 15], 19.51, atol=1e-5)
+
+
+@pytest.mark.parametrize("arrangement", ["native", "combined"])
+def test_finalising_in_blocks_gives_what_one_block_gives(tmp_path, arrangement, monkeypatch):
+    """Scene._finalize works through the instances FINALIZE_BLOCK at a time (small temporaries at 1e6
+    instances); centres, boxes, transforms and the scene's box must not depend on the block size."""
+    import instlod.runtime.scene as scene_mod
+    from instlod.runtime import native
+
+    if arrangement == "native" and not native.available()[0]:
+        pytest.skip("the compiled tracer is not built")
+    boxy = box_pack(tmp_path / "imp.lodpack", n_levels=2, imposter=True)
+    rng = np.random.default_rng(5)
+    n = 23
+
+    def finalised(block):
+        monkeypatch.setattr(scene_mod, "FINALIZE_BLOCK", block)
+        sc = Scene(arrangement=arrangement, up="+Y")
+        sc.add_group(boxy, rng_pos, yaw_deg=rng_yaw, scale=rng_scale)
+        sc.add_group(boxy, rng_pos[:5] + 50.0, rotation=rng_rot)
+        seen = {}
+        real_prepare = sc._backend.prepare
+
+        def prepare():  # what the arrangement is handed (dropped after it)
+            seen["xfm"] = [None if getattr(g, "transforms", None) is None else g.transforms.copy()
+                           for g in sc.groups]
+            seen["reach"] = [(g.reach_lo.copy(), g.reach_hi.copy()) for g in sc.groups
+                             if g.reach_lo is not None]  # (native: only their union is kept)
+            real_prepare()
+        sc._backend.prepare = prepare
+        sc._finalize()
+        return sc, seen
+
+    rng_pos = rng.uniform(-100, 100, (n, 3))
+    rng_yaw = rng.uniform(0, 360, n)
+    rng_scale = rng.uniform(0.5, 3.0, n)
+    q, _ = np.linalg.qr(rng.normal(size=(5, 3, 3)))
+    rng_rot = q
+    (a, sa), (b, sb) = finalised(4), finalised(1 << 16)
+    np.testing.assert_array_equal(a._box_lo, b._box_lo)
+    np.testing.assert_array_equal(a._box_hi, b._box_hi)
+    for ga, gb in zip(a.groups, b.groups):
+        np.testing.assert_array_equal(ga.centres, gb.centres)
+        assert ga.centres.shape == (3, ga.n) and ga.centres.dtype == np.float32
+        if arrangement == "combined":  # the embreex arrangement keeps every instance's box
+            np.testing.assert_array_equal(ga.box_lo, gb.box_lo)
+            np.testing.assert_array_equal(ga.box_hi, gb.box_hi)
+        else:
+            assert ga.box_lo is None and not hasattr(ga, "transforms")
+    if arrangement == "native":  # (s R U) columns, then p - origin, rounded once to float32
+        rot = scene_mod.object_rotations(np.radians(rng_yaw), None, n, "+Y") * rng_scale[:, None, None]
+        want = np.concatenate([rot[:, :, 0], rot[:, :, 1], rot[:, :, 2], rng_pos - a._origin], axis=1)
+        np.testing.assert_array_equal(sa["xfm"][0], want.astype(np.float32))
+    for xa, xb in zip(sa["xfm"], sb["xfm"]):
+        if arrangement == "native":
+            assert xa.shape[1] == 12 and xa.dtype == np.float32
+            np.testing.assert_array_equal(xa, xb)
+        else:
+            assert xa is None and xb is None
+    assert len(sa["reach"]) == (2 if arrangement == "combined" else 0)
+    for (la, ha), (lb, hb) in zip(sa["reach"], sb["reach"]):
+        np.testing.assert_array_equal(la, lb)
+        np.testing.assert_array_equal(ha, hb)
+    # The same hits (rays toward every instance), and the scene's box holds every instance's reach.
+    targets = np.concatenate([rng_pos, rng_pos[:5] + 50.0])
+    o = targets + [0.0, 0.5, -40.0]
+    d = np.tile([0.0, 0.0, 1.0], (len(o), 1))
+    ha, hb = a.trace(o, d), b.trace(o, d)
+    assert ha.hit.sum() >= n  # (some boxes overlap: a ray may meet a nearer one)
+    np.testing.assert_array_equal(ha.instance, hb.instance)
+    np.testing.assert_array_equal(ha.distance, hb.distance)
+    for lo, hi in sa["reach"]:
+        assert (lo >= a._box_lo).all() and (hi <= a._box_hi).all()
