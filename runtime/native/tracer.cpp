@@ -351,6 +351,9 @@ __attribute__((always_inline)) inline bool card_intersect(const Pack* p, float o
   return true;
 }
 
+// Levels with at least this many triangles get Embree's high-quality build (inl_level_build).
+constexpr size_t HIGH_QUALITY_MIN_TRIANGLES = 16384;
+
 constexpr int BLOCK_SHIFT = 3;  // blocks of 8 x 8 texels
 constexpr int BLOCK = 1 << BLOCK_SHIFT;
 
@@ -1441,9 +1444,12 @@ INL_EXPORT int inl_level_build(void* scene, int pack, int level, const float* po
     if (p->mats[face_mat[t]].test) L->alpha = true;
   }
   L->scene = new_scene(s->dev);
-  // Built once per use and traced by every instance at the level: the best BVH pays (measured: 2,000
-  // masts traced ~8 % faster; the 49,728-triangle tower builds in ~50 ms instead of ~14).
-  s->dev->api.rtcSetSceneBuildQuality(L->scene, RTC_BUILD_QUALITY_HIGH);
+  // Built once per use and traced by every instance at the level: for a large level the best BVH pays
+  // (measured: 2,000 masts traced ~8 % faster; the 49,728-triangle tower builds in ~40 ms instead of
+  // ~10).  A small one builds in a fraction of a millisecond at medium quality and ~4 ms at high (a
+  // 3,080-triangle tree: 0.6 / 4.4 ms), which a camera path pays in the frame that first needs it.
+  s->dev->api.rtcSetSceneBuildQuality(L->scene, nt >= HIGH_QUALITY_MIN_TRIANGLES ? RTC_BUILD_QUALITY_HIGH
+                                                                              : RTC_BUILD_QUALITY_MEDIUM);
   if (nt > 0 && nv > 0) {
     RTCGeometry g = A.rtcNewGeometry(s->dev->dev.dev, RTC_GEOMETRY_TYPE_TRIANGLE);
     void* vb = A.rtcSetNewGeometryBuffer(g, RTC_BUFFER_TYPE_VERTEX, 0, RTC_FORMAT_FLOAT3, 12, nv);
