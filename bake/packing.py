@@ -143,7 +143,9 @@ def write_source_pack(out: Path, *, source: dict, settings: BakeSettings, bounds
         entries.append({"index": i, "triangles": lv.data.triangles, "vertices": lv.data.vertices,
                         "error_max": lv.error.max, "error_rms": lv.error.rms,
                         "error_samples": lv.error.samples, "ratio": lv.ratio,
-                        "area_ratio": lv.area_ratio, "coverage_loss": lv.coverage_loss,
+                        "area_ratio": lv.area_ratio,
+                        # (no coverage key where it was not measured: the reader then takes 0)
+                        **({} if lv.coverage_loss is None else {"coverage_loss": lv.coverage_loss}),
                         "projected_area": lv.projected_area,
                         "uv_source": lv.data.uv_source, "arrays": names,
                         "groups": [{"material": m, "first": f, "count": c} for m, f, c in lv.data.groups]})

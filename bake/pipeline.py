@@ -142,7 +142,8 @@ class BuiltLevel:
     area_ratio: float = 1.0  # surface area / LOD0's
     seconds_reunwrap: float = 0.0
     rebake: bool | None = None  # appearance deferred (build_levels(appearance=False)): the re-bake flag
-    coverage_loss: float = 0.0  # sqrt of the area it loses or adds in its worst view, object units
+    coverage_loss: float | None = 0.0  # sqrt of the area it loses or adds in its worst view, object
+    # units; None: not measured (a scene-aware bake whose scene draws only the imposter)
     projected_area: list | None = None  # (16,) its silhouette's area in each default-layout imposter view
 
 
@@ -520,8 +521,23 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
     seconds["levels"] = time.perf_counter() - t
 
     # What each level covers on screen (the Hausdorff error does not see collapsed thin parts); LOD0
-    # alone loses nothing (and needs no renderer).
-    if len(levels) > 1:
+    # alone loses nothing (and needs no renderer).  A bake for a scene where every instance is the
+    # imposter from every camera the plan allows, whatever the levels' coverage, does not measure it:
+    # no coverage can change what the scene draws (its levels are not held; a plan miss draws the
+    # imposter) or what its plan holds, and the pack records the coverage as not measured.
+    unmeasured = False
+    if plan is not None and len(levels) > 1:
+        from instlod.runtime.plan import imposter_whatever_the_coverage  # noqa: PLC0415
+
+        unmeasured = imposter_whatever_the_coverage(plan, [lv.error.max for lv in levels],
+                                                    np.asarray(bounds["center"]), float(bounds["radius"]),
+                                                    settings.imposter)
+    if unmeasured:
+        for lv in levels[1:]:
+            lv.coverage_loss = None
+        say("coverage", 0.0, "not measured: every instance is the imposter from every camera of the plan, "
+                             "whatever the levels cover")
+    elif len(levels) > 1:
         from instlod.bake.atlas import coverage_losses, projected_areas  # noqa: PLC0415 (pyrender/OSMesa)
 
         t = time.perf_counter()
@@ -539,7 +555,7 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
         from instlod.runtime.plan import plan_pack  # noqa: PLC0415
 
         t = time.perf_counter()
-        measured = PackLevels.measured([lv.error.max for lv in levels], [lv.coverage_loss for lv in levels],
+        measured = PackLevels.measured([lv.error.max for lv in levels], [lv.coverage_loss or 0.0 for lv in levels],
                                        bounds["radius"], settings.imposter, [lv.data.triangles for lv in levels])
         pack_plan = plan_pack(plan, measured, np.asarray(bounds["center"]), float(bounds["radius"]))
         partial = {"scene": plan.scene, "scene_sha256": plan.scene_sha256, "pack": plan.pack,

@@ -32,7 +32,8 @@ def command(pack: str, limits, as_json: bool):
     for lv in info["levels"]:
         asked = "(-)" if lv["ratio"] is None else f"({lv['ratio']:.0%})"
         click.echo(f"{lv['index']:>5} {lv['triangles']:>10} {lv['vertices']:>10} {lv['error_max']:>11.4g} "
-                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} {lv['coverage_loss_rel']:>12.2%} "
+                   f"{lv['error_rms']:>11.4g} {lv['error_max_rel']:>10.2%} "
+                   f"{format(lv['coverage_loss_rel'], '.2%') if lv['coverage_recorded'] else '-':>12} "
                    f"{lv['area_ratio']:>6.1%} "
                    f"{lv['ratio_achieved']:>7.1%} {asked:<6}  {lv['uv_source']}"
                    + ("" if held is None or lv["index"] in held else "  (not held)"))

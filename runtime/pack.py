@@ -307,6 +307,9 @@ class Level:
         #: (format 1.2) the side of the square of area the level loses or adds, against LOD0, in its
         #: worst imposter view, object units; 0 where not recorded (older packs)
         self.coverage_loss: float = float(entry.get("coverage_loss", 0.0))
+        #: False where the pack records no coverage for the level (packs before 1.2; a scene-aware bake
+        #: whose scene draws only the imposter does not measure it): ``coverage_loss`` is then 0
+        self.coverage_recorded: bool = "coverage_loss" in entry or self.index == 0
         self.groups: list[tuple[int, int, int]] = [(g["material"], g["first"], g["count"])
                                                   for g in entry["groups"]]
         self._checked = False
@@ -457,7 +460,9 @@ class Pack:
         Keys: ``index``, ``triangles``, ``vertices``, ``error_max``, ``error_rms`` (object units),
         ``error_max_rel`` (error_max / bounding-sphere radius), ``coverage_loss`` (object units: the
         side of the square of on-screen area it loses or adds in its worst imposter view, 0 where not
-        recorded) and ``coverage_loss_rel`` (/ radius), ``area_ratio`` (surface area / LOD0's),
+        recorded) and ``coverage_loss_rel`` (/ radius), ``coverage_recorded`` (False where the pack
+        records no coverage: before format 1.2, or not measured by a scene-aware bake whose scene draws
+        only the imposter), ``area_ratio`` (surface area / LOD0's),
         ``uv_source``, ``ratio`` (the requested fraction of LOD0's triangles; None where nothing was
         requested, e.g. the convex-hull level) and ``ratio_achieved`` (triangles / LOD0's triangles).
         """
@@ -470,6 +475,7 @@ class Pack:
                         "error_max_rel": lv.error_max / self.radius if self.radius > 0 else 0.0,
                         "coverage_loss": lv.coverage_loss,
                         "coverage_loss_rel": lv.coverage_loss / self.radius if self.radius > 0 else 0.0,
+                        "coverage_recorded": lv.coverage_recorded,
                         "area_ratio": lv.area_ratio, "uv_source": lv.uv_source,
                         "ratio": float(ratio) if _finite(ratio) else None,
                         "ratio_achieved": lv.triangles / n0 if n0 > 0 else 0.0})

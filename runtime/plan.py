@@ -342,9 +342,52 @@ class PackPlan:
     imposter_px_max: float | None = None   # the largest on-screen diameter of an imposter, pixels
     atlas_tile_px: int | None = None       # the tile a scene-aware pack bakes (None: no atlas)
     levels_held: list = field(default_factory=list)          # what a scene-aware pack stores
+    #: False where every instance is the imposter from every camera, whatever the levels cover: a
+    #: scene-aware bake then does not measure the levels' coverage (:func:`imposter_whatever_the_coverage`)
+    coverage_measured: bool = True
 
     def to_json(self) -> dict:
         return asdict(self)
+
+
+def _instance_distances(req: PlanRequest, center_obj) -> tuple[list, list]:
+    """([lo (N,)], [hi (N,)]): per part of the camera set, the distances from it to every instance's
+    bounding-sphere centre (:func:`distance_intervals`, widened by the float32 margin)."""
+    from instlod.runtime.scene import object_rotations, sphere_centres  # noqa: PLC0415
+
+    rot = object_rotations(req.yaw_rad, None, req.n, req.up)
+    centres = sphere_centres(req.positions, rot, req.scales, np.asarray(center_obj, dtype=np.float64))
+    # The runtime's float32 distances: centres and camera rounded relative to the scene origin.
+    reach_world = req.extent_world + float(np.max(req.scales)) * float(np.linalg.norm(center_obj))
+    margin = MARGIN_REL * (2.0 * reach_world + 1e-300)
+    parts = distance_intervals(centres, req.view.position, req.camera_path, req.camera_region,
+                               np.full(req.n, margin))
+    return [p[0] for p in parts], [p[1] for p in parts]
+
+
+def imposter_whatever_the_coverage(req: PlanRequest, error_max, center_obj, radius: float,
+                                   has_imposter: bool) -> bool:
+    """True when every instance ``req`` places is the imposter from every camera position the scene
+    allows, whatever the levels' coverage losses (a bake for the scene then need not measure them:
+    ``bake/pipeline.py``).  ``error_max`` (L,): the levels' measured errors, object units.
+
+    Checked with :func:`~instlod.runtime.lod.select_levels` itself, at each instance's nearest
+    distance, from every current level (none, each mesh level, the imposter), with coverage losses of
+    0 and of a million radii: the imposter rule grows with distance, so an instance that is the
+    imposter at its nearest distance is the imposter at every distance the camera set allows."""
+    em = np.asarray(error_max, dtype=np.float64)
+    L = int(em.size)
+    if req.n == 0 or not has_imposter or L == 0:
+        return False
+    lo, _ = _instance_distances(req, center_obj)
+    near = np.min(lo, axis=0)
+    idx = np.arange(req.n)
+    for loss in (0.0, 1e6 * max(float(radius), 1e-300)):
+        pack = PackLevels.measured(em, np.where(np.arange(L) > 0, loss, 0.0), radius, True)
+        for current in range(-1, L + 1):
+            if not (_select(near, req.scales, idx, pack, req.view, req.lod, current) == L).all():
+                return False
+    return True
 
 
 def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> PackPlan:
@@ -361,15 +404,7 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
     if req.n == 0:
         plan.levels_held = [L - 1]
         return plan
-    rot = object_rotations(req.yaw_rad, None, req.n, req.up)
-    centres = sphere_centres(req.positions, rot, req.scales, np.asarray(center_obj, dtype=np.float64))
-    # The runtime's float32 distances: centres and camera rounded relative to the scene origin.
-    reach_world = req.extent_world + float(np.max(req.scales)) * float(np.linalg.norm(center_obj))
-    margin = MARGIN_REL * (2.0 * reach_world + 1e-300)
-    parts = distance_intervals(centres, req.view.position, req.camera_path, req.camera_region,
-                               np.full(req.n, margin))
-    lo = [p[0] for p in parts]
-    hi = [p[1] for p in parts]
+    lo, hi = _instance_distances(req, center_obj)
     plan.distance_min_world = float(min(x.min() for x in lo))
     plan.distance_max_world = float(max(x.max() for x in hi))
     reach, imp_near = reachable_levels(lo, hi, req.scales, pack, req.view, req.lod)
@@ -385,6 +420,9 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
     plan.levels_held = list(plan.levels_selectable)
     if not plan.levels_held and not plan.imposter_selectable:
         plan.levels_held = [L - 1]
+    geometric = pack.errors if pack.geometric is None else pack.geometric
+    plan.coverage_measured = L < 2 or not imposter_whatever_the_coverage(req, geometric, center_obj, radius,
+                                                                         pack.has_imposter)
     return plan
 
 
@@ -398,6 +436,10 @@ def pack_levels_of(pack) -> PackLevels:
 # What a scene-aware pack saves (from an existing full pack)
 # ----------------------------------------------------------------------------------------------
 
+#: The levels' coverage measurement (16 views of every level at 96 px, ``bake/atlas.py:
+#: projected_areas``), seconds: a fixed part and per triangle of all levels (the bundled tower's three
+#: levels, 80k triangles: ~1.0 s on the 2-core reference machine).  An estimate, like the next.
+COVERAGE_S, COVERAGE_S_PER_TRIANGLE = 0.1, 1.1e-5
 #: xatlas re-unwrap and colour bake of a level, seconds per triangle (ENVIRONMENT.md: ~2.6 s for 20k
 #: triangles on the 2-core reference machine).  An estimate: say so wherever it is shown.
 REUNWRAP_S_PER_TRIANGLE = 1.3e-4
@@ -408,10 +450,11 @@ def savings(pack, plan: PackPlan) -> dict:
     under ``plan``: ``bytes_now`` (the file), ``bytes_scene_aware`` (an estimate: the manifest, the held
     levels' blobs, the textures their materials use, the atlas scaled by the tile's area),
     ``bytes_saved``, ``bake_seconds_saved_estimate``: the re-unwrap (xatlas and colour bake) of every
-    re-unwrapped level not held, at :data:`REUNWRAP_S_PER_TRIANGLE`.  Nothing else: a scene-aware bake
-    still decimates and measures every level (selection needs every error) and renders the atlas at the
-    full bake's tile before resampling it (its coverage must be the full atlas's), which is most of a
-    bake (``docs/cli.md``)."""
+    re-unwrapped level not held, at :data:`REUNWRAP_S_PER_TRIANGLE`, and where the plan needs no
+    coverage (``coverage_measured`` False) its measurement (:data:`COVERAGE_S_PER_TRIANGLE`).  Nothing
+    else: a scene-aware bake still decimates and measures every level (selection needs every error) and
+    renders the atlas at the full bake's tile before resampling it (its coverage must be the full
+    atlas's), which is most of a bake (``docs/cli.md``)."""
     m = pack.manifest
     blobs = m["blobs"]
     file_bytes = pack.info()["file_bytes"]
@@ -437,6 +480,8 @@ def savings(pack, plan: PackPlan) -> dict:
     for lv in pack.levels:
         if lv.uv_source == "xatlas" and lv.index not in plan.levels_held:
             secs += REUNWRAP_S_PER_TRIANGLE * lv.triangles
+    if not plan.coverage_measured:
+        secs += COVERAGE_S + COVERAGE_S_PER_TRIANGLE * sum(lv.triangles for lv in pack.levels)
     return {"bytes_now": int(file_bytes), "bytes_scene_aware": int(scene_aware),
             "bytes_saved": int(file_bytes - scene_aware), "bake_seconds_saved_estimate": round(secs, 3)}
 

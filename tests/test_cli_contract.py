@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--no-imposter", "--error-samples", "2000"]
 #: The per-level keys every JSON document shares (docs/cli.md).
 LEVEL_KEYS = {"index", "triangles", "vertices", "error_max", "error_rms", "error_max_rel", "area_ratio",
-              "uv_source", "ratio", "ratio_achieved", "coverage_loss", "coverage_loss_rel"}
+              "uv_source", "ratio", "ratio_achieved", "coverage_loss", "coverage_loss_rel", "coverage_recorded"}
 
 
 def run(*args, **kw):

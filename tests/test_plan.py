@@ -24,8 +24,8 @@ from packs import box_pack, box_scene_file
 
 from instlod.runtime.camera import Camera
 from instlod.runtime.lod import LodSettings, PackLevels, ViewParams, held_level_map
-from instlod.runtime.plan import (MARGIN_REL, PlanRequest, atlas_tile_px, box_distances, plan_pack, plan_scene,
-                                  segment_distances)
+from instlod.runtime.plan import (MARGIN_REL, PlanRequest, atlas_tile_px, box_distances,
+                                  imposter_whatever_the_coverage, plan_pack, plan_scene, segment_distances)
 from instlod.runtime.scenefile import load_scene_file, read_scene_file
 
 H, FOV = 1000, 90.0
@@ -127,6 +127,25 @@ def test_far_away_only_the_imposter_is_selectable_and_the_pack_holds_no_mesh_lev
     assert p.levels_selectable == [] and p.imposter_selectable and p.levels_held == []
     assert p.imposter_px_max == pytest.approx(1000.0 / 2500.0, rel=1e-3)
     assert p.atlas_tile_px == 40  # never below what imposter_px (16) itself needs: 2 x 16 + 4, to 8s
+
+
+@pytest.mark.parametrize("region_d, lod, has_imposter, expected", [
+    ((2500.0, 4500.0), LOD, True, True),
+    ((69.0, 100.0), LOD, True, True),     # nearest 69 > 68.75: an imposter from every current level
+    ((68.0, 100.0), LOD, True, False),    # at 68 an instance at a mesh level keeps it (14.7 px > 16 / 1.1)
+    ((60.0, 66.0), LOD, True, False),
+    ((2500.0, 4500.0), LodSettings(error_px=1.0, imposter_px=0.0), True, False),  # no imposters
+    ((2500.0, 4500.0), LOD, False, False),  # a bake without an imposter
+    ((2500.0, 4500.0), LodSettings(mode="full"), True, False),
+])
+def test_imposter_whatever_the_coverage_is_the_imposter_band_from_a_mesh_level(region_d, lod, has_imposter, expected):
+    req = request(camera_d=region_d[1], region_d=region_d, lod=lod)
+    assert imposter_whatever_the_coverage(req, ERRORS, np.zeros(3), 1.0, has_imposter) is expected
+    if expected:  # then no coverage loss changes the plan: no mesh level, the same imposter tile
+        plans = [plan_pack(req, PackLevels.measured(ERRORS, [0.0, c, c], 1.0, True), np.zeros(3), 1.0)
+                 for c in (0.0, 0.05, 3.0, 1e4)]
+        assert all(p.levels_held == [] and p.imposter_selectable for p in plans)
+        assert len({(p.atlas_tile_px, p.imposter_px_max) for p in plans}) == 1
 
 
 def test_the_scale_moves_every_boundary():

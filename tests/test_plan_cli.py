@@ -157,8 +157,15 @@ def test_a_scene_aware_bake_holds_what_the_plan_selects_and_records_for_what(sph
     assert [lv["index"] for lv in doc["levels"]] == [0, 1, 2]  # every level listed, with its measured error
     assert all(lv.error_max > 0 for lv in p.levels[1:])
     assert not any(name.startswith("levels/") for name in p.manifest["blobs"])
+    # Every ball is the imposter from every camera of the plan, whatever the levels cover: their
+    # coverage is not measured (no coverage stage), and the pack says so rather than recording 0.
+    assert "coverage" not in doc["seconds"]
+    assert [lv["coverage_recorded"] for lv in doc["levels"]] == [True, False, False]
+    assert all("coverage_loss" not in e for e in p.manifest["levels"][1:])
     info = run("info", out)
     assert info.exit_code == 0 and "(not held)" in info.stdout
+    rows = [line.split() for line in info.stdout.splitlines() if line.split()[:1] in (["1"], ["2"])]
+    assert len(rows) == 2 and all(row[6] == "-" for row in rows)  # the cover/radius column
     assert f"partial: baked for pack 'ball' of scene.json (sha256 {p.partial['scene_sha256'][:12]}...); " \
            f"holds the imposter only" in info.stdout
     assert json.loads(run("info", out, "--json").stdout)["partial"] == p.partial
@@ -174,6 +181,7 @@ def test_a_near_scene_keeps_lod0_and_the_atlas_only_if_an_imposter_can_be_select
     assert r.exit_code == 0, r.output
     doc = json.loads(r.stdout)
     assert 0 in doc["partial"]["levels_held"]
+    assert doc["seconds"]["coverage"] > 0 and all(lv["coverage_recorded"] for lv in doc["levels"])
     p = load_pack(out)
     assert p.levels[0].held and p.levels[0].positions.shape[0] == p.levels[0].vertices
     assert (p.imposter is not None) == doc["plan"]["imposter_selectable"] == doc["imposter"]
@@ -284,7 +292,7 @@ def _bundled_scene(name: str, folder: Path, pack: Path) -> Path:
 def test_one_tower_60_m_away_keeps_lod0(tower_pack, tmp_path):
     scene = _bundled_scene("near_tower.json", tmp_path, tower_pack)
     plan = json.loads(run("plan", scene, "--json").stdout)["packs"][0]
-    assert 0 in plan["levels_selectable"] and 0 in plan["levels_held"]
+    assert 0 in plan["levels_selectable"] and 0 in plan["levels_held"] and plan["coverage_measured"]
     assert plan["distance_min_world"] == pytest.approx(np.hypot(60.0, 19.5 - 1.8), rel=1e-3)
 
 
@@ -292,6 +300,9 @@ def test_towers_2_5_to_4_5_km_away_need_the_imposter_alone_in_a_fraction_of_the_
     scene = _bundled_scene("far_towers.json", tmp_path, tower_pack)
     plan = json.loads(run("plan", scene, "--json").stdout)["packs"][0]
     assert plan["levels_selectable"] == [] and plan["imposter_selectable"] and plan["atlas_tile_px"] == 40
+    # No coverage is measured (the estimate: 0.1 s + 1.1e-5 s a triangle of the three levels, 80,188)
+    assert plan["coverage_measured"] is False
+    assert plan["bake_seconds_saved_estimate"] == pytest.approx(0.1 + 1.1e-5 * 80188, abs=1e-3)
     assert 2500.0 <= plan["distance_min_world"] and plan["distance_max_world"] <= 4500.0
     out = tmp_path / "far.lodpack"
     r = run("bake", ROOT / "assets" / "tower.glb", "-o", out, "--for-scene", scene, "--json")
@@ -308,6 +319,16 @@ def test_towers_2_5_to_4_5_km_away_need_the_imposter_alone_in_a_fraction_of_the_
     for a, b in zip(full.levels, part.levels):  # every level still measured (same numbers, to float32)
         assert (a.triangles, a.vertices) == (b.triangles, b.vertices)
         assert b.error_max == pytest.approx(a.error_max, rel=1e-5, abs=1e-7)
+    # Its coverage was not measured (the tower's LOD2 loses struts: the full pack records it), and the
+    # plan of the scene is the same from either pack.
+    assert full.levels[2].coverage_loss > 0 and part.levels[2].coverage_loss == 0.0
+    assert not part.levels[2].coverage_recorded and "coverage" not in doc["seconds"]
+    from instlod.runtime.plan import pack_levels_of, plan_pack, plan_requests  # noqa: PLC0415
+
+    req = plan_requests(read_scene_file(scene, open_packs=False))["tower"]
+    pf = plan_pack(req, pack_levels_of(full), full.center, full.radius)
+    pp = plan_pack(req, pack_levels_of(part), part.center, part.radius)
+    assert pf.to_json() == pp.to_json()
 
 
 def test_a_dense_scene_aware_bake_clamps_the_plans_tile_to_the_layouts_largest(sphere_src, tmp_path, monkeypatch):
