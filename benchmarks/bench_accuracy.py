@@ -20,7 +20,11 @@ ray-facing cards of before (``INSTLOD_FLAT_CARDS=1``), same packs, same run: at 
 
     .venv/bin/python benchmarks/bench_accuracy.py [--only NAME,...] [--cameras ground,low,...]
         [--width 320 --height 180] [--instances 400] [-o out/bench-accuracy] [--rebake] [--no-flat]
-        [--imposter-layout default|dense]
+        [--imposter-layout default|dense] [--layouts N]
+
+``--layouts N`` measures every asset and camera on N random layouts (seeds 7, 8, ...; the first is the
+single-layout run's) and judges the row by their mean: one layout's bias moves by several points
+between layouts (the tower from the ground: +16.6 / +18.6 / +7.3 % on seeds 7, 8, 9).
 
 ``--imposter-layout dense`` bakes the packs with the dense imposter layout (``instlod bake
 --imposter-layout dense``: 4 x 16 views) into ``out/bench-accuracy-dense`` by default, so its packs never
@@ -146,6 +150,19 @@ def measure(scene: Path, *, width: int, height: int, flat: bool, frames: int) ->
             "levels": lod["instances_per_level"], "triangles": lod["triangles"], "groups": groups}
 
 
+def mean_of_layouts(runs: list) -> dict:
+    """One row from the runs of several layouts: the mean bias, error and floor (of the layouts where
+    the class is on screen), the first layout's times and levels, and every layout's own figures."""
+    if len(runs) == 1:
+        return runs[0]
+    seen = [x for x in runs if x["bias"] is not None and x["error"] is not None and x["floor"] is not None]
+    out = dict(runs[0])
+    for key in ("bias", "error", "floor"):
+        out[key] = float(np.mean([x[key] for x in seen])) if seen else None
+    out["layouts"] = [{k: x[k] for k in ("bias", "error", "floor", "levels")} for x in runs]
+    return out
+
+
 def verdict(bias, error, floor) -> bool:
     if bias is None or error is None or floor is None:
         return True  # nothing of it on screen
@@ -168,7 +185,11 @@ def main(argv=None):
     ap.add_argument("--rebake", action="store_true")
     ap.add_argument("--no-flat", action="store_true", help="skip the flat-card comparison")
     ap.add_argument("--no-demo", action="store_true")
+    ap.add_argument("--layouts", type=int, default=1,
+                    help="random layouts a scene (seeds 7, 8, ...): a row is their mean, with the spread [1]")
     args = ap.parse_args(argv)
+    if args.layouts < 1:
+        ap.error("--layouts must be at least 1")
     only = {s for s in args.only.split(",") if s}
     cams = [c for c in args.cameras.split(",") if c]
     out = Path(args.out or ROOT / "out" / ("bench-accuracy" if args.imposter_layout == "default"
@@ -187,14 +208,21 @@ def main(argv=None):
         print(f"{name:<16} pack: atlas {baked['atlas_bytes']} bytes, file {baked['file_bytes']} bytes, "
               f"bake {bs} s ({baked['layout']} layout)", flush=True)
         for cam in cams:
-            sc = scene_file(out / "scenes", name, pack, cam, radius_m=args.radius_m, instances=args.instances,
-                            width=args.width, height=args.height)
-            r = measure(sc, width=args.width, height=args.height, flat=False, frames=args.frames)
-            f = None if args.no_flat else measure(sc, width=args.width, height=args.height, flat=True,
-                                                  frames=args.frames)
+            runs = []
+            for k in range(args.layouts):  # the first layout is the single-layout run's (seed 7)
+                sc = scene_file(out / "scenes", name, pack, cam, radius_m=args.radius_m, instances=args.instances,
+                                width=args.width, height=args.height, seed=7 + k)
+                runs.append(measure(sc, width=args.width, height=args.height, flat=False, frames=args.frames))
+                if k == 0:
+                    f = None if args.no_flat else measure(sc, width=args.width, height=args.height, flat=True,
+                                                          frames=args.frames)
+            r = mean_of_layouts(runs)
             ok = verdict(r["bias"], r["error"], r["floor"])
             results.append({"asset": name, "class": klass, "camera": cam, **r, "ok": ok, "pack": baked,
                             "flat": None if f is None else {k: f[k] for k in ("bias", "error", "floor", "trace_ms")}})
+            if len(runs) > 1:
+                print(f"{'':<16} {'':<20} {'':<7} | layouts (seeds 7-{6 + len(runs)}): bias "
+                      + " / ".join("-" if x["bias"] is None else f"{x['bias']:+.2%}" for x in runs), flush=True)
             fb = "-" if f is None else f"{f['bias']:+.2%}"
             fe = "-" if f is None else f"{f['error']:.4f}"
             fm = "-" if f is None else f"{f['trace_ms']:.1f}"
