@@ -375,11 +375,17 @@ def imposter_whatever_the_coverage(req: PlanRequest, error_max, center_obj, radi
     distance, from every current level (none, each mesh level, the imposter), with coverage losses of
     0 and of a million radii: the imposter rule grows with distance, so an instance that is the
     imposter at its nearest distance is the imposter at every distance the camera set allows."""
+    if req.n == 0 or not has_imposter or np.size(error_max) == 0:
+        return False
+    return _imposter_from_nearest(req, _instance_distances(req, center_obj)[0], error_max, radius)
+
+
+def _imposter_from_nearest(req: PlanRequest, lo: list, error_max, radius: float) -> bool:
+    """:func:`imposter_whatever_the_coverage` from the distances' lower ends ``lo`` (a list of (N,),
+    one per part of the camera set, as :func:`_instance_distances` gives them), for a pack with an
+    imposter and at least one level."""
     em = np.asarray(error_max, dtype=np.float64)
     L = int(em.size)
-    if req.n == 0 or not has_imposter or L == 0:
-        return False
-    lo, _ = _instance_distances(req, center_obj)
     near = np.min(lo, axis=0)
     idx = np.arange(req.n)
     for loss in (0.0, 1e6 * max(float(radius), 1e-300)):
@@ -421,8 +427,8 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
     if not plan.levels_held and not plan.imposter_selectable:
         plan.levels_held = [L - 1]
     geometric = pack.errors if pack.geometric is None else pack.geometric
-    plan.coverage_measured = L < 2 or not imposter_whatever_the_coverage(req, geometric, center_obj, radius,
-                                                                         pack.has_imposter)
+    plan.coverage_measured = L < 2 or not pack.has_imposter or not _imposter_from_nearest(req, lo, geometric,
+                                                                                          radius)
     return plan
 
 

@@ -332,8 +332,7 @@ class Scene:
         self._margin = 8.0 * self._eps
         self._backend.prepare()
         for g in self.groups:
-            if hasattr(g, "reach_lo"):
-                del g.reach_lo, g.reach_hi
+            del g.reach_lo, g.reach_hi
             g.__dict__.pop("transforms", None)
         if self.terrain is not None:
             self._backend.prepare_terrain(self.terrain, self._terrain_frame)
