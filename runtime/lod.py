@@ -360,6 +360,106 @@ def traceable_box(pack, levels: PackLevels) -> tuple[np.ndarray, np.ndarray]:
     return (np.asarray(pack.bbox_min, dtype=np.float64) - grow, np.asarray(pack.bbox_max, dtype=np.float64) + grow)
 
 
+@dataclass(frozen=True)
+class LevelRule:
+    """What :func:`select_levels` compares, for one pack, camera and settings: a handful of boundaries,
+    so that the per-instance work is the metric and comparisons alone (:func:`apply_level_rule`, or
+    the compiled tracer's ``inl_select_levels``, which gives the same levels bit for bit).
+
+    The metric ``x`` (:func:`level_metric`): object units along the view, ``d / s`` (perspective,
+    float32 for float32 distances) or ``1 / s`` (orthographic).  Mesh levels count the boundaries
+    of ``raw`` (float64 (K,), non-decreasing) at or below ``x`` (or the distance ``d`` itself where
+    ``on_distance``: the distance rule), compared in float64; with a current level ``c`` in
+    ``0 .. L`` an instance keeps ``clip(c, count(lo), count(hi))`` (the hysteresis band's edges).  The
+    imposter, where ``imposter`` is given, is ``x > threshold`` (compared in ``x``'s own type) with
+    the threshold ``imposter[0]`` for an instance with no level, ``[1]`` for one that is the imposter
+    now (leaving it) and ``[2]`` for one at a mesh level (entering it).
+    """
+
+    n_levels: int
+    on_distance: bool
+    raw: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    imposter: tuple | None
+    #: (3 K + 3,) float64: raw, lo, hi and the imposter's thresholds (zeros without one), one array
+    #: for compiled code
+    table: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        imp = self.imposter if self.imposter is not None else (0.0, 0.0, 0.0)
+        object.__setattr__(self, "table", np.ascontiguousarray(
+            np.concatenate([self.raw, self.lo, self.hi, np.asarray(imp, dtype=np.float64)]), dtype=np.float64))
+
+
+def level_rule(pack: PackLevels, view: ViewParams, settings: LodSettings) -> LevelRule | None:
+    """The boundaries of :func:`select_levels` for ``pack``, ``view`` and ``settings`` (None for mode
+    ``"full"``: LOD0 everywhere)."""
+    if settings.mode == "full":
+        return None
+    L = pack.n_levels
+    h = settings.hysteresis
+    # The metric compared with the boundaries, rescaled so that only comparisons remain:
+    # perspective: x = d / s (object units), boundary of error e: r + k e / error_px;
+    # orthographic: x = 1 / s, boundary: e / (error_px c) with c = 2 half_height / H.
+    if view.orthographic:
+        c = 2.0 * view.half_height / view.height_px
+        to_x = lambda m: m / c  # noqa: E731  object units per pixel -> metric
+        offset = 0.0
+    else:
+        k = focal_px(view.height_px, view.fov_y_deg)
+        to_x = lambda m: m * k  # noqa: E731
+        offset = pack.radius
+    if settings.mode == "error":
+        b = monotone_boundaries(pack.errors, settings.error_px)
+        # A level whose error is 0 is always allowed (boundary at -inf).
+        raw = np.where(b > 0, offset + to_x(b), -np.inf)
+        lo = np.where(b > 0, offset + to_x(b * (1 + h)), -np.inf)
+        hi = np.where(b > 0, offset + to_x(b * (1 - h)), -np.inf)
+    else:
+        # Levels past the pack's last merge into it: min(searchsorted(t, d), L - 1) is
+        # searchsorted(t[:L - 1], d), and the hysteresis bands follow the same boundaries.
+        raw = np.asarray(settings.distances, dtype=np.float64)[:max(L - 1, 0)]
+        lo, hi = raw * (1 + h), raw * (1 - h)
+    imposter = None
+    if pack.has_imposter and settings.imposter_px > 0 and pack.radius > 0:
+        b_imp = to_x(2.0 * pack.radius / settings.imposter_px)
+        imposter = (b_imp, b_imp * (1 - h), b_imp * (1 + h))
+    return LevelRule(L, settings.mode == "distance", raw, lo, hi, imposter)
+
+
+def level_metric(distance: np.ndarray, scale, view: ViewParams) -> np.ndarray:
+    """(N,) the metric ``x`` of :class:`LevelRule`: ``distance / scale`` (perspective; float32 for
+    float32 distances, else float64) or ``1 / scale`` (orthographic)."""
+    d = distance
+    if np.ndim(scale) == 0:
+        inv_s = 1.0 / float(scale)
+        return np.full(d.shape[0], inv_s, dtype=np.float64) if view.orthographic else d * inv_s
+    inv_s = 1.0 / np.asarray(scale, dtype=d.dtype)
+    return inv_s if view.orthographic else d * inv_s
+
+
+def apply_level_rule(rule: LevelRule, distance: np.ndarray, x: np.ndarray, current: np.ndarray | None) -> np.ndarray:
+    """(N,) int16 levels of :class:`LevelRule` ``rule`` for ``distance`` (N,) world units, metric ``x``
+    (N,) (:func:`level_metric`) and the ``current`` levels (N,) (None: no hysteresis)."""
+    L = rule.n_levels
+    cur = None if current is None else np.asarray(current)
+    m = distance if rule.on_distance else x
+    if cur is None or rule.raw.size == 0:
+        mesh = count_at_or_above(m, rule.raw)
+    else:
+        mesh = _clip_known(cur, count_at_or_above(m, rule.lo), count_at_or_above(m, rule.hi),
+                           count_at_or_above(m, rule.raw), L, cur == L)
+    if rule.imposter is not None:
+        fresh, leave, enter = rule.imposter
+        if cur is None:
+            imp = x > fresh
+        else:
+            imp = np.where(cur == L, x > leave, np.where(cur >= 0, x > enter, x > fresh))
+        mesh = np.where(imp, np.int16(L), mesh)
+    return mesh.astype(np.int16, copy=False)
+
+
 def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParams,
                   settings: LodSettings, current: np.ndarray | None = None) -> np.ndarray:
     """Choose each instance's level (vectorised; the module docstring gives the rules).
@@ -381,61 +481,10 @@ def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParam
     d = np.asarray(distance)
     if d.dtype != np.float32:
         d = d.astype(np.float64, copy=False)
-    n = d.shape[0]
-    L = pack.n_levels
-    if settings.mode == "full":
-        return np.zeros(n, np.int16)
-    h = settings.hysteresis
-    scalar_scale = np.ndim(scale) == 0
-    inv_s = (1.0 / float(scale)) if scalar_scale else (1.0 / np.asarray(scale, dtype=d.dtype))
-    cur = None if current is None else np.asarray(current)
-    cur_imp = None if cur is None else cur == L
-
-    # The metric compared with the boundaries, rescaled so that only comparisons remain:
-    # perspective: x = d / s (object units), boundary of error e: r + k e / error_px;
-    # orthographic: x = 1 / s, boundary: e / (error_px c) with c = 2 half_height / H.
-    if view.orthographic:
-        c = 2.0 * view.half_height / view.height_px
-        x = np.full(n, inv_s, dtype=np.float64) if scalar_scale else inv_s
-        to_x = lambda m: m / c  # noqa: E731  object units per pixel -> metric
-        offset = 0.0
-    else:
-        k = focal_px(view.height_px, view.fov_y_deg)
-        x = d * inv_s
-        to_x = lambda m: m * k  # noqa: E731
-        offset = pack.radius
-
-    if settings.mode == "error":
-        b = monotone_boundaries(pack.errors, settings.error_px)
-        # A level whose error is 0 is always allowed (boundary at -inf).
-        ys = np.where(b > 0, offset + to_x(b), -np.inf)
-        if cur is None or ys.size == 0:
-            mesh = count_at_or_above(x, ys)
-        else:
-            lo = count_at_or_above(x, np.where(b > 0, offset + to_x(b * (1 + h)), -np.inf))
-            hi = count_at_or_above(x, np.where(b > 0, offset + to_x(b * (1 - h)), -np.inf))
-            mesh = _clip_known(cur, lo, hi, count_at_or_above(x, ys), L, cur_imp)
-    else:
-        # Levels past the pack's last merge into it: min(searchsorted(t, d), L - 1) is
-        # searchsorted(t[:L - 1], d), and the hysteresis bands follow the same boundaries.
-        b = np.asarray(settings.distances, dtype=np.float64)[:max(L - 1, 0)]
-        raw = count_at_or_above(d, b)
-        if cur is None or b.size == 0:
-            mesh = raw
-        else:
-            lo = count_at_or_above(d, b * (1 + h))
-            hi = count_at_or_above(d, b * (1 - h))
-            mesh = _clip_known(cur, lo, hi, raw, L, cur_imp)
-
-    if pack.has_imposter and settings.imposter_px > 0 and pack.radius > 0:
-        b_imp = to_x(2.0 * pack.radius / settings.imposter_px)
-        if cur is None:
-            imp = x > b_imp
-        else:
-            imp = np.where(cur_imp, x > b_imp * (1 - h),
-                           np.where(cur >= 0, x > b_imp * (1 + h), x > b_imp))
-        mesh = np.where(imp, np.int16(L), mesh)
-    return mesh.astype(np.int16, copy=False)
+    rule = level_rule(pack, view, settings)
+    if rule is None:
+        return np.zeros(d.shape[0], np.int16)
+    return apply_level_rule(rule, d, level_metric(d, scale, view), current)
 
 
 def _clip_known(cur, lo, hi, raw, n_levels, cur_imp):

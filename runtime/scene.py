@@ -20,7 +20,7 @@ from instlod.runtime.arrangement import CARD_REACH, Arrangement, PeeledArrangeme
 from instlod.runtime.embree import default_threads
 from instlod.runtime.errors import PlanMissWarning
 from instlod.runtime.lod import (LodSettings, PackLevels, apply_rotations, check_rotations, frustum_visible,
-                                 held_level_map, select_levels, traceable_box, up_rotation, up_vector, yaw_up_rotations)
+                                 held_level_map, level_rule, select_levels, traceable_box, up_rotation, up_vector, yaw_up_rotations)
 from instlod.runtime.pack import Pack, held_text
 from instlod.runtime.render import render
 from instlod.runtime.trace import occluded, trace
@@ -200,6 +200,7 @@ class Scene:
         self._backend = (native.NativeArrangement(self) if arrangement == "native" else
                          PeeledArrangement(self, arrangement, deep_min_triangles, chunk_instances))
         self._last_view = None           # (position, forward, key, settings) of the last selection
+        self._rules: dict = {}           # (id(levels), view, settings) -> lod.LevelRule (compiled selection)
         self.settings: LodSettings | None = None
         self.last_update: dict = {}
 
@@ -363,18 +364,31 @@ class Scene:
         cam = (camera.position - self._origin).astype(np.float32)
         planes = camera.frustum_planes() if settings.frustum_cull else None
         out = []
-        for g in self.groups:
+        fast = getattr(self._backend, "selector", None)
+        rules = self._rules
+        if len(rules) > 256:
+            rules.clear()
+        vkey = (view.height_px, view.fov_y_deg, view.orthographic, view.half_height, settings)
+        for i, g in enumerate(self.groups):
             c = g.centres
-            dx = c[0] - cam[0]
-            d2 = dx * dx
-            np.subtract(c[1], cam[1], out=dx)
-            d2 += dx * dx
-            np.subtract(c[2], cam[2], out=dx)
-            dx *= dx
-            d2 += dx
-            d = np.sqrt(d2, out=d2)
-            cur = g.selected if (g.selected >= 0).any() else None
-            lv = select_levels(d, g.scale, g.levels, view, settings, cur)
+            if fast is not None:  # the compiled tracer's selection: the same levels, bit for bit
+                key = (id(g.levels),) + vkey
+                if key not in rules:
+                    rules[key] = level_rule(g.levels, view, settings)
+                rule = rules[key]
+                lv = (np.zeros(g.n, np.int16) if rule is None else
+                      fast(i, g)(cam, view.orthographic, rule, g.selected))
+            else:
+                dx = c[0] - cam[0]
+                d2 = dx * dx
+                np.subtract(c[1], cam[1], out=dx)
+                d2 += dx * dx
+                np.subtract(c[2], cam[2], out=dx)
+                dx *= dx
+                d2 += dx
+                d = np.sqrt(d2, out=d2)
+                cur = g.selected if (g.selected >= 0).any() else None
+                lv = select_levels(d, g.scale, g.levels, view, settings, cur)
             if planes is not None:
                 rel = c.T.astype(np.float64) - (camera.position - self._origin)
                 vis = frustum_visible(rel, np.broadcast_to(g.radius_world, (g.n,)), planes)

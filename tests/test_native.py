@@ -397,3 +397,123 @@ def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
         join, join_opaque = calls[-1][-2:]
         assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered, rel=1e-12)
         assert join_opaque == pytest.approx(native.RELIEF_JOIN_OPAQUE_TEXELS * tile / rendered, rel=1e-12)
+
+
+# ----------------------------------------------------------------------------------------------
+# Selection in compiled code
+# ----------------------------------------------------------------------------------------------
+
+def _numpy_select(sc, camera, settings):
+    """Scene.select's levels by the numpy reference (runtime/lod.py select_levels), same distances."""
+    from instlod.runtime.lod import select_levels  # noqa: PLC0415
+
+    cam = (camera.position - sc._origin).astype(np.float32)
+    out = []
+    for g in sc.groups:
+        c = g.centres
+        dx = c[0] - cam[0]
+        d2 = dx * dx
+        np.subtract(c[1], cam[1], out=dx)
+        d2 += dx * dx
+        np.subtract(c[2], cam[2], out=dx)
+        dx *= dx
+        d2 += dx
+        d = np.sqrt(d2)
+        cur = g.selected if (g.selected >= 0).any() else None
+        out.append(select_levels(d, g.scale, g.levels, camera.view_params(), settings, cur))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_selection_gives_numpys_levels_bit_for_bit(tmp_path, seed):
+    """Scene.select on the compiled tracer (inl_select_levels) against lod.select_levels on the same
+    float32 distances: every instance's level equal, along a random camera path (hysteresis on its own
+    history), for both rules, both projections, one scale and a scale per instance, imposters on and
+    off, and instances placed where the metric lands on a boundary (float32 against float64
+    comparisons there)."""
+    from instlod.runtime.lod import focal_px  # noqa: PLC0415
+
+    rng = np.random.default_rng(seed)
+    pack = box_pack(tmp_path / "box.lodpack", n_levels=3, errors=[0.0, 0.01, 0.04], imposter=True)
+    sc = Scene(arrangement="native")
+    n = 400
+    pos = np.column_stack([rng.uniform(-300, 300, n), rng.uniform(-300, 300, n), np.zeros(n)])
+    sc.add_group(pack, pos, yaw_deg=rng.uniform(0, 360, n))
+    sc.add_group(pack, pos[:150] + 7.0, scale=rng.uniform(0.2, 5.0, 150))
+    sc.add_group(pack, pos[:60] - 3.0, scale=2.5)
+    ortho = seed % 2 == 1
+    distance_rule = seed in (2, 3)
+    settings = LodSettings(mode="distance", distances=(40.0, 120.0), imposter_px=0.0 if seed == 3 else 16.0,
+                           hysteresis=0.2) if distance_rule else \
+        LodSettings(error_px=float(rng.uniform(0.5, 3.0)), imposter_px=0.0 if seed == 4 else 16.0,
+                    hysteresis=float(rng.choice([0.0, 0.1, 0.3])))
+    kw = dict(width=320, height=180, projection="orthographic", half_height=40.0) if ortho else dict(width=320, height=180)
+    cam = Camera.look_at([0.0, 0.0, 30.0], [50.0, 50.0, 0.0], fov_y_deg=60.0, **kw)
+    sc.update(cam, settings)  # finalised, with a first selection
+    # Camera positions that put the first group's instances exactly on boundaries: distances whose
+    # float32 metric equals a boundary (rounded either way) and the imposter's threshold.
+    g = sc.groups[0]
+    rule_d = [40.0, 120.0, 40.0 * 1.2, 120.0 * 0.8]
+    k = focal_px(180, 60.0)
+    rule_x = [pack.radius + k * e / settings.error_px for e in (0.01, 0.04)] if not distance_rule else []
+    targets = rule_d + rule_x + [k * 2.0 * pack.radius / 16.0]
+    seen = set()
+    for step in range(40):
+        if step % 4 == 3:  # place the camera at one target distance from instance 0, along x
+            t = targets[(step // 4) % len(targets)]
+            c0 = g.centres[:, 0].astype(np.float64) + sc._origin
+            p = c0 + np.array([t, 0.0, 0.0])
+        else:
+            p = rng.uniform(-350, 350, 3) * np.array([1, 1, 0]) + np.array([0, 0, rng.uniform(2, 80)])
+        cam = Camera.look_at(p, p + rng.normal(size=3) + np.array([0, 0, -0.3]), fov_y_deg=60.0, **kw)
+        want = _numpy_select(sc, cam, settings)
+        got = sc.select(cam, settings)
+        for a, b in zip(got, want):
+            assert a.dtype == np.int16
+            np.testing.assert_array_equal(a, b)
+        seen |= set(np.concatenate(got).tolist())
+        sc.update(cam, settings, force=True)
+    # The path saw several levels (the comparison is not vacuous), the imposter where it is on.
+    assert len(seen) >= (2 if ortho else 3), seen
+    if settings.imposter_px > 0 and not ortho:
+        assert 3 in seen
+
+
+@pytest.mark.parametrize("kind", ["scale", "scales", "ortho scale", "ortho scales"])
+@pytest.mark.parametrize("on_distance", [False, True])
+def test_compiled_selection_decides_ties_as_numpy(kind, on_distance):
+    """native.GroupSelector against lod.apply_level_rule on instances whose float32 distance (or
+    metric) equals a mesh boundary exactly (counted: ``>=``, in float64) and lies just above an
+    imposter threshold in float64 but on it in float32 (not the imposter: numpy compares a float32
+    metric with a Python float in float32), with every current level, -1 and past the imposter."""
+    from instlod.runtime.lod import LevelRule, ViewParams, apply_level_rule, level_metric  # noqa: PLC0415
+
+    lib = native._lib()[0]
+    n = 64
+    centres = np.zeros((3, n), np.float32)
+    centres[0] = (10.0 + 0.37 * np.arange(n)).astype(np.float32)
+    d = np.sqrt(centres[0] * centres[0] + np.float32(0) + np.float32(0))  # as Scene.select: x^2 + y^2 + z^2
+    ortho = kind.startswith("ortho")
+    scale = 1.0 if kind in ("scale", "ortho scale") else np.linspace(0.5, 2.0, n)
+    view = ViewParams(np.zeros(3), 180, 60.0, ortho, 10.0)
+    x = level_metric(d, scale, view)
+    m = d if on_distance else x
+    raw = np.array([float(m[11]), float(m[30])])
+    h = 0.1
+    lo, hi = raw * (1 + h), raw * (1 - h)
+    # Thresholds a quarter of a float32 ulp below x at instances 20, 40 and 50: above in float64,
+    # equal in float32.
+    def below(v):
+        return float(v) - float(np.spacing(np.float32(v))) / 4.0
+    imp = (below(x[50]), below(x[40]), below(x[20]))
+    rule = LevelRule(3, on_distance, raw, lo, hi, imp)
+    sel = native.GroupSelector(lib, centres, scale)
+    rng = np.random.default_rng(0)
+    for cur in (np.full(n, -1, np.int16), rng.integers(-1, 5, n).astype(np.int16), np.full(n, 3, np.int16),
+                np.full(n, 1, np.int16)):
+        want = apply_level_rule(rule, d, x, cur if (cur >= 0).any() else None)
+        got = sel(np.zeros(3, np.float32), ortho, rule, cur)
+        np.testing.assert_array_equal(got, want)
+    if kind == "scale":  # x = d rising: the ties are where they are meant to be (fresh: no hysteresis)
+        fresh = apply_level_rule(rule, d, x, None).tolist()
+        assert fresh[10:12] == [0, 1] and fresh[29:31] == [1, 2] and fresh[50:52] == [2, 3]

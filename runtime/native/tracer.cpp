@@ -1699,6 +1699,62 @@ INL_EXPORT long inl_scene_bytes(void* scene, long* triangles, long* levels_built
   return bytes;
 }
 
+// Level selection for Scene.select (runtime/lod.py: level_rule, level_metric, apply_level_rule), bit
+// for bit: the boundaries come from level_rule (float64, a handful); here only what is per instance,
+// in numpy's types.  The distance is float32, as Scene.select computes it from the float32 centres
+// (cx, cy, cz) and camera (cam, scene frame): ((x - cx)^2 + (y - cy)^2 + (z - cz)^2) summed in that
+// order, square-rooted.  The metric x (x_kind): 0 d * inv_s (float32, inv_s numpy's float32 of the
+// Python float 1 / s), 1 d * (1 / s[i]) (float32), 2 x_const (float64: orthographic, one scale),
+// 3 1 / s[i] (float32: orthographic).  Mesh boundaries compare in float64 (numpy: a float32 array
+// against float64 scalars); the imposter thresholds in x's own type (against Python floats, which
+// numpy casts to the array's type).  cur: (n,) current levels; none at or above 0 means no hysteresis.
+INL_EXPORT int inl_select_levels(size_t n, const float* cx, const float* cy, const float* cz, const float* cam,
+                                 int x_kind, float inv_s, const float* scale, double x_const, int on_distance,
+                                 int nb, const double* raw, const double* lo, const double* hi,
+                                 const int16_t* cur, int n_levels, int imposter, const double* imp_t,
+                                 int16_t* out) {
+  if (x_kind < 0 || x_kind > 3 || nb < 0 || n_levels < 1 || n_levels > 32766) return fail("bad selection arguments");
+  bool has_cur = false;
+  for (size_t i = 0; i < n && !has_cur; ++i) has_cur = cur[i] >= 0;
+  const bool f64 = x_kind == 2;
+  const float t32[3] = {static_cast<float>(imp_t[0]), static_cast<float>(imp_t[1]), static_cast<float>(imp_t[2])};
+  const float c0 = cam[0], c1 = cam[1], c2 = cam[2];
+  for (size_t i = 0; i < n; ++i) {
+    float dx = cx[i] - c0;
+    float d2 = dx * dx;
+    dx = cy[i] - c1;
+    d2 = d2 + dx * dx;
+    dx = cz[i] - c2;
+    dx = dx * dx;
+    d2 = d2 + dx;
+    const float d = std::sqrt(d2);
+    float x32 = 0.0f;
+    switch (x_kind) {
+      case 0: x32 = d * inv_s; break;
+      case 1: x32 = d * (1.0f / scale[i]); break;
+      case 3: x32 = 1.0f / scale[i]; break;
+      default: break;
+    }
+    const double m = on_distance ? static_cast<double>(d) : (f64 ? x_const : static_cast<double>(x32));
+    int count = 0;
+    for (int k = 0; k < nb; ++k) count += m >= raw[k];
+    int lv = count;
+    const int c = has_cur ? cur[i] : -1;
+    if (has_cur && nb > 0 && c >= 0 && c <= n_levels) {
+      int a = 0, b = 0;
+      for (int k = 0; k < nb; ++k) { a += m >= lo[k]; b += m >= hi[k]; }
+      lv = std::min(std::max(c, a), b);
+    }
+    if (imposter) {
+      const int w = !has_cur ? 0 : c == n_levels ? 1 : c >= 0 ? 2 : 0;
+      const bool imp = f64 ? x_const > imp_t[w] : x32 > t32[w];
+      if (imp) lv = n_levels;
+    }
+    out[i] = static_cast<int16_t>(lv);
+  }
+  return 0;
+}
+
 // Provoke an Embree error (a geometry of an unknown type) and report it as every call reports errors:
 // the test that Embree's own message reaches Python (tests/test_native.py).
 INL_EXPORT int inl_selftest_embree_error(void* dev) {
