@@ -57,6 +57,8 @@ class BakeSettings:
         that would exceed it.  Alone, levels halve the triangle count until then; with ``ratios``, the
         levels are those ratios, cut short at the limit (gltfpack's ``-si`` with ``-se``).
     imposter, imposter_tile_px : bake the 8x2-view atlas, tiles of ``imposter_tile_px`` texels a side.
+    imposter_calibrate : fit the imposter's slab scale against LOD0 (:mod:`instlod.bake.calibrate`;
+        needs the compiled tracer, else skipped with a note in the stage line).
     imposter_layout : "default" (2 elevations x 8 azimuths) or "dense" (4 x 16 = 64 views, tiles of at
         most 1024 texels; ``instlod.bake.atlas.LAYOUTS``).  Recorded in the settings (and so the cache
         key) only when not "default", so a default bake's pack and key are what they were before it.
@@ -89,6 +91,7 @@ class BakeSettings:
     imposter: bool = True
     imposter_tile_px: int = 128
     imposter_layout: str = "default"
+    imposter_calibrate: bool = True
     hausdorff_samples: int = 30_000
     reunwrap: str = "auto"
     hull: bool = False
@@ -396,6 +399,7 @@ class BakeResult:
     warnings: list[str] = field(default_factory=list)
     partial: dict | None = None   # a scene-aware bake: the pack's ``partial`` entry
     plan: dict | None = None      # ... and the plan it was baked to (instlod.runtime.plan.PackPlan)
+    calibration: dict | None = None  # the imposter's slab fit (instlod.bake.calibrate.SlabFit), if made
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -593,8 +597,19 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
         say("plan", 0.0, f"{plan.pack} in {plan.scene}: {pack_plan.instances} instances{where}; holds {held}"
             + (" and the imposter" if imposter is not None else ", no imposter"))
 
-    t = time.perf_counter()
     source = {"name": src.name, "sha256": file_sha256(src)}
+    calibration = None
+    if imposter is not None and settings.imposter_calibrate:
+        t = time.perf_counter()
+        calibration, note = _calibrate_imposter(source=source, settings=settings, bounds=bounds, materials=materials,
+                                                levels=levels, hygiene=hygiene, imposter=imposter,
+                                                quantization=quantization)
+        if calibration is not None and calibration.slab_scale != 1.0:  # 1: no key, the pack as before 1.5
+            imposter[0]["slab_scale"] = calibration.slab_scale
+        seconds["calibrate"] = time.perf_counter() - t
+        say("calibrate", seconds["calibrate"], note)
+
+    t = time.perf_counter()
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         nbytes = write_source_pack(out, source=source, settings=settings, bounds=bounds, materials=materials,
@@ -604,11 +619,35 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
         raise OutputError(f"{out}: cannot write the pack ({os_reason(err)})") from err
     seconds["write"] = time.perf_counter() - t
     say("write", seconds["write"], f"{out} ({nbytes / 1e6:.2f} MB)")
-    seconds["total"] = sum(v for k, v in seconds.items() if k in ("load", "levels", "coverage", "imposter", "write"))
+    seconds["total"] = sum(v for k, v in seconds.items()
+                           if k in ("load", "levels", "coverage", "imposter", "calibrate", "write"))
 
     result = BakeResult(source=str(src), output=str(out), levels=load_pack(out, limits=limits).level_summaries(),
                         imposter=imposter is not None, bytes=nbytes,
                         seconds={k: round(v, 4) for k, v in seconds.items()}, hygiene=hygiene,
                         warnings=warnings, partial=partial,
-                        plan=None if pack_plan is None else pack_plan.to_json())
+                        plan=None if pack_plan is None else pack_plan.to_json(),
+                        calibration=None if calibration is None else calibration.to_json())
     return result.to_json()
+
+
+def _calibrate_imposter(*, imposter, **pack) -> tuple:
+    """(the imposter's slab fit (:mod:`instlod.bake.calibrate`) or None, the stage line): measured on a
+    pack of LOD0 and this imposter written to a temporary folder (a scene-aware bake's pack may not hold
+    LOD0) and removed."""
+    import tempfile  # noqa: PLC0415
+
+    from instlod.bake.calibrate import fit_slab_scale  # noqa: PLC0415
+    from instlod.runtime import native  # noqa: PLC0415
+
+    ok, why = native.available()
+    if not ok:
+        return None, f"imposter not calibrated: {why}"
+    with tempfile.TemporaryDirectory(prefix="instlod-calibrate-") as tmp:
+        path = Path(tmp) / "calibrate.lodpack"
+        write_source_pack(path, imposter=imposter, partial=None, **{**pack, "levels": pack["levels"][:1]})
+        fit = fit_slab_scale(path)
+    if fit is None:
+        return None, "imposter not calibrated: LOD0 covers nothing from the fit's directions"
+    return fit, (f"imposter slabs x{fit.slab_scale:.3g}: coverage between views {fit.bias_before:+.1%} -> "
+                 f"{fit.bias_after:+.1%} of LOD0's ({fit.evaluations} measurements)")

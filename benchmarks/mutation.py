@@ -69,6 +69,7 @@ CLASS_TESTS = {
     "cache": ["tests/test_cache_key.py"],
     "camera": ["tests/test_camera.py"],
     "plan": ["tests/test_plan.py", "tests/test_plan_runtime.py"],
+    "calibrate": ["tests/test_calibrate.py", "tests/test_native.py"],
 }
 
 M = Mutant
@@ -424,12 +425,27 @@ MUTANTS = [
       "out[lv + 1] = finer[0] if finer else min(avail)", "the finest held level, not the nearest finer"),
     M("L11", "plan", LOD, "out[lv + 1] = finer[-1] if finer else min(avail)",
       "out[lv + 1] = finer[-1] if finer else max(avail)", "the coarsest held level when none is finer"),
-    M("L12", "plan", "runtime/scene.py", "cur = g.selected if (g.selected >= 0).any() else None",
-      "cur = g.level if (g.level >= 0).any() else None", "hysteresis on the drawn level, not the selected one"),
+    M("L12", "plan", "runtime/scene.py", "fast(i, g)(cam, view.orthographic, rule, g.selected))",
+      "fast(i, g)(cam, view.orthographic, rule, g.level))", "hysteresis on the drawn level, not the selected one"),
     M("L13", "plan", "runtime/scene.py", "            if not g.partial:\n                out.append(lv)\n                continue\n",
       "            out.append(lv)\n            continue\n", "partial packs not mapped: unheld levels drawn"),
     M("L14", "plan", "runtime/scene.py", "misses = sum(int(np.count_nonzero((g.selected >= 0) & (g.selected != g.level)))",
       "misses = sum(int(np.count_nonzero((g.selected > 0) & (g.selected != g.level)))", "LOD0 misses not counted"),
+    # --- the imposter's slab calibration (bake/calibrate.py, its reader and tracer side) ----------
+    M("SL1", "calibrate", "bake/calibrate.py", "lo, hi = (SLAB_RANGE[0], 1.0) if b1 > 0 else (1.0, SLAB_RANGE[1])",
+      "lo, hi = (SLAB_RANGE[0], 1.0) if b1 < 0 else (1.0, SLAB_RANGE[1])", "the bisection searches the wrong side of 1"),
+    M("SL2", "calibrate", "bake/calibrate.py", "        if b > 0:\n            hi = mid", "        if b > 0:\n            lo = mid",
+      "the bisection keeps the wrong half"),
+    M("SL3", "calibrate", "bake/calibrate.py", "    if abs(b1) <= TOLERANCE:", "    if abs(b1) <= 10 * TOLERANCE:",
+      "a pack 6 % off kept at scale 1"),
+    M("SL4", "calibrate", IMP, "if not (_numbers([slab]) and lo <= float(slab) <= hi):",
+      "if not (_numbers([slab]) and lo <= float(slab)):", "a slab scale above the range read"),
+    M("SL5", "calibrate", "runtime/native.py", "(1.0 if slab >= 1.0 else slab ** (1.0 / 3.0))", "1.0",
+      "joins not shortened for a scale below 1"),
+    M("SL6", "calibrate", PIPE, "if calibration is not None and calibration.slab_scale != 1.0:",
+      "if calibration is not None and calibration.slab_scale == 1.0:", "the fitted scale not written"),
+    M("SL7", "calibrate", "runtime/pack_write.py", "    if isinstance(imp, Mapping) and \"slab_scale\" in imp:",
+      "    if isinstance(imp, Mapping) and \"slab_scale\" in imp and False:", "a pack with a slab scale labelled below 1.5"),
 ]
 
 

@@ -66,6 +66,9 @@ def _is_folder_output(output: str | None) -> bool:
               help="Imposter views: default (2 elevations x 8 azimuths, 16 views) or dense (4 x 16 = 64 views: "
                    "closer to LOD0 between views, 4x the atlas bytes and the imposter's bake time; tiles up "
                    "to 1024). See docs/imposters.md.")
+@click.option("--imposter-calibration/--no-imposter-calibration", "imposter_calibrate", default=True,
+              show_default=True, help="Fit the imposter's relief slabs so that it covers what LOD0 covers "
+                                      "between its views (needs the compiled tracer; docs/imposters.md).")
 @click.option("--error-samples", "hausdorff_samples", type=click.IntRange(min=1), default=30_000,
               show_default=True, help="Face samples each way for the measured Hausdorff error.")
 @click.option("--reunwrap", type=click.Choice(["auto", "always", "never"]), default="auto", show_default=True,
@@ -96,7 +99,8 @@ def _is_folder_output(output: str | None) -> bool:
 @options.limit
 @options.as_json
 @options.verbosity
-def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, imposter_layout, hausdorff_samples,
+def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, imposter_layout, imposter_calibrate,
+            hausdorff_samples,
             reunwrap, hull, baked_texture_px, geometry, jobs, force, scheduler, timeout_s, max_memory, for_scene, limits, as_json,
             quiet, verbose):
     """Bake mesh files (glTF .glb/.gltf, OBJ, PLY, STL) into LOD packs with measured error."""
@@ -124,7 +128,7 @@ def command(inputs, output, ratios, error_max_rel, imposter, imposter_tile_px, i
 
     settings = BakeSettings(ratios=ratios, error_max_rel=error_max_rel, imposter=imposter,
                             imposter_tile_px=imposter_tile_px, imposter_layout=imposter_layout,
-                            hausdorff_samples=hausdorff_samples,
+                            imposter_calibrate=imposter_calibrate, hausdorff_samples=hausdorff_samples,
                             reunwrap=reunwrap, hull=hull, baked_texture_px=baked_texture_px, geometry=geometry)
     if batch:
         from instlod.bake.batch import run_batch, scene_output_folder  # noqa: PLC0415

@@ -21,6 +21,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from instlod.runtime.errors import PackFormatError
+from instlod.runtime.pack_format import SLAB_SCALE_RANGE, SLAB_VERSION
 
 #: Up axis of the object space (glTF).
 UP = np.array([0.0, 1.0, 0.0])
@@ -170,7 +171,17 @@ class Imposter:
         if not isinstance(blobs, Mapping) or not all(isinstance(blobs.get(k), str)
                                                      for k in ("albedo", "normal", "depth")):
             raise self._fail("blobs must name albedo, normal and depth")
+        slab = e.get("slab_scale", 1.0)  # format 1.5: the relief slabs' calibrated scale
+        if "slab_scale" in e and tuple(getattr(self._pack, "version", SLAB_VERSION)) < SLAB_VERSION:
+            raise self._fail(f"key 'slab_scale' needs format {SLAB_VERSION[0]}.{SLAB_VERSION[1]}")
+        lo, hi = SLAB_SCALE_RANGE
+        if not (_numbers([slab]) and lo <= float(slab) <= hi):
+            raise self._fail(f"slab_scale must be a number in [{lo:g}, {hi:g}], not {_short(slab)}")
         self.version = version
+        #: How deep the relief's slabs of partly covered texels are, against a texel times its alpha
+        #: (and how far they join, ``docs/imposters.md``): fitted at bake so that the imposter covers
+        #: what LOD0 covers from directions between its views; 1.0 where not recorded.
+        self.slab_scale = float(slab)
         self.tile = tile
         #: The tile the views were rendered at (a scene-aware atlas is area-resampled from a larger
         #: render; else ``tile``).

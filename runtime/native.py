@@ -39,6 +39,8 @@ RELIEF_JOIN_TEXELS = 2.0
 #: ... and this many between two opaque texels (a solid surface seen at a grazing angle).
 RELIEF_JOIN_OPAQUE_TEXELS = 8.0
 _F32_EPS = 2.0 ** -23
+#: The C ABI of runtime/native/tracer.cpp this module calls (``inl_abi_version``).
+ABI_VERSION = 2
 #: Transform rows checked for finiteness at a time (a small temporary at any scene size).
 FINITE_BLOCK = 1 << 16
 
@@ -92,7 +94,7 @@ def _declare(lib) -> None:
         "inl_pack_new": (c.c_int, [P, c.c_int, c.c_int, c.POINTER(c.c_int), F, F, c.POINTER(c.c_int), c.c_int,
                                    c.POINTER(c.c_int), c.POINTER(c.c_int), c.POINTER(U8), F, F]),
         "inl_pack_imposter": (c.c_int, [P, c.c_int, c.c_int, c.c_int, F, F, F, F, c.c_float, U8, F, c.c_float,
-                                        c.c_float]),
+                                        c.c_float, c.c_float]),
         "inl_level_build": (c.c_int, [P, c.c_int, c.c_int, F, c.c_size_t, U32, c.c_size_t, F, U16]),
         "inl_level_release": (c.c_int, [P, c.c_int, c.c_int]),
         "inl_group_new": (c.c_int, [P, c.c_int, c.c_size_t, F, c.c_int64]),
@@ -138,6 +140,10 @@ def _load() -> dict:
             _declare(lib)
         except (OSError, AttributeError) as err:
             _state["reason"] = f"cannot load {lib_path.name}: {err}"
+            return _state
+        if lib.inl_abi_version() != ABI_VERSION:  # a library built from other sources (rebuild it)
+            _state["reason"] = (f"{lib_path.name} is ABI {lib.inl_abi_version()}, this runtime needs {ABI_VERSION} "
+                                f"(pip install . or make setup rebuilds it)")
             return _state
         threads = os.environ.get("INSTLOD_BUILD_THREADS")
         config = f"threads={int(threads)}" if threads else ""
@@ -328,12 +334,16 @@ class NativeScene:
         # (scene-aware) joins over as much of the object as the full one, not over its coarser texels
         # (joins of 2 coarse texels made the far towers' imposters cover 7.6 % more than the full pack's).
         scale = float(imp.tile) / float(getattr(imp, "rendered_tile", imp.tile))
+        # The bake's calibration (format 1.5, docs/imposters.md "Slabs"): partly covered texels' slabs
+        # ``slab`` times as deep, and joined over min(1, slab)^(1/3) times the lengths.
+        slab = float(getattr(imp, "slab_scale", 1.0))
+        join = RELIEF_JOIN_TEXELS * scale * (1.0 if slab >= 1.0 else slab ** (1.0 / 3.0))
         st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
                                         _ptr(views, ctypes.c_float), _ptr(right, ctypes.c_float),
                                         _ptr(up, ctypes.c_float), _ptr(_c(imp.center, np.float32), ctypes.c_float),
                                         float(imp.half_extent), _ptr(alpha, ctypes.c_uint8),
                                         None if depth is None else _ptr(depth, ctypes.c_float),
-                                        RELIEF_JOIN_TEXELS * scale, RELIEF_JOIN_OPAQUE_TEXELS * scale)
+                                        join, RELIEF_JOIN_OPAQUE_TEXELS * scale, slab)
         _check(self.lib, st, "cannot hand the imposter to the tracer")
 
     def build_level(self, pid: int, pack, level: int) -> None:

@@ -120,7 +120,7 @@ def plane_imposter(front: np.ndarray, center, half_extent, *, elevations_deg=ELE
 
 
 def make_pack(path: Path, levels, *, errors=None, imposter=None, materials=None, bounds=None, textures=None,
-              held=None):
+              held=None, version=None):
     """Write a pack of ``levels`` [(positions (n, 3), indices (m, 3)[, uvs (n, 2)]), ...] (triangle
     counts must not grow) with measured ``errors`` (object units, default 0.1 * level), optional
     ``imposter`` ((entry, arrays) from :func:`imposter_entry`), ``materials`` (manifest entries; a
@@ -161,7 +161,7 @@ def make_pack(path: Path, levels, *, errors=None, imposter=None, materials=None,
     if held is not None:
         manifest["partial"] = {"scene": "scene.json", "scene_sha256": "0" * 64, "pack": path.stem,
                                "inputs_sha256": "1" * 64, "levels_held": sorted(held)}
-    write_pack(path, manifest, arrays)
+    write_pack(path, manifest, arrays, version=version)
     return load_pack(path)
 
 

@@ -33,6 +33,7 @@ CHANGES = {
     "baked_texture_px": [256, 511],
     "geometry": ["lossless", "raw"],
     "imposter_layout": ["dense"],  # recorded only when not "default" (the default key is as before)
+    "imposter_calibrate": [False],
 }
 
 
@@ -93,8 +94,8 @@ def test_the_settings_json_holds_every_field_with_its_value():
     s = BakeSettings(ratios=(0.6, 0.3), error_max_rel=0.02, imposter=False, imposter_tile_px=64,
                      hausdorff_samples=123, reunwrap="never", hull=True, baked_texture_px=256, geometry="lossless")
     assert s.to_json() == {"ratios": [0.6, 0.3], "error_max_rel": 0.02, "imposter": False, "imposter_tile_px": 64,
-                           "hausdorff_samples": 123, "reunwrap": "never", "hull": True, "baked_texture_px": 256,
-                           "geometry": "lossless"}
+                           "imposter_calibrate": True, "hausdorff_samples": 123, "reunwrap": "never", "hull": True,
+                           "baked_texture_px": 256, "geometry": "lossless"}
 
 
 @pytest.mark.parametrize("field, value", [(f, v) for f, vs in CHANGES.items() for v in vs],

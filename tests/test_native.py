@@ -389,14 +389,18 @@ def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
             return 0
 
     v = np.zeros((16, 3), np.float32)
-    for tile, rendered in ((40, 128), (40, 40)):
+    for tile, rendered, slab in ((40, 128, 1.0), (40, 40, 1.0), (40, 128, 0.125), (40, 40, 4.0)):
         imp = SimpleNamespace(views=v, _right=v, _up=v, albedo=np.zeros((16, tile, tile, 4), np.uint8),
                               depth=np.zeros((16, tile, tile), np.float32), tile=tile, rendered_tile=rendered,
-                              n_views=16, center=np.zeros(3), half_extent=1.0)
+                              n_views=16, center=np.zeros(3), half_extent=1.0, slab_scale=slab)
         native.NativeScene.attach_imposter(SimpleNamespace(lib=Lib(), handle=None), 0, imp)
-        join, join_opaque = calls[-1][-2:]
-        assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered, rel=1e-12)
+        join, join_opaque, got_slab = calls[-1][-3:]
+        # A calibrated slab scale below 1 shortens the joins by its cube root (0.125: by half); above
+        # 1 they stay; the opaque joins never change.
+        shrink = 0.5 if slab == 0.125 else 1.0
+        assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered * shrink, rel=1e-12)
         assert join_opaque == pytest.approx(native.RELIEF_JOIN_OPAQUE_TEXELS * tile / rendered, rel=1e-12)
+        assert got_slab == slab
 
 
 # ----------------------------------------------------------------------------------------------

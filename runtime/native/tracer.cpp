@@ -1142,7 +1142,7 @@ RTCScene new_scene(Device* d) {
 
 INL_EXPORT const char* inl_last_error() { return t_error.c_str(); }
 
-INL_EXPORT int inl_abi_version() { return 1; }
+INL_EXPORT int inl_abi_version() { return 2; }  // runtime/native.py ABI_VERSION
 
 // Open ``lib_path`` (a libembree4), create a device with ``config``, verify the ABI; nullptr on failure.
 INL_EXPORT void* inl_device_new(const char* lib_path, const char* config) {
@@ -1252,14 +1252,17 @@ INL_EXPORT int inl_pack_new(void* scene, int n_levels, int n_mats, const int* mo
 // right and up vectors, (V, 3) float32 each), centre (3,), half extent, texel alpha (V, T, T) uint8.
 // ``depth`` (V, T, T) float32 (+inf where alpha is 0) or nullptr: with it, the relief intersection
 // (relief_intersect), a texel's slab joined to a deeper 4-neighbour up to ``join_texels`` texels away
-// (``join_opaque_texels`` between two opaque texels); without, the flat card (card_intersect).
+// (``join_opaque_texels`` between two opaque texels), a partly covered texel's own slab ``slab_scale``
+// times its width times its alpha (the bake's calibration; 1 where none); without, the flat card
+// (card_intersect).
 INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, const float* views,
                                  const float* right, const float* up, const float* center, float half_extent,
                                  const uint8_t* alpha, const float* depth, float join_texels,
-                                 float join_opaque_texels) {
+                                 float join_opaque_texels, float slab_scale) {
   Scene* s = static_cast<Scene*>(scene);
   if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
   if (tile <= 0 || n_views <= 0 || !(half_extent > 0.0f)) return fail("a degenerate imposter");
+  if (!(slab_scale > 0.0f && slab_scale < 1.0e4f)) return fail("a slab scale out of range");
   Pack* p = s->packs[pack];
   Imposter& im = p->imp;
   im.tile = tile;
@@ -1322,7 +1325,9 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
           const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
           if (!im.alpha[idx]) continue;
           const float D = im.depth[idx];
-          float t = texel * BYTE_ALPHA.v[im.alpha[idx]];  // a strut: as deep as it is wide
+          // A strut: as deep as it is wide (partly covered texels: times the calibrated slab scale).
+          float t = texel * BYTE_ALPHA.v[im.alpha[idx]];
+          if (im.alpha[idx] != 255) t *= slab_scale;
           const int ni[4] = {i - 1, i + 1, i, i}, nj[4] = {j, j, j - 1, j + 1};
           for (int m = 0; m < 4; ++m) {
             if (ni[m] < 0 || ni[m] >= tile || nj[m] < 0 || nj[m] >= tile) continue;

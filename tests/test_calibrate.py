@@ -1,0 +1,209 @@
+"""The imposter's slab scale (format 1.5): read and checked, traced, and fitted at bake
+(``instlod.bake.calibrate``, docs/imposters.md "Slabs")."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import NATIVE_OK
+from packs import box_imposter, box_mesh, imposter_entry, make_pack
+
+from instlod.runtime.errors import PackFormatError
+from instlod.runtime.pack import load_pack
+from instlod.runtime.pack_write import lowest_version
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "realassets"
+needs_native = pytest.mark.skipif(not NATIVE_OK, reason="the compiled tracer is not built here")
+
+
+_ABSENT = object()
+
+
+def _soft_box_pack(path: Path, slab=_ABSENT, alpha_value: int = 90, tile: int = 16):
+    """A unit box (LOD0) whose imposter shows the box with every texel partly covered (``alpha_value``),
+    depth the box's own: a relief whose coverage between views depends on its slabs."""
+    lo, hi, c = (-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0)
+    alpha, depth = box_imposter(lo, hi, c, 0.9, tile=tile)
+    alpha = np.where(alpha > 0, np.uint8(alpha_value), np.uint8(0))
+    entry, arrays = imposter_entry(c, 0.9, alpha, depth=depth)
+    if slab is not _ABSENT:
+        entry["slab_scale"] = slab
+    return make_pack(path, [box_mesh(lo, hi)], imposter=(entry, arrays))
+
+
+def test_slab_scale_is_read_and_makes_the_pack_1_5(tmp_path):
+    pack = _soft_box_pack(tmp_path / "s.lodpack", slab=2.5)
+    assert pack.imposter.slab_scale == 2.5 and pack.version == (1, 5)
+    assert lowest_version(pack.manifest, pack.manifest["blobs"]) == ((1, 5), "imposter key 'slab_scale'")
+    plain = _soft_box_pack(tmp_path / "p.lodpack")
+    assert plain.imposter.slab_scale == 1.0 and plain.version < (1, 5)
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, 65.0, 1.0 / 65.0, "2", None, 10 ** 400, True])
+def test_a_slab_scale_out_of_range_is_one_line_naming_the_file(tmp_path, bad):
+    path = tmp_path / "bad.lodpack"
+    with pytest.raises(PackFormatError) as err:
+        _soft_box_pack(path, slab=bad)
+    msg = str(err.value)
+    assert "\n" not in msg and str(path) in msg and "slab_scale must be a number in [0.015625, 64]" in msg
+
+
+def test_a_slab_scale_in_a_pack_labelled_1_4_is_refused(tmp_path, monkeypatch):
+    """A file whose header and manifest both say 1.4 but whose imposter holds the 1.5 key (a writer
+    that does not know the key's version; ours refuses to write it)."""
+    from instlod.runtime import pack_write  # noqa: PLC0415
+
+    path = tmp_path / "s.lodpack"
+    monkeypatch.setattr(pack_write, "lowest_version", lambda m, b: ((1, 1), "a pack"))
+    with pytest.raises(PackFormatError, match="key 'slab_scale' needs format 1.5") as err:
+        lo, hi, c = (-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0)
+        alpha, depth = box_imposter(lo, hi, c, 0.9, tile=8)
+        entry, arrays = imposter_entry(c, 0.9, alpha, depth=depth)
+        entry["slab_scale"] = 2.0
+        make_pack(path, [box_mesh(lo, hi)], imposter=(entry, arrays), version=(1, 4))
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+
+
+def _imposter_coverage(pack, dirs, rays=40, seed=3) -> int:
+    from instlod.bake.calibrate import _cameras, covered  # noqa: PLC0415
+
+    return covered(pack, len(pack.levels), _cameras(pack.imposter, dirs, rays), slab_scale=pack.imposter.slab_scale,
+                   seed=seed)
+
+
+@needs_native
+def test_slab_scale_one_traces_as_a_pack_without_one(tmp_path):
+    from instlod.bake.calibrate import directions  # noqa: PLC0415
+
+    dirs = directions((0.0, 25.0), 6)
+    a = _imposter_coverage(_soft_box_pack(tmp_path / "a.lodpack"), dirs)
+    pack = _soft_box_pack(tmp_path / "b.lodpack")
+    pack.imposter.slab_scale = 1.0
+    assert _imposter_coverage(pack, dirs) == a > 0
+
+
+@needs_native
+def test_coverage_between_views_grows_with_the_slab_scale_and_not_on_a_view(tmp_path):
+    """What the bisection relies on: deeper slabs meet more partly covered texels between views
+    (non-decreasing in the scale, and more over the range); from a view's own direction a ray crosses
+    one texel column, and the scale changes nothing."""
+    from instlod.bake.calibrate import directions  # noqa: PLC0415
+    from instlod.runtime.imposter import view_directions  # noqa: PLC0415
+
+    pack = _soft_box_pack(tmp_path / "s.lodpack")
+    between = directions((0.0, 25.0, 60.0), 4)
+    covs = []
+    for s in (1 / 16, 0.25, 1.0, 4.0, 16.0):
+        pack.imposter.slab_scale = s
+        covs.append(_imposter_coverage(pack, between))
+    assert all(b >= a for a, b in zip(covs, covs[1:])) and covs[-1] > 1.05 * covs[0], covs
+    on_view = view_directions([10.0], [22.5])
+    at = []
+    for s in (1 / 16, 16.0):
+        pack.imposter.slab_scale = s
+        at.append(_imposter_coverage(pack, on_view))
+    assert at[0] == at[1] > 0
+
+
+@needs_native
+def test_the_fit_keeps_scale_one_where_the_imposter_already_agrees(tmp_path):
+    """An opaque box's imposter covers what the box covers from any direction (no partly covered
+    texel, nothing for the scale to change): the fit keeps 1 and says how close it is."""
+    from instlod.bake.calibrate import TOLERANCE, fit_slab_scale  # noqa: PLC0415
+
+    lo, hi, c = (-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0)
+    alpha, depth = box_imposter(lo, hi, c, 0.9, tile=64)
+    make_pack(tmp_path / "box.lodpack", [box_mesh(lo, hi)], imposter=imposter_entry(c, 0.9, alpha, depth=depth))
+    fit = fit_slab_scale(tmp_path / "box.lodpack")
+    assert fit.slab_scale == 1.0 and abs(fit.bias_before) <= TOLERANCE and fit.evaluations == 1
+
+
+@needs_native
+@pytest.mark.skipif(not (REAL / "pine_tree.glb").exists(), reason="../shared/realassets/pine_tree.glb is missing")
+def test_baking_the_conifer_fits_its_slabs_and_it_holds_on_directions_the_fit_never_saw(tmp_path):
+    """The alpha-card conifer's imposter covers less than LOD0 between its views; the bake fits a scale
+    above 1 and records it; on other directions and alpha draws than the fit's, the calibrated
+    imposter is closer to LOD0 than the uncalibrated one, and within 3 %."""
+    from instlod.bake.calibrate import _cameras, covered  # noqa: PLC0415
+    from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
+
+    out = tmp_path / "pine.lodpack"
+    summary = bake_file(REAL / "pine_tree.glb", out, BakeSettings())
+    fit = summary["calibration"]
+    pack = load_pack(out)
+    assert fit["slab_scale"] > 1.0 and pack.imposter.slab_scale == fit["slab_scale"]
+    assert abs(fit["bias_after"]) < abs(fit["bias_before"])
+    assert "calibrate" in summary["seconds"]
+    # Held-out directions: other elevations and azimuths, another seed.
+    rng = np.random.default_rng(5)
+    el = np.radians(rng.uniform(-2.0, 55.0, 24))
+    az = rng.uniform(0.0, 2.0 * np.pi, 24)
+    dirs = np.column_stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
+    cams = _cameras(pack.imposter, dirs, 40)
+    mesh = covered(pack, 0, cams, seed=11)
+    calibrated = covered(pack, len(pack.levels), cams, slab_scale=fit["slab_scale"], seed=11) / mesh - 1
+    plain = covered(pack, len(pack.levels), cams, slab_scale=1.0, seed=11) / mesh - 1
+    assert abs(calibrated) < abs(plain) and abs(calibrated) <= 0.03, (plain, calibrated)
+
+
+def test_no_imposter_calibration_bakes_no_slab_scale(tmp_path):
+    from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
+
+    root = Path(__file__).resolve().parents[1]
+    summary = bake_file(root / "assets" / "tree.glb", tmp_path / "t.lodpack",
+                        BakeSettings(imposter_tile_px=32, imposter_calibrate=False))
+    assert summary["calibration"] is None and "calibrate" not in summary["seconds"]
+    assert "slab_scale" not in load_pack(tmp_path / "t.lodpack").manifest["imposter"]
+    assert json.loads(json.dumps(summary))["calibration"] is None
+
+
+@needs_native
+@pytest.mark.parametrize("alpha_value, side, above_one", [(160, 0.76, True), (200, 0.87, False)])
+def test_the_fit_finds_the_scale_at_which_the_imposter_covers_what_lod0_covers(tmp_path, alpha_value, side,
+                                                                              above_one):
+    """A box's imposter whose texels are all partly covered, over a smaller opaque box as LOD0: between
+    views it covers 8 % less (alpha 160 over a box of side 0.76) or 2 % more (alpha 200, side 0.87)
+    than LOD0.  The fit moves the scale the right way (above / below 1) and brings the difference
+    within STOP over its directions; where it was 8 %, it shrinks on other directions and draws too
+    (a 2 % difference is within the noise of such a check: not asserted there)."""
+    from instlod.bake.calibrate import STOP, TOLERANCE, _cameras, covered, fit_slab_scale  # noqa: PLC0415
+
+    lo, hi, c = (-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0)
+    alpha, depth = box_imposter(lo, hi, c, 0.9, tile=32)
+    alpha = np.where(alpha > 0, np.uint8(alpha_value), np.uint8(0))
+    s = side / 2
+    path = tmp_path / "soft.lodpack"
+    make_pack(path, [box_mesh((-s, 0.5 - s, -s), (s, 0.5 + s, s))], imposter=imposter_entry(c, 0.9, alpha, depth=depth))
+    fit = fit_slab_scale(path)
+    assert abs(fit.bias_before) > TOLERANCE and abs(fit.bias_after) <= STOP
+    assert (fit.slab_scale > 1.0) if above_one else (fit.slab_scale < 1.0)
+    if not above_one:
+        return
+    pack = load_pack(path)
+    rng = np.random.default_rng(2)
+    el = np.radians(rng.uniform(-5.0, 65.0, 20))
+    az = rng.uniform(0.0, 2.0 * np.pi, 20)
+    cams = _cameras(pack.imposter, np.column_stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)]), 40)
+    mesh = covered(pack, 0, cams, seed=23)
+    fitted = abs(covered(pack, 1, cams, slab_scale=fit.slab_scale, seed=23) / mesh - 1)
+    plain = abs(covered(pack, 1, cams, slab_scale=1.0, seed=23) / mesh - 1)
+    assert fitted < plain, (plain, fitted)
+
+
+@needs_native
+def test_a_bake_records_the_scale_it_fitted_and_no_key_for_one(tmp_path):
+    """The bundled tree at 32-texel tiles: the pack holds the fit's scale (and is 1.5) exactly when it
+    is not 1; the summary's calibration is the fit, its stage timed."""
+    from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
+
+    root = Path(__file__).resolve().parents[1]
+    summary = bake_file(root / "assets" / "tree.glb", tmp_path / "t.lodpack", BakeSettings(imposter_tile_px=32))
+    fit = summary["calibration"]
+    pack = load_pack(tmp_path / "t.lodpack")
+    assert fit is not None and fit["evaluations"] >= 1 and summary["seconds"]["calibrate"] > 0
+    assert pack.imposter.slab_scale == fit["slab_scale"]
+    assert ("slab_scale" in pack.manifest["imposter"]) == (fit["slab_scale"] != 1.0)
+    assert (pack.version == (1, 5)) == (fit["slab_scale"] != 1.0)
