@@ -54,6 +54,20 @@ def object_rotations(yaw_rad: np.ndarray | None, rotation: np.ndarray | None, n:
     return np.broadcast_to(u, (n, 3, 3)).copy()
 
 
+def centre_distances(centres: np.ndarray, cam: np.ndarray) -> np.ndarray:
+    """(N,) float32 distances from ``cam`` (3,) float32 to ``centres`` (3, N) float32 (SoA, the scene's
+    frame): ``(x - cx)^2 + (y - cy)^2 + (z - cz)^2`` summed in that order in float32, square-rooted
+    (the compiled selection, ``inl_select_levels``, computes the same values)."""
+    dx = centres[0] - cam[0]
+    d2 = dx * dx
+    np.subtract(centres[1], cam[1], out=dx)
+    d2 += dx * dx
+    np.subtract(centres[2], cam[2], out=dx)
+    dx *= dx
+    d2 += dx
+    return np.sqrt(d2, out=d2)
+
+
 def sphere_centres(positions: np.ndarray, rotations: np.ndarray, scales: np.ndarray,
                    center_obj: np.ndarray) -> np.ndarray:
     """(N, 3) float64 world bounding-sphere centres ``p + s R U c`` of instances at ``positions`` (N, 3)
@@ -379,16 +393,8 @@ class Scene:
                 lv = (np.zeros(g.n, np.int16) if rule is None else
                       fast(i, g)(cam, view.orthographic, rule, g.selected))
             else:
-                dx = c[0] - cam[0]
-                d2 = dx * dx
-                np.subtract(c[1], cam[1], out=dx)
-                d2 += dx * dx
-                np.subtract(c[2], cam[2], out=dx)
-                dx *= dx
-                d2 += dx
-                d = np.sqrt(d2, out=d2)
                 cur = g.selected if (g.selected >= 0).any() else None
-                lv = select_levels(d, g.scale, g.levels, view, settings, cur)
+                lv = select_levels(centre_distances(c, cam), g.scale, g.levels, view, settings, cur)
             if planes is not None:
                 rel = c.T.astype(np.float64) - (camera.position - self._origin)
                 vis = frustum_visible(rel, np.broadcast_to(g.radius_world, (g.n,)), planes)

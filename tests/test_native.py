@@ -410,21 +410,14 @@ def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
 def _numpy_select(sc, camera, settings):
     """Scene.select's levels by the numpy reference (runtime/lod.py select_levels), same distances."""
     from instlod.runtime.lod import select_levels  # noqa: PLC0415
+    from instlod.runtime.scene import centre_distances  # noqa: PLC0415
 
     cam = (camera.position - sc._origin).astype(np.float32)
     out = []
     for g in sc.groups:
-        c = g.centres
-        dx = c[0] - cam[0]
-        d2 = dx * dx
-        np.subtract(c[1], cam[1], out=dx)
-        d2 += dx * dx
-        np.subtract(c[2], cam[2], out=dx)
-        dx *= dx
-        d2 += dx
-        d = np.sqrt(d2)
         cur = g.selected if (g.selected >= 0).any() else None
-        out.append(select_levels(d, g.scale, g.levels, camera.view_params(), settings, cur))
+        out.append(select_levels(centre_distances(g.centres, cam), g.scale, g.levels, camera.view_params(),
+                                 settings, cur))
     return out
 
 
