@@ -256,10 +256,11 @@ def main(argv=None) -> int:
 
     def stages(x):
         sec = x["seconds"]
-        return ", ".join(f"{k} {sec[k]:.2f}" for k in ("load", "levels", "imposter", "write") if k in sec)
+        return ", ".join(f"{k} {sec[k]:.2f}" for k in ("load", "levels", "coverage", "imposter", "calibrate", "write")
+                         if k in sec)
 
     print(f"load average {' '.join(load_before)} before, {' '.join(load_after)} after; fastest of {a.repeat}\n")
-    print("| tower pack | bytes | bake wall s | bake CPU s | bake stages s (load, levels, imposter, write) |")
+    print("| tower pack | bytes | bake wall s | bake CPU s | bake stages s (load, levels, coverage, imposter, calibrate, write) |")
     print("|---|---|---|---|---|")
     for name in ("default", "scene-aware"):
         x = b[name]
