@@ -7,15 +7,18 @@ crosses one texel column, and the atlas's coverage is LOD0's (measured: within 0
 the tower and the conifer).  Between views a ray crosses several columns, and how many partly covered
 texels it meets depends on how deep their slabs are: a lattice of sub-texel struts meets too many (the
 tower covered +7 % from a camera on the ground, +4 % from 25 m up), a volume of alpha cards too few
-(the conifer -7 % / -5 %).  One number per pack, the *slab scale*, makes partly covered texels' slabs
-deeper or shallower (format 1.5, ``slab_scale`` in the imposter entry; opaque texels keep theirs), and
-this module fits it: the scale at which the imposter covers what LOD0 covers, summed over
-:data:`ELEVATIONS_DEG` x :data:`AZIMUTHS` directions between the views (orthographic rays over the
-imposter's window, the same rays and alpha draws for every scale), by bisection in log scale.
-Coverage grows with the scale (deeper slabs meet more texels; the test asserts it), so the bisection
-holds; a pack whose imposter is within :data:`TOLERANCE` at scale 1 keeps 1, and so does one whose
-difference the whole range of scales does not halve (then the slabs are not what is off: a solid's
-silhouette grown by coarse texels, say).
+(the conifer -7 % / -5 %), and by how much depends on the elevation (the tower: +13 % at exactly 0
+degrees, -3 % at 25).  The *slab scale* makes partly covered texels' slabs deeper or shallower
+(format 1.5, ``slab_scale`` in the imposter entry: a number, or a table by the ray's elevation whose
+knots a ray between two takes one of with the probability that interpolates them; opaque texels keep
+their slabs), and this module fits it per knot of :data:`ELEVATIONS_DEG`: the scale at which the
+imposter covers what LOD0 covers from :data:`AZIMUTHS` directions at that elevation, between the views
+(orthographic rays over the imposter's window, the same rays and alpha draws for every scale), all
+knots bisected together in log scale.  Coverage grows with the scale (deeper slabs meet more texels;
+the test asserts it), so the bisection holds; a knot within :data:`TOLERANCE` at scale 1 keeps 1, and
+so does one whose difference the whole range of scales does not halve (then the slabs are not what
+is off: a solid's silhouette grown by coarse texels, say).  Equal scales at every knot are recorded
+as one number, scale 1 everywhere as nothing.
 
 Needs the compiled tracer (``instlod.runtime.native``): without it nothing is fitted (the pack holds
 no ``slab_scale``; the stage says so).
@@ -31,12 +34,12 @@ import numpy as np
 #: Directions the fit measures: elevations (degrees above the horizon, toward the camera: a camera 2 m
 #: up sees a taller object from 0 to a few degrees below its centre, one 60 degrees down from 60) ...
 ELEVATIONS_DEG = (-3.0, 0.0, 3.0, 15.0, 25.0, 40.0, 60.0)
-#: ... and azimuths per elevation, spread by the golden angle (so that they fall between the 8 views
-#: at every elevation, never on one).
-AZIMUTHS = 8
+#: ... each a knot of the pack's slab table, and azimuths per elevation, spread by the golden angle
+#: (so that they fall between the 8 views at every elevation, never on one).
+AZIMUTHS = 12
 GOLDEN_DEG = 137.50776405003785
 #: Rays a side of each direction's window, and stratified samples a ray position.
-RAYS = 48
+RAYS = 40
 SAMPLES = 4
 #: The scales the bisection may reach, the relative coverage difference a pack keeps scale 1 within
 #: (about the fit's own noise: ~10,000 rays of LOD0 hit for a lattice), the one the bisection stops
@@ -49,18 +52,25 @@ STEPS = 8
 
 @dataclass(frozen=True)
 class SlabFit:
-    """The fit: ``slab_scale``, the imposter's coverage against LOD0's (relative difference, over the
-    fit's directions) at scale 1 (``bias_before``) and at the fitted scale (``bias_after``), and the
-    coverages measured (``evaluations``: the scale 1 one included)."""
+    """The fit: ``slab_scale`` (what the pack records: a number, or {"elevations_deg", "scale"} where
+    the knots differ), per knot of :data:`ELEVATIONS_DEG` the scale (``scales``) and the imposter's
+    coverage against LOD0's (relative difference) at scale 1 (``before``) and at the fitted scale
+    (``after``); ``bias_before`` / ``bias_after`` the same summed over every knot's rays;
+    ``evaluations``: rounds of measurement (scale 1 included)."""
 
-    slab_scale: float
+    slab_scale: float | dict
+    scales: tuple
+    before: tuple
+    after: tuple
     bias_before: float
     bias_after: float
     evaluations: int
 
     def to_json(self) -> dict:
-        return {"slab_scale": self.slab_scale, "bias_before": round(self.bias_before, 5),
-                "bias_after": round(self.bias_after, 5), "evaluations": self.evaluations}
+        return {"slab_scale": self.slab_scale, "elevations_deg": list(ELEVATIONS_DEG), "scales": list(self.scales),
+                "before": [round(b, 5) for b in self.before], "after": [round(b, 5) for b in self.after],
+                "bias_before": round(self.bias_before, 5), "bias_after": round(self.bias_after, 5),
+                "evaluations": self.evaluations}
 
 
 def directions(elevations_deg=ELEVATIONS_DEG, azimuths: int = AZIMUTHS) -> np.ndarray:
@@ -86,31 +96,43 @@ def _cameras(imp, dirs: np.ndarray, rays: int):
     return cams
 
 
-def covered(pack, level: int, cameras, *, slab_scale: float = 1.0, threads: int = 2, seed: int = 0) -> int:
-    """Rays (of ``cameras``, :data:`SAMPLES` stratified samples a pixel, alpha draws from ``seed``) that
-    hit one instance of ``pack`` at ``level`` (the imposter: ``len(pack.levels)``) whose imposter
-    slabs are scaled by ``slab_scale``."""
+def covered_groups(pack, level: int, groups, *, table=None, threads: int = 2, seed: int = 0) -> list[int]:
+    """Per group of cameras, the rays (:data:`SAMPLES` stratified samples a pixel, alpha draws from
+    ``seed``) that hit one instance of ``pack`` at ``level`` (the imposter: ``len(pack.levels)``) whose
+    imposter has the slab table ``table`` ((elevations_deg, scales); default scale 1)."""
     from instlod.runtime.sampling import Stratified  # noqa: PLC0415
     from instlod.runtime.scene import Scene  # noqa: PLC0415
     from instlod.runtime.trace import trace_camera  # noqa: PLC0415
 
-    if pack.imposter is not None:
-        pack.imposter.slab_scale = float(slab_scale)  # read by the tracer when the imposter is attached
+    if pack.imposter is not None:  # read by the tracer when the imposter is attached
+        pack.imposter.slab_table = table if table is not None else ((0.0,), (1.0,))
     sc = Scene(up="+Y", arrangement="native", threads=threads)
     sc.add_group(pack, np.zeros((1, 3)))
     sc.set_levels([np.array([level])])
     arr = sc.arrangement_snapshot()
-    n = 0
-    for i, cam in enumerate(cameras):
-        hits = trace_camera(arr, cam, offsets=Stratified(SAMPLES, seed + i), seeds=np.arange(SAMPLES) + 7919 * (seed + i),
-                            threads=threads, attributes=False)
-        n += int(np.count_nonzero(hits.hits.instance >= 0))
-    return n
+    out, i = [], 0
+    for cams in groups:
+        n = 0
+        for cam in cams:
+            hits = trace_camera(arr, cam, offsets=Stratified(SAMPLES, seed + i),
+                                seeds=np.arange(SAMPLES) + 7919 * (seed + i), threads=threads, attributes=False)
+            n += int(np.count_nonzero(hits.hits.instance >= 0))
+            i += 1
+        out.append(n)
+    return out
+
+
+def covered(pack, level: int, cameras, *, slab_scale: float = 1.0, threads: int = 2, seed: int = 0) -> int:
+    """:func:`covered_groups` of one group, the imposter's slabs scaled by ``slab_scale`` at every
+    elevation."""
+    return covered_groups(pack, level, [cameras], table=((0.0,), (float(slab_scale),)), threads=threads, seed=seed)[0]
 
 
 def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS, seed: int = 0) -> SlabFit | None:
-    """The slab scale of the pack at ``pack_path`` (see the module docstring), or None where there is
-    nothing to fit (no imposter, no LOD0 arrays, no compiled tracer, LOD0 covering nothing)."""
+    """The slab table of the pack at ``pack_path`` (see the module docstring): per knot of
+    :data:`ELEVATIONS_DEG`, the scale at which the imposter covers what LOD0 covers from that
+    elevation, all knots bisected together; None where there is nothing to fit (no imposter, no LOD0
+    arrays, no compiled tracer, LOD0 covering nothing from some knot)."""
     from instlod.runtime import native  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
@@ -119,35 +141,67 @@ def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS,
     pack = load_pack(pack_path)
     if pack.imposter is None or not pack.levels or not pack.levels[0].held:
         return None
-    cams = _cameras(pack.imposter, directions(), rays)
-    mesh = covered(pack, 0, cams, threads=threads, seed=seed)
-    if mesh == 0:
+    knots = tuple(float(e) for e in ELEVATIONS_DEG)
+    dirs = directions(knots)  # elevation-major: AZIMUTHS directions a knot
+    groups = [_cameras(pack.imposter, dirs[q * AZIMUTHS:(q + 1) * AZIMUTHS], rays) for q in range(len(knots))]
+    mesh = covered_groups(pack, 0, groups, threads=threads, seed=seed)
+    if min(mesh) == 0:
         return None
     imp_level = len(pack.levels)
-    seen: dict[float, float] = {}
+    rounds = [0]
 
-    def bias(s: float) -> float:
-        if s not in seen:
-            seen[s] = covered(pack, imp_level, cams, slab_scale=s, threads=threads, seed=seed) / mesh - 1.0
-        return seen[s]
+    def biases(scales) -> list[float]:
+        rounds[0] += 1
+        got = covered_groups(pack, imp_level, groups, table=(knots, tuple(scales)), threads=threads, seed=seed)
+        return [g / m - 1.0 for g, m in zip(got, mesh)]
 
-    b1 = bias(1.0)
-    if abs(b1) <= TOLERANCE:
-        return SlabFit(1.0, b1, b1, len(seen))
-    lo, hi = (SLAB_RANGE[0], 1.0) if b1 > 0 else (1.0, SLAB_RANGE[1])
-    end = lo if b1 > 0 else hi
-    if (bias(end) > 0) == (b1 > 0):  # the range's end still errs the same way: the scale is not what is
-        # off (a solid's silhouette grown by coarse texels); the end only if it halves the difference
-        s = end if abs(bias(end)) <= abs(b1) / 2 else 1.0
-        return SlabFit(s, b1, bias(s), len(seen))
-    for _ in range(STEPS):
-        mid = math.sqrt(lo * hi)
-        b = bias(mid)
-        if abs(b) <= STOP:
-            break
-        if b > 0:
-            hi = mid
-        else:
-            lo = mid
-    best = min(seen, key=lambda s: abs(seen[s]))
-    return SlabFit(float(best), b1, seen[best], len(seen))
+    K = len(knots)
+    scale = [1.0] * K
+    b1 = biases(scale)
+    best = {q: (1.0, b1[q]) for q in range(K)}  # knot -> (scale, its difference), the closest seen
+    lo, hi, active = [0.0] * K, [0.0] * K, []
+    ends = [1.0] * K
+    for q in range(K):
+        if abs(b1[q]) > TOLERANCE:
+            lo[q], hi[q] = (SLAB_RANGE[0], 1.0) if b1[q] > 0 else (1.0, SLAB_RANGE[1])
+            ends[q] = lo[q] if b1[q] > 0 else hi[q]
+            active.append(q)
+    if active:
+        b_end = biases([ends[q] if q in active else 1.0 for q in range(K)])
+        still = []
+        for q in active:
+            if (b_end[q] > 0) == (b1[q] > 0):  # the range's end still errs the same way: the scale is not
+                # what is off (a solid's silhouette grown by coarse texels); the end only if it halves it
+                if abs(b_end[q]) <= abs(b1[q]) / 2:
+                    best[q] = (ends[q], b_end[q])
+            else:
+                if abs(b_end[q]) < abs(best[q][1]):
+                    best[q] = (ends[q], b_end[q])
+                still.append(q)
+        for _ in range(STEPS):
+            if not still:
+                break
+            mids = [math.sqrt(lo[q] * hi[q]) if q in still else best[q][0] for q in range(K)]
+            b = biases(mids)
+            nxt = []
+            for q in still:
+                if abs(b[q]) < abs(best[q][1]):
+                    best[q] = (mids[q], b[q])
+                if abs(b[q]) <= STOP:
+                    continue
+                if b[q] > 0:
+                    hi[q] = mids[q]
+                else:
+                    lo[q] = mids[q]
+                nxt.append(q)
+            still = nxt
+    scales = tuple(float(best[q][0]) for q in range(K))
+    after = biases(scales) if any(s != 1.0 for s in scales) else list(b1)
+    total = float(sum(mesh))
+
+    def summed(b):
+        return sum((1.0 + x) * m for x, m in zip(b, mesh)) / total - 1.0
+
+    record = scales[0] if len(set(scales)) == 1 else {"elevations_deg": list(knots), "scale": list(scales)}
+    return SlabFit(record, scales, tuple(b1), tuple(after), summed(b1), summed(after), rounds[0])
+

@@ -649,5 +649,9 @@ def _calibrate_imposter(*, imposter, **pack) -> tuple:
         fit = fit_slab_scale(path)
     if fit is None:
         return None, "imposter not calibrated: LOD0 covers nothing from the fit's directions"
-    return fit, (f"imposter slabs x{fit.slab_scale:.3g}: coverage between views {fit.bias_before:+.1%} -> "
-                 f"{fit.bias_after:+.1%} of LOD0's ({fit.evaluations} measurements)")
+    from instlod.bake.calibrate import ELEVATIONS_DEG  # noqa: PLC0415
+
+    scales = "/".join(f"{s:.3g}" for s in fit.scales)
+    where = f" at {ELEVATIONS_DEG[0]:g}..{ELEVATIONS_DEG[-1]:g} deg" if len(set(fit.scales)) > 1 else ""
+    return fit, (f"imposter slabs x{scales if where else f'{fit.scales[0]:.3g}'}{where}: coverage between views "
+                 f"{fit.bias_before:+.1%} -> {fit.bias_after:+.1%} of LOD0's ({fit.evaluations} measurements)")

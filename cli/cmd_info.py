@@ -47,7 +47,9 @@ def command(pack: str, limits, as_json: bool):
         brief = {k: imp[k] for k in ("tile", "elevations_deg", "azimuths_deg") if k in imp}
         brief["half_extent"] = f"{imp['half_extent']:.4g}"
         if "slab_scale" in imp:  # format 1.5: the bake's calibration (docs/imposters.md, "Slabs")
-            brief["slab_scale"] = f"{imp['slab_scale']:.3g}"
+            sl = imp["slab_scale"]
+            brief["slab_scale"] = (f"{sl:.3g}" if not isinstance(sl, dict) else
+                                   " ".join(f"{s:.3g}@{e:g}deg" for e, s in zip(sl["elevations_deg"], sl["scale"])))
         click.echo(f"imposter: {len(imp.get('alpha_bounds', [])) or 16} views, "
                    + ", ".join(f"{k} {v}" for k, v in brief.items()))
     if partial is not None:

@@ -21,7 +21,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from instlod.runtime.errors import PackFormatError
-from instlod.runtime.pack_format import SLAB_SCALE_RANGE, SLAB_VERSION
+from instlod.runtime.pack_format import MAX_SLAB_KNOTS, SLAB_SCALE_RANGE, SLAB_VERSION
 
 #: Up axis of the object space (glTF).
 UP = np.array([0.0, 1.0, 0.0])
@@ -171,17 +171,30 @@ class Imposter:
         if not isinstance(blobs, Mapping) or not all(isinstance(blobs.get(k), str)
                                                      for k in ("albedo", "normal", "depth")):
             raise self._fail("blobs must name albedo, normal and depth")
-        slab = e.get("slab_scale", 1.0)  # format 1.5: the relief slabs' calibrated scale
+        slab = e.get("slab_scale", 1.0)  # format 1.5: the relief slabs' calibrated scale (or table)
         if "slab_scale" in e and tuple(getattr(self._pack, "version", SLAB_VERSION)) < SLAB_VERSION:
             raise self._fail(f"key 'slab_scale' needs format {SLAB_VERSION[0]}.{SLAB_VERSION[1]}")
         lo, hi = SLAB_SCALE_RANGE
-        if not (_numbers([slab]) and lo <= float(slab) <= hi):
-            raise self._fail(f"slab_scale must be a number in [{lo:g}, {hi:g}], not {_short(slab)}")
+        if isinstance(slab, Mapping):
+            ke, ks = slab.get("elevations_deg"), slab.get("scale")
+            if not (isinstance(ke, list) and isinstance(ks, list) and 1 <= len(ke) == len(ks) <= MAX_SLAB_KNOTS
+                    and _numbers(ke) and all(-90.0 <= float(x) <= 90.0 for x in ke)
+                    and all(float(b) > float(a) for a, b in zip(ke, ke[1:]))):
+                raise self._fail(f"slab_scale table must list 1 to {MAX_SLAB_KNOTS} increasing elevations_deg "
+                                 f"in [-90, 90] and as many scales, not {_short(slab)}")
+            if not (_numbers(ks) and all(lo <= float(x) <= hi for x in ks)):
+                raise self._fail(f"slab_scale table scales must be numbers in [{lo:g}, {hi:g}], not {_short(ks)}")
+            table = (tuple(float(x) for x in ke), tuple(float(x) for x in ks))
+        elif _numbers([slab]) and lo <= float(slab) <= hi:
+            table = ((0.0,), (float(slab),))
+        else:
+            raise self._fail(f"slab_scale must be a number in [{lo:g}, {hi:g}] or a table, not {_short(slab)}")
         self.version = version
         #: How deep the relief's slabs of partly covered texels are, against a texel times its alpha
-        #: (and how far they join, ``docs/imposters.md``): fitted at bake so that the imposter covers
-        #: what LOD0 covers from directions between its views; 1.0 where not recorded.
-        self.slab_scale = float(slab)
+        #: (and how far they join), by the elevation of the ray (``docs/imposters.md``, "Slabs"):
+        #: (elevations_deg (K,) increasing, scales (K,)); fitted at bake so that the imposter covers what
+        #: LOD0 covers from directions between its views; ((0.0,), (1.0,)) where not recorded.
+        self.slab_table = table
         self.tile = tile
         #: The tile the views were rendered at (a scene-aware atlas is area-resampled from a larger
         #: render; else ``tile``).
@@ -209,6 +222,15 @@ class Imposter:
                     raise self._fail(f"blob {name!r} must be {shape} {np.dtype(dtype).name}, found "
                                      f"{tuple(meta.get('shape', ()))} {found.name if found else meta.get('dtype')}")
         self._forward, self._right, self._up = view_basis(self.views)
+
+    @property
+    def slab_scale(self) -> float | None:
+        """The one slab scale of a table of one knot (a number in the file), else None."""
+        return self.slab_table[1][0] if len(self.slab_table[1]) == 1 else None
+
+    @slab_scale.setter
+    def slab_scale(self, value: float) -> None:
+        self.slab_table = ((0.0,), (float(value),))
 
     @property
     def n_views(self) -> int:

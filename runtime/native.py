@@ -94,7 +94,7 @@ def _declare(lib) -> None:
         "inl_pack_new": (c.c_int, [P, c.c_int, c.c_int, c.POINTER(c.c_int), F, F, c.POINTER(c.c_int), c.c_int,
                                    c.POINTER(c.c_int), c.POINTER(c.c_int), c.POINTER(U8), F, F]),
         "inl_pack_imposter": (c.c_int, [P, c.c_int, c.c_int, c.c_int, F, F, F, F, c.c_float, U8, F, c.c_float,
-                                        c.c_float, c.c_float]),
+                                        c.c_float, c.c_int, F, F]),
         "inl_level_build": (c.c_int, [P, c.c_int, c.c_int, F, c.c_size_t, U32, c.c_size_t, F, U16]),
         "inl_level_release": (c.c_int, [P, c.c_int, c.c_int]),
         "inl_group_new": (c.c_int, [P, c.c_int, c.c_size_t, F, c.c_int64]),
@@ -334,16 +334,19 @@ class NativeScene:
         # (scene-aware) joins over as much of the object as the full one, not over its coarser texels
         # (joins of 2 coarse texels made the far towers' imposters cover 7.6 % more than the full pack's).
         scale = float(imp.tile) / float(getattr(imp, "rendered_tile", imp.tile))
-        # The bake's calibration (format 1.5, docs/imposters.md "Slabs"): partly covered texels' slabs
-        # ``slab`` times as deep, and joined over min(1, slab)^(1/3) times the lengths.
-        slab = float(getattr(imp, "slab_scale", 1.0))
-        join = RELIEF_JOIN_TEXELS * scale * (1.0 if slab >= 1.0 else slab ** (1.0 / 3.0))
+        # The bake's calibration (format 1.5, docs/imposters.md "Slabs"): by the ray's elevation,
+        # partly covered texels' slabs s times as deep, joined over min(1, s)^(1/3) times the lengths.
+        elev, scales = getattr(imp, "slab_table", ((0.0,), (1.0,)))
+        knot_sin = _c(np.sin(np.radians(np.asarray(elev, dtype=np.float64))), np.float32)
+        knot_scale = _c(scales, np.float32)
         st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
                                         _ptr(views, ctypes.c_float), _ptr(right, ctypes.c_float),
                                         _ptr(up, ctypes.c_float), _ptr(_c(imp.center, np.float32), ctypes.c_float),
                                         float(imp.half_extent), _ptr(alpha, ctypes.c_uint8),
                                         None if depth is None else _ptr(depth, ctypes.c_float),
-                                        join, RELIEF_JOIN_OPAQUE_TEXELS * scale, slab)
+                                        RELIEF_JOIN_TEXELS * scale, RELIEF_JOIN_OPAQUE_TEXELS * scale,
+                                        int(knot_sin.size), _ptr(knot_sin, ctypes.c_float),
+                                        _ptr(knot_scale, ctypes.c_float))
         _check(self.lib, st, "cannot hand the imposter to the tracer")
 
     def build_level(self, pid: int, pack, level: int) -> None:
@@ -511,54 +514,6 @@ class NativeSnapshot:
                                              attributes)
 
 
-class GroupSelector:
-    """:meth:`Scene.select <instlod.runtime.scene.Scene.select>`'s per-instance work for one group in
-    compiled code (``inl_select_levels``): the distance from the group's float32 centres (3, N) to the
-    camera, the metric and the comparisons of a :class:`~instlod.runtime.lod.LevelRule`.  Gives the
-    levels :func:`~instlod.runtime.lod.select_levels` gives on the same float32 distances, bit for bit
-    (``tests/test_native.py``), in ~1/10 of its time (numpy's per-call overhead dominates at the sizes
-    of a scene's groups)."""
-
-    def __init__(self, lib, centres: np.ndarray, scale):
-        self.lib = lib
-        self.centres = np.ascontiguousarray(centres, dtype=np.float32)
-        self.n = int(self.centres.shape[1])
-        self._c = [self.centres[a].ctypes.data for a in range(3)]
-        if np.ndim(scale) == 0:
-            self.scalar = True
-            self.inv_s = 1.0 / float(scale)
-            self.scale32 = None
-        else:
-            self.scalar = False
-            self.scale32 = np.ascontiguousarray(np.asarray(scale, dtype=np.float32))
-        self._scale_ptr = None if self.scale32 is None else self.scale32.ctypes.data
-
-    def __call__(self, cam: np.ndarray, orthographic: bool, rule, current: np.ndarray) -> np.ndarray:
-        """(N,) int16 levels: ``cam`` (3,) float32 the camera in the centres' frame, ``rule`` a
-        :class:`~instlod.runtime.lod.LevelRule`, ``current`` (N,) int16 the levels now (none at or above
-        0: no hysteresis)."""
-        if self.scalar:
-            kind = 2 if orthographic else 0
-        else:
-            kind = 3 if orthographic else 1
-        nb = int(rule.raw.size)
-        if cam.dtype != np.float32 or not cam.flags.c_contiguous:
-            cam = np.ascontiguousarray(cam, dtype=np.float32)
-        if current.dtype != np.int16 or not current.flags.c_contiguous:
-            current = np.ascontiguousarray(current, dtype=np.int16)
-        if current.shape != (self.n,) or cam.shape != (3,):
-            raise ValueError(f"current levels must be ({self.n},) and the camera (3,)")
-        out = np.empty(self.n, np.int16)
-        b = rule.table.ctypes.data  # raw, lo, hi (nb each), then the imposter's three thresholds
-        st = self.lib.inl_select_levels(
-            self.n, self._c[0], self._c[1], self._c[2], cam.ctypes.data, kind,
-            self.inv_s if self.scalar else 0.0, self._scale_ptr, self.inv_s if self.scalar else 0.0,
-            int(rule.on_distance), nb, b, b + 8 * nb, b + 16 * nb, current.ctypes.data, rule.n_levels,
-            int(rule.imposter is not None), b + 24 * nb, out.ctypes.data)
-        _check(self.lib, st, "selecting levels")
-        return out
-
-
 class NativeArrangement:
     """The compiled arrangement of a :class:`~instlod.runtime.scene.Scene` (see the module docstring)."""
 
@@ -580,10 +535,13 @@ class NativeArrangement:
         self._terrain = None
         self._terrain_tris = 0
         self._user_counts: list[np.ndarray] = []
-        self._selectors: dict[int, GroupSelector] = {}
+        self._selectors: dict = {}  # group index -> native_select.GroupSelector
 
-    def selector(self, index: int, group) -> GroupSelector:
-        """The compiled selection of the scene's group number ``index`` (made once, over its centres)."""
+    def selector(self, index: int, group):
+        """The compiled selection of the scene's group number ``index`` (made once, over its centres):
+        a :class:`~instlod.runtime.native_select.GroupSelector`."""
+        from instlod.runtime.native_select import GroupSelector  # noqa: PLC0415
+
         sel = self._selectors.get(index)
         if sel is None or sel.centres is not group.centres:
             sel = self._selectors[index] = GroupSelector(self.native.lib, group.centres, group.scale)

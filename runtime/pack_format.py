@@ -31,6 +31,8 @@ MESHOPT_VERSION = (1, 4)
 SLAB_VERSION = (1, 5)
 #: The range of ``slab_scale`` a reader accepts (the bake's calibration stays inside it).
 SLAB_SCALE_RANGE = (1.0 / 64.0, 64.0)
+#: The most knots a ``slab_scale`` table may have (the compiled tracer holds 64).
+MAX_SLAB_KNOTS = 16
 #: The version of a pack that uses none of the above (the optional imposter atlas is 1.1's).
 BASE_VERSION = (1, 1)
 #: The per-level keys that make a pack 1.2.

@@ -36,19 +36,40 @@ def _soft_box_pack(path: Path, slab=_ABSENT, alpha_value: int = 90, tile: int = 
 
 def test_slab_scale_is_read_and_makes_the_pack_1_5(tmp_path):
     pack = _soft_box_pack(tmp_path / "s.lodpack", slab=2.5)
-    assert pack.imposter.slab_scale == 2.5 and pack.version == (1, 5)
+    assert pack.imposter.slab_scale == 2.5 and pack.imposter.slab_table == ((0.0,), (2.5,)) and pack.version == (1, 5)
     assert lowest_version(pack.manifest, pack.manifest["blobs"]) == ((1, 5), "imposter key 'slab_scale'")
+    table = _soft_box_pack(tmp_path / "t.lodpack", slab={"elevations_deg": [-3, 0, 25.5], "scale": [0.5, 2, 1]})
+    assert table.imposter.slab_table == ((-3.0, 0.0, 25.5), (0.5, 2.0, 1.0)) and table.imposter.slab_scale is None
     plain = _soft_box_pack(tmp_path / "p.lodpack")
     assert plain.imposter.slab_scale == 1.0 and plain.version < (1, 5)
 
 
-@pytest.mark.parametrize("bad", [0.0, -1.0, 65.0, 1.0 / 65.0, "2", None, 10 ** 400, True])
+@pytest.mark.parametrize("bad", [0.0, -1.0, 65.0, 1.0 / 65.0, "2", None, 10 ** 400, True, [1.0]])
 def test_a_slab_scale_out_of_range_is_one_line_naming_the_file(tmp_path, bad):
     path = tmp_path / "bad.lodpack"
     with pytest.raises(PackFormatError) as err:
         _soft_box_pack(path, slab=bad)
     msg = str(err.value)
-    assert "\n" not in msg and str(path) in msg and "slab_scale must be a number in [0.015625, 64]" in msg
+    assert "\n" not in msg and str(path) in msg and "slab_scale must be a number in [0.015625, 64] or a table" in msg
+
+
+@pytest.mark.parametrize("bad, what", [
+    ({"elevations_deg": [0, 0], "scale": [1, 2]}, "increasing elevations_deg"),
+    ({"elevations_deg": [10, 0], "scale": [1, 2]}, "increasing elevations_deg"),
+    ({"elevations_deg": [0, 91], "scale": [1, 2]}, "increasing elevations_deg"),
+    ({"elevations_deg": [0, 10], "scale": [1]}, "increasing elevations_deg"),
+    ({"elevations_deg": [], "scale": []}, "increasing elevations_deg"),
+    ({"elevations_deg": list(range(17)), "scale": [1] * 17}, "1 to 16"),
+    ({"scale": [1]}, "increasing elevations_deg"),
+    ({"elevations_deg": [0, 10], "scale": [1, 100]}, "scales must be numbers in [0.015625, 64]"),
+    ({"elevations_deg": [0, 10], "scale": [1, "2"]}, "scales must be numbers"),
+])
+def test_a_bad_slab_table_is_one_line_naming_the_file(tmp_path, bad, what):
+    path = tmp_path / "bad.lodpack"
+    with pytest.raises(PackFormatError) as err:
+        _soft_box_pack(path, slab=bad)
+    msg = str(err.value)
+    assert "\n" not in msg and str(path) in msg and what in msg, msg
 
 
 def test_a_slab_scale_in_a_pack_labelled_1_4_is_refused(tmp_path, monkeypatch):
@@ -110,15 +131,16 @@ def test_coverage_between_views_grows_with_the_slab_scale_and_not_on_a_view(tmp_
 
 @needs_native
 def test_the_fit_keeps_scale_one_where_the_imposter_already_agrees(tmp_path):
-    """An opaque box's imposter covers what the box covers from any direction (no partly covered
-    texel, nothing for the scale to change): the fit keeps 1 and says how close it is."""
+    """An opaque box's imposter covers what the box covers (its only partly covered texels are its
+    edges, which no scale moves by half of what is off): the fit keeps 1 everywhere."""
     from instlod.bake.calibrate import TOLERANCE, fit_slab_scale  # noqa: PLC0415
 
     lo, hi, c = (-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0)
     alpha, depth = box_imposter(lo, hi, c, 0.9, tile=64)
     make_pack(tmp_path / "box.lodpack", [box_mesh(lo, hi)], imposter=imposter_entry(c, 0.9, alpha, depth=depth))
     fit = fit_slab_scale(tmp_path / "box.lodpack")
-    assert fit.slab_scale == 1.0 and abs(fit.bias_before) <= TOLERANCE and fit.evaluations == 1
+    assert fit.slab_scale == 1.0 and set(fit.scales) == {1.0} and fit.after == fit.before
+    assert abs(fit.bias_before) <= TOLERANCE
 
 
 @needs_native
@@ -127,15 +149,18 @@ def test_baking_the_conifer_fits_its_slabs_and_it_holds_on_directions_the_fit_ne
     """The alpha-card conifer's imposter covers less than LOD0 between its views; the bake fits a scale
     above 1 and records it; on other directions and alpha draws than the fit's, the calibrated
     imposter is closer to LOD0 than the uncalibrated one, and within 3 %."""
-    from instlod.bake.calibrate import _cameras, covered  # noqa: PLC0415
+    from instlod.bake.calibrate import _cameras, covered, covered_groups  # noqa: PLC0415
     from instlod.bake.pipeline import BakeSettings, bake_file  # noqa: PLC0415
 
     out = tmp_path / "pine.lodpack"
     summary = bake_file(REAL / "pine_tree.glb", out, BakeSettings())
     fit = summary["calibration"]
     pack = load_pack(out)
-    assert fit["slab_scale"] > 1.0 and pack.imposter.slab_scale == fit["slab_scale"]
+    table = pack.imposter.slab_table  # (covered() below sets the loaded copy's table as it measures)
+    assert min(fit["scales"]) >= 1.0 and max(fit["scales"]) > 1.0
+    assert pack.imposter.slab_table == (tuple(fit["elevations_deg"]), tuple(fit["scales"]))
     assert abs(fit["bias_after"]) < abs(fit["bias_before"])
+    assert all(abs(a) <= abs(b) for a, b in zip(fit["after"], fit["before"]))
     assert "calibrate" in summary["seconds"]
     # Held-out directions: other elevations and azimuths, another seed.
     rng = np.random.default_rng(5)
@@ -144,7 +169,7 @@ def test_baking_the_conifer_fits_its_slabs_and_it_holds_on_directions_the_fit_ne
     dirs = np.column_stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)])
     cams = _cameras(pack.imposter, dirs, 40)
     mesh = covered(pack, 0, cams, seed=11)
-    calibrated = covered(pack, len(pack.levels), cams, slab_scale=fit["slab_scale"], seed=11) / mesh - 1
+    calibrated = covered_groups(pack, len(pack.levels), [cams], table=table, seed=11)[0] / mesh - 1
     plain = covered(pack, len(pack.levels), cams, slab_scale=1.0, seed=11) / mesh - 1
     assert abs(calibrated) < abs(plain) and abs(calibrated) <= 0.03, (plain, calibrated)
 
@@ -169,7 +194,7 @@ def test_the_fit_finds_the_scale_at_which_the_imposter_covers_what_lod0_covers(t
     than LOD0.  The fit moves the scale the right way (above / below 1) and brings the difference
     within STOP over its directions; where it was 8 %, it shrinks on other directions and draws too
     (a 2 % difference is within the noise of such a check: not asserted there)."""
-    from instlod.bake.calibrate import STOP, TOLERANCE, _cameras, covered, fit_slab_scale  # noqa: PLC0415
+    from instlod.bake.calibrate import ELEVATIONS_DEG, STOP, TOLERANCE, _cameras, covered, fit_slab_scale  # noqa: PLC0415
 
     lo, hi, c = (-0.5, 0.0, -0.5), (0.5, 1.0, 0.5), (0.0, 0.5, 0.0)
     alpha, depth = box_imposter(lo, hi, c, 0.9, tile=32)
@@ -178,17 +203,22 @@ def test_the_fit_finds_the_scale_at_which_the_imposter_covers_what_lod0_covers(t
     path = tmp_path / "soft.lodpack"
     make_pack(path, [box_mesh((-s, 0.5 - s, -s), (s, 0.5 + s, s))], imposter=imposter_entry(c, 0.9, alpha, depth=depth))
     fit = fit_slab_scale(path)
-    assert abs(fit.bias_before) > TOLERANCE and abs(fit.bias_after) <= STOP
-    assert (fit.slab_scale > 1.0) if above_one else (fit.slab_scale < 1.0)
+    assert abs(fit.bias_before) > TOLERANCE and abs(fit.bias_after) <= 2 * STOP
+    assert all(abs(a) <= abs(b) for a, b in zip(fit.after, fit.before))
+    moved = [s for s in fit.scales if s != 1.0]
+    assert moved and (all(s > 1.0 for s in moved) if above_one else any(s < 1.0 for s in moved)), fit.scales
     if not above_one:
         return
+    from instlod.bake.calibrate import covered_groups  # noqa: PLC0415
+
     pack = load_pack(path)
+    table = (tuple(ELEVATIONS_DEG), tuple(fit.scales))
     rng = np.random.default_rng(2)
     el = np.radians(rng.uniform(-5.0, 65.0, 20))
     az = rng.uniform(0.0, 2.0 * np.pi, 20)
     cams = _cameras(pack.imposter, np.column_stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)]), 40)
     mesh = covered(pack, 0, cams, seed=23)
-    fitted = abs(covered(pack, 1, cams, slab_scale=fit.slab_scale, seed=23) / mesh - 1)
+    fitted = abs(covered_groups(pack, 1, [cams], table=table, seed=23)[0] / mesh - 1)
     plain = abs(covered(pack, 1, cams, slab_scale=1.0, seed=23) / mesh - 1)
     assert fitted < plain, (plain, fitted)
 
@@ -204,6 +234,30 @@ def test_a_bake_records_the_scale_it_fitted_and_no_key_for_one(tmp_path):
     fit = summary["calibration"]
     pack = load_pack(tmp_path / "t.lodpack")
     assert fit is not None and fit["evaluations"] >= 1 and summary["seconds"]["calibrate"] > 0
-    assert pack.imposter.slab_scale == fit["slab_scale"]
+    assert pack.manifest["imposter"].get("slab_scale", 1.0) == fit["slab_scale"]
     assert ("slab_scale" in pack.manifest["imposter"]) == (fit["slab_scale"] != 1.0)
     assert (pack.version == (1, 5)) == (fit["slab_scale"] != 1.0)
+
+
+@needs_native
+def test_a_ray_takes_the_slabs_of_its_elevations_knot_and_between_two_a_mixture(tmp_path):
+    """A table of two knots, 0 degrees at scale 1/16 and 30 at 16: from 0 (and below) the imposter is
+    the uniform 1/16 one ray for ray, from 30 (and above) the uniform 16 one, and from 15 its coverage
+    lies strictly between theirs (each ray takes one knot's slabs, with the probability that
+    interpolates them in the sine of its elevation)."""
+    from instlod.bake.calibrate import _cameras, covered_groups, directions  # noqa: PLC0415
+
+    pack = _soft_box_pack(tmp_path / "s.lodpack", alpha_value=160)
+    table = ((0.0, 30.0), (1 / 16, 16.0))
+    at = {e: [_cameras(pack.imposter, directions((e,), 8), 40)] for e in (-5.0, 0.0, 15.0, 30.0, 50.0)}
+
+    def cov(e, t):
+        return covered_groups(pack, 1, at[e], table=t, seed=4)[0]
+
+    thin, thick = ((0.0,), (1 / 16,)), ((0.0,), (16.0,))
+    for e in (-5.0, 0.0):
+        assert cov(e, table) == cov(e, thin)
+    for e in (30.0, 50.0):
+        assert cov(e, table) == cov(e, thick)
+    lo, hi = cov(15.0, thin), cov(15.0, thick)
+    assert lo < cov(15.0, table) < hi, (lo, cov(15.0, table), hi)

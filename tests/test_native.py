@@ -389,18 +389,20 @@ def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
             return 0
 
     v = np.zeros((16, 3), np.float32)
-    for tile, rendered, slab in ((40, 128, 1.0), (40, 40, 1.0), (40, 128, 0.125), (40, 40, 4.0)):
+    tables = (((0.0,), (1.0,)), ((0.0,), (1.0,)), ((-3.0, 0.0, 30.0), (0.125, 1.0, 4.0)))
+    for (tile, rendered), table in zip(((40, 128), (40, 40), (40, 128)), tables):
         imp = SimpleNamespace(views=v, _right=v, _up=v, albedo=np.zeros((16, tile, tile, 4), np.uint8),
                               depth=np.zeros((16, tile, tile), np.float32), tile=tile, rendered_tile=rendered,
-                              n_views=16, center=np.zeros(3), half_extent=1.0, slab_scale=slab)
+                              n_views=16, center=np.zeros(3), half_extent=1.0, slab_table=table)
         native.NativeScene.attach_imposter(SimpleNamespace(lib=Lib(), handle=None), 0, imp)
-        join, join_opaque, got_slab = calls[-1][-3:]
-        # A calibrated slab scale below 1 shortens the joins by its cube root (0.125: by half); above
-        # 1 they stay; the opaque joins never change.
-        shrink = 0.5 if slab == 0.125 else 1.0
-        assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered * shrink, rel=1e-12)
+        join, join_opaque, n_knots, knot_sin, knot_scale = calls[-1][-5:]
+        assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered, rel=1e-12)
         assert join_opaque == pytest.approx(native.RELIEF_JOIN_OPAQUE_TEXELS * tile / rendered, rel=1e-12)
-        assert got_slab == slab
+        # The slab table goes as it is: sines of the knots' elevations, and their scales.
+        K = len(table[0])
+        assert n_knots == K
+        np.testing.assert_allclose([knot_sin[i] for i in range(K)], np.sin(np.radians(table[0])), rtol=1e-6)
+        assert [knot_scale[i] for i in range(K)] == list(table[1])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -479,7 +481,7 @@ def test_compiled_selection_gives_numpys_levels_bit_for_bit(tmp_path, seed):
 @pytest.mark.parametrize("kind", ["scale", "scales", "ortho scale", "ortho scales"])
 @pytest.mark.parametrize("on_distance", [False, True])
 def test_compiled_selection_decides_ties_as_numpy(kind, on_distance):
-    """native.GroupSelector against lod.apply_level_rule on instances whose float32 distance (or
+    """native_select.GroupSelector against lod.apply_level_rule on instances whose float32 distance (or
     metric) equals a mesh boundary exactly (counted: ``>=``, in float64) and lies just above an
     imposter threshold in float64 but on it in float32 (not the imposter: numpy compares a float32
     metric with a Python float in float32), with every current level, -1 and past the imposter."""
@@ -504,7 +506,9 @@ def test_compiled_selection_decides_ties_as_numpy(kind, on_distance):
         return float(v) - float(np.spacing(np.float32(v))) / 4.0
     imp = (below(x[50]), below(x[40]), below(x[20]))
     rule = LevelRule(3, on_distance, raw, lo, hi, imp)
-    sel = native.GroupSelector(lib, centres, scale)
+    from instlod.runtime.native_select import GroupSelector  # noqa: PLC0415
+
+    sel = GroupSelector(lib, centres, scale)
     rng = np.random.default_rng(0)
     for cur in (np.full(n, -1, np.int16), rng.integers(-1, 5, n).astype(np.int16), np.full(n, 3, np.int16),
                 np.full(n, 1, np.int16)):

@@ -86,6 +86,7 @@ inline double hash_uniform4(uint64_t a, uint64_t b, uint64_t c, uint64_t d) {
 }
 
 constexpr uint64_t CARD_KEY = 0x5EED;  // runtime/materials.py: CARD_KEY
+constexpr uint64_t SLAB_KEY = 0x51AB;  // which of two knots' slab sets a ray between them takes
 constexpr int MODE_OPAQUE = 0, MODE_MASK = 1, MODE_BLEND = 2;
 
 // ------------------------------------------------------------------------------------------------
@@ -132,8 +133,14 @@ struct Imposter {
   std::vector<uint8_t> alpha;           // (V, T, T)
   std::vector<float> depth;             // (V, T, T) along f from the centre plane; +inf where empty
   std::vector<float> zmin, zmax;        // (V,) the finite depth range of each view (zmin > zmax: empty)
-  float thickness = 0.0f;               // the largest of ``thick`` (object units)
-  std::vector<float> thick;             // (V, T, T) how far behind its depth each texel is solid
+  // Slab sets (the bake's calibration, format 1.5): S sets of slabs, one per distinct scale of the
+  // pack's slab table; a ray takes the set of the table's knot nearest its elevation (between two
+  // knots, one or the other with the probability that interpolates them: SLAB_KEY).
+  int n_sets = 1;
+  std::vector<float> knot_sin;          // (K,) increasing sines of the knots' elevations
+  std::vector<int> knot_set;            // (K,) the slab set of each knot
+  std::vector<float> thickness;         // (S,) the largest of ``thick`` per set (object units)
+  std::vector<float> thick;             // (S, V, T, T) how far behind its depth each texel is solid
   std::vector<uint8_t> solid;           // (V, T, T) 255 where the texel and its 4 neighbours are opaque
   // (V, T, T) the plane of a solid texel's surface: depth at the texel centre and its slopes (object
   // units per texel along columns and rows); plane_ok 0 where the neighbours do not continue it (a
@@ -145,7 +152,7 @@ struct Imposter {
   // and every opaque interior texel (rect_s); i0 >= i1 where there is none.  A ray is walked only
   // across it.
   std::vector<int> rect_a, rect_s;
-  // (V, NB, NB) per block of BLOCK x BLOCK texels the depth range [bmin, bmax] within which a ray can
+  // (S, V, NB, NB) per slab set and block of BLOCK x BLOCK texels the depth range [bmin, bmax] within which a ray can
   // meet one of its texels with alpha (_a) or its opaque interior texels (_s); +inf, -inf where it
   // holds none.  The walk skips a block whose range the ray's depth across it misses.
   std::vector<float> bmin_a, bmax_a, bmin_s, bmax_s;
@@ -365,7 +372,7 @@ constexpr int BLOCK = 1 << BLOCK_SHIFT;
 // the hit: silhouettes and depths right from directions the view was not baked at.  ``interior``:
 // only the view's opaque interior texels count.
 inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz, float dx, float dy, float dz,
-                        float tnear, float tfar, double draw, CardHit* out, bool interior) {
+                        float tnear, float tfar, double draw, CardHit* out, bool interior, int set) {
   if (!(im.zmin[k] <= im.zmax[k])) return false;  // an empty view
   const float* v = &im.views[3 * k];               // toward the view's camera: f = -v
   const float* r = &im.right[3 * k];
@@ -380,7 +387,7 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
   const float r0 = (1.0f - (qx * u[0] + qy * u[1] + qz * u[2]) * im.inv_half) * halfT;
   const float dr = -(dx * u[0] + dy * u[1] + dz * u[2]) * im.inv_half * halfT;
   float t0 = (im.zmin[k] - im.plane_reach - Z0) / dZ;
-  float t1 = (im.zmax[k] + std::max(im.thickness, im.plane_reach + im.texel) - Z0) / dZ;
+  float t1 = (im.zmax[k] + std::max(im.thickness[set], im.plane_reach + im.texel) - Z0) / dZ;
   if (t0 < tnear) t0 = tnear;
   if (t1 > tfar) t1 = tfar;
   // Clip to the view's rectangle of texels that can be met (within the tile) in both tile axes.
@@ -413,7 +420,8 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
   float tj = dr != 0.0f ? t0 + ((dr > 0.0f ? (j + 1) - rr : rr - j) * ddj) : inf;
   float t_in = t0;
   const size_t base = static_cast<size_t>(k) * T_i * T_i;
-  const size_t bbase = static_cast<size_t>(k) * im.nb * im.nb;
+  const float* thick = im.thick.data() + static_cast<size_t>(set) * im.n_views * T_i * T_i;  // this set's
+  const size_t bbase = (static_cast<size_t>(set) * im.n_views + k) * im.nb * im.nb;
   const float* bmin = interior ? im.bmin_s.data() : im.bmin_a.data();
   const float* bmax = interior ? im.bmax_s.data() : im.bmax_a.data();
   int cur_bi = -1, cur_bj = -1;
@@ -460,7 +468,7 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
       const float pz = im.plane_z[idx], gi = im.plane_gi[idx], gj = im.plane_gj[idx];
       const float f_in = Z0 + dZ * t_in - (pz + gi * ci + gj * ri);
       const float f_out = Z0 + dZ * t_out - (pz + gi * co + gj * ro);
-      if (f_out >= 0.0f && f_in <= std::max(im.texel, im.thick[idx])) {
+      if (f_out >= 0.0f && f_in <= std::max(im.texel, thick[idx])) {
         float th = t_in;
         if (f_in < 0.0f) th = t_in + (t_out - t_in) * (-f_in / (f_out - f_in));
         if (th > t_out) th = t_out;
@@ -472,7 +480,7 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
     } else if (ab) {
       const float D = im.depth[idx];
       const float zi = Z0 + dZ * t_in, zo = Z0 + dZ * t_out;
-      if (zo >= D && zi <= D + im.thick[idx]) {  // the ray is inside this texel's slab
+      if (zo >= D && zi <= D + thick[idx]) {  // the ray is inside this texel's slab
         float th = (D - Z0) / dZ;
         if (th < t_in) th = t_in;
         if (draw < static_cast<double>(BYTE_ALPHA.v[ab])) {
@@ -529,15 +537,30 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   two_nearest_views(im, -dx * il, -dy * il, -dz * il, &k1, &c1, &k2, &c2);
   CardHit h1, h2;
   const bool steep = -dy * il > im.top_sin;
-  const bool b1 = relief_view(im, k1, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h1, false);
-  const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true);
+  int set = 0;
+  if (im.n_sets > 1) {  // the slab set of the knot nearest the ray's elevation (sine of -d's)
+    const float s = -dy * il;
+    const int K = static_cast<int>(im.knot_sin.size());
+    int kn = 0;
+    if (s >= im.knot_sin[K - 1]) {
+      kn = K - 1;
+    } else if (s > im.knot_sin[0]) {
+      int a = 0;
+      while (a + 1 < K - 1 && s >= im.knot_sin[a + 1]) ++a;
+      const double w = (static_cast<double>(s) - im.knot_sin[a]) / (static_cast<double>(im.knot_sin[a + 1]) - im.knot_sin[a]);
+      kn = hash_uniform3(seed, static_cast<uint64_t>(instance), SLAB_KEY) < w ? a + 1 : a;
+    }
+    set = im.knot_set[kn];
+  }
+  const bool b1 = relief_view(im, k1, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h1, false, set);
+  const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true, set);
   if (b2) { *out = h2; return true; }
   if (b1) { *out = h1; return true; }
   // Seen from above the highest views, the far side of the object (what the nearest views saw least
   // of) is the opposite view's: its opaque interior too.
   const int k3 = im.opposite[k1];
   if (steep && k3 != k1 && k3 != k2 &&
-      relief_view(im, k3, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h2, true)) {
+      relief_view(im, k3, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h2, true, set)) {
     *out = h2;
     return true;
   }
@@ -1252,19 +1275,38 @@ INL_EXPORT int inl_pack_new(void* scene, int n_levels, int n_mats, const int* mo
 // right and up vectors, (V, 3) float32 each), centre (3,), half extent, texel alpha (V, T, T) uint8.
 // ``depth`` (V, T, T) float32 (+inf where alpha is 0) or nullptr: with it, the relief intersection
 // (relief_intersect), a texel's slab joined to a deeper 4-neighbour up to ``join_texels`` texels away
-// (``join_opaque_texels`` between two opaque texels), a partly covered texel's own slab ``slab_scale``
-// times its width times its alpha (the bake's calibration; 1 where none); without, the flat card
-// (card_intersect).
+// (``join_opaque_texels`` between two opaque texels); without, the flat card (card_intersect).  The
+// slab table (the bake's calibration; one knot of scale 1 where none): ``n_knots`` knots, increasing
+// sines of elevation ``knot_sin`` and scales ``knot_scale``: at a knot of scale s a partly covered
+// texel's own slab is s times its width times its alpha, and its joins min(1, s)^(1/3) times as long.
 INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, const float* views,
                                  const float* right, const float* up, const float* center, float half_extent,
                                  const uint8_t* alpha, const float* depth, float join_texels,
-                                 float join_opaque_texels, float slab_scale) {
+                                 float join_opaque_texels, int n_knots, const float* knot_sin,
+                                 const float* knot_scale) {
   Scene* s = static_cast<Scene*>(scene);
   if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
   if (tile <= 0 || n_views <= 0 || !(half_extent > 0.0f)) return fail("a degenerate imposter");
-  if (!(slab_scale > 0.0f && slab_scale < 1.0e4f)) return fail("a slab scale out of range");
+  if (n_knots < 1 || n_knots > 64) return fail("a slab table of 1 to 64 knots");
+  for (int q = 0; q < n_knots; ++q) {
+    if (!(knot_scale[q] > 0.0f && knot_scale[q] < 1.0e4f)) return fail("a slab scale out of range");
+    if (!(knot_sin[q] >= -1.0f && knot_sin[q] <= 1.0f) || (q > 0 && !(knot_sin[q] > knot_sin[q - 1])))
+      return fail("slab knots must have increasing elevations");
+  }
+  std::vector<float> set_scale;  // the distinct scales of the table, one slab set each
+  std::vector<int> knot_set(n_knots, 0);
+  for (int q = 0; q < n_knots; ++q) {
+    int found = -1;
+    for (size_t u = 0; u < set_scale.size(); ++u)
+      if (set_scale[u] == knot_scale[q]) found = static_cast<int>(u);
+    if (found < 0) { found = static_cast<int>(set_scale.size()); set_scale.push_back(knot_scale[q]); }
+    knot_set[q] = found;
+  }
   Pack* p = s->packs[pack];
   Imposter& im = p->imp;
+  im.knot_sin.assign(knot_sin, knot_sin + n_knots);
+  im.knot_set = knot_set;
+  im.n_sets = static_cast<int>(set_scale.size());
   im.tile = tile;
   im.n_views = n_views;
   if (n_views > 64) return fail("more than 64 imposter views");  // nearest_view holds 16 groups of 4
@@ -1315,36 +1357,43 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
     // gaps between the texels of a sloped surface), but not across a step of more than join_texels
     // (join_opaque_texels between two opaque texels): a strut in front of another is not joined to it.
     const float texel = 2.0f * half_extent / static_cast<float>(tile);
-    const float cap = join_texels * texel, cap_full = join_opaque_texels * texel;
-    im.thick.assign(n_views * per, 0.0f);
-    im.solid.assign(n_views * per, 0);
-    im.thickness = 0.0f;
-    for (int k = 0; k < n_views; ++k)
-      for (int j = 0; j < tile; ++j)
-        for (int i = 0; i < tile; ++i) {
-          const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
-          if (!im.alpha[idx]) continue;
-          const float D = im.depth[idx];
-          // A strut: as deep as it is wide (partly covered texels: times the calibrated slab scale).
-          float t = texel * BYTE_ALPHA.v[im.alpha[idx]];
-          if (im.alpha[idx] != 255) t *= slab_scale;
-          const int ni[4] = {i - 1, i + 1, i, i}, nj[4] = {j, j, j - 1, j + 1};
-          for (int m = 0; m < 4; ++m) {
-            if (ni[m] < 0 || ni[m] >= tile || nj[m] < 0 || nj[m] >= tile) continue;
-            const size_t n = k * per + static_cast<size_t>(nj[m]) * tile + ni[m];
-            if (!im.alpha[n]) continue;
-            const float dd = im.depth[n] - D;
-            const float c = (im.alpha[idx] == 255 && im.alpha[n] == 255) ? cap_full : cap;
-            if (dd > t && dd <= c) t = dd;
+    const float cap_full = join_opaque_texels * texel;
+    const size_t sper = static_cast<size_t>(n_views) * per;
+    im.thick.assign(static_cast<size_t>(im.n_sets) * sper, 0.0f);
+    im.solid.assign(sper, 0);
+    im.thickness.assign(im.n_sets, 0.0f);
+    for (int set = 0; set < im.n_sets; ++set) {
+      const float sc = set_scale[set];
+      const float cap = join_texels * (sc < 1.0f ? std::cbrt(sc) : 1.0f) * texel;
+      float* thick = im.thick.data() + static_cast<size_t>(set) * sper;
+      for (int k = 0; k < n_views; ++k)
+        for (int j = 0; j < tile; ++j)
+          for (int i = 0; i < tile; ++i) {
+            const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
+            if (!im.alpha[idx]) continue;
+            const float D = im.depth[idx];
+            // A strut: as deep as it is wide (partly covered texels: times the set's slab scale).
+            float t = texel * BYTE_ALPHA.v[im.alpha[idx]];
+            if (im.alpha[idx] != 255) t *= sc;
+            const int ni[4] = {i - 1, i + 1, i, i}, nj[4] = {j, j, j - 1, j + 1};
+            for (int m = 0; m < 4; ++m) {
+              if (ni[m] < 0 || ni[m] >= tile || nj[m] < 0 || nj[m] >= tile) continue;
+              const size_t n = k * per + static_cast<size_t>(nj[m]) * tile + ni[m];
+              if (!im.alpha[n]) continue;
+              const float dd = im.depth[n] - D;
+              const float c = (im.alpha[idx] == 255 && im.alpha[n] == 255) ? cap_full : cap;
+              if (dd > t && dd <= c) t = dd;
+            }
+            thick[idx] = t;
+            im.thickness[set] = std::max(im.thickness[set], t);
+            if (set > 0) continue;
+            bool all = im.alpha[idx] == 255;
+            for (int m = 0; m < 4 && all; ++m)
+              all = ni[m] >= 0 && ni[m] < tile && nj[m] >= 0 && nj[m] < tile &&
+                    im.alpha[k * per + static_cast<size_t>(nj[m]) * tile + ni[m]] == 255;
+            im.solid[idx] = all ? 255 : 0;
           }
-          im.thick[idx] = t;
-          im.thickness = std::max(im.thickness, t);
-          bool all = im.alpha[idx] == 255;
-          for (int m = 0; m < 4 && all; ++m)
-            all = ni[m] >= 0 && ni[m] < tile && nj[m] >= 0 && nj[m] < tile &&
-                  im.alpha[k * per + static_cast<size_t>(nj[m]) * tile + ni[m]] == 255;
-          im.solid[idx] = all ? 255 : 0;
-        }
+    }
     // The rectangles of texels with alpha and of opaque interior texels, per view.
     im.rect_a.assign(4 * static_cast<size_t>(n_views), 0);
     im.rect_s.assign(4 * static_cast<size_t>(n_views), 0);
@@ -1404,26 +1453,29 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
     // The blocks' depth ranges: a texel's hit lies within [depth, depth + thick] (a slab) or, a
     // plane, within half its slopes of the plane's centre depth, up to its slab behind it.
     im.nb = (tile + BLOCK - 1) / BLOCK;
-    const size_t nbb = static_cast<size_t>(n_views) * im.nb * im.nb;
+    const size_t nbb = static_cast<size_t>(im.n_sets) * n_views * im.nb * im.nb;
     const float inf = std::numeric_limits<float>::infinity();
     im.bmin_a.assign(nbb, inf); im.bmax_a.assign(nbb, -inf);
     im.bmin_s.assign(nbb, inf); im.bmax_s.assign(nbb, -inf);
-    for (int k = 0; k < n_views; ++k)
-      for (int j = 0; j < tile; ++j)
-        for (int i = 0; i < tile; ++i) {
-          const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
-          if (!im.alpha[idx]) continue;
-          float lo = im.depth[idx], hi = im.depth[idx] + im.thick[idx];
-          if (im.plane_ok[idx]) {
-            const float half = 0.5f * (std::fabs(im.plane_gi[idx]) + std::fabs(im.plane_gj[idx]));
-            lo = std::min(lo, im.plane_z[idx] - half);
-            hi = std::max(hi, im.plane_z[idx] + half + std::max(im.texel, im.thick[idx]));
+    for (int set = 0; set < im.n_sets; ++set) {
+      const float* thick = im.thick.data() + static_cast<size_t>(set) * n_views * per;
+      for (int k = 0; k < n_views; ++k)
+        for (int j = 0; j < tile; ++j)
+          for (int i = 0; i < tile; ++i) {
+            const size_t idx = k * per + static_cast<size_t>(j) * tile + i;
+            if (!im.alpha[idx]) continue;
+            float lo = im.depth[idx], hi = im.depth[idx] + thick[idx];
+            if (im.plane_ok[idx]) {
+              const float half = 0.5f * (std::fabs(im.plane_gi[idx]) + std::fabs(im.plane_gj[idx]));
+              lo = std::min(lo, im.plane_z[idx] - half);
+              hi = std::max(hi, im.plane_z[idx] + half + std::max(im.texel, thick[idx]));
+            }
+            const size_t b = ((static_cast<size_t>(set) * n_views + k) * im.nb + (j >> BLOCK_SHIFT)) * im.nb +
+                             (i >> BLOCK_SHIFT);
+            im.bmin_a[b] = std::min(im.bmin_a[b], lo); im.bmax_a[b] = std::max(im.bmax_a[b], hi);
+            if (im.solid[idx]) { im.bmin_s[b] = std::min(im.bmin_s[b], lo); im.bmax_s[b] = std::max(im.bmax_s[b], hi); }
           }
-          const size_t b = static_cast<size_t>(k) * im.nb * im.nb + static_cast<size_t>(j >> BLOCK_SHIFT) * im.nb +
-                           (i >> BLOCK_SHIFT);
-          im.bmin_a[b] = std::min(im.bmin_a[b], lo); im.bmax_a[b] = std::max(im.bmax_a[b], hi);
-          if (im.solid[idx]) { im.bmin_s[b] = std::min(im.bmin_s[b], lo); im.bmax_s[b] = std::max(im.bmax_s[b], hi); }
-        }
+    }
   }
   p->has_imp = true;
   return 0;
