@@ -84,10 +84,10 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
     rows += [ref_row, floor_row]
     for k, s in enumerate(settings, start=1):
         progress_step(f"{s.error_px:g} px, imposter {s.imposter_px:g} px, hysteresis {s.hysteresis:g}", k, total)
-        m = run_isolated(isolate, tr.measure_setting, scene_file, s, path, seeds=(1,), hit_samples=hit_px,
+        m = run_isolated(isolate, tr.measure_setting, scene_file, s, path, seeds=(1, 0), hit_samples=hit_px,
                          hit_seed=0, **common)
         m.pop("hit_samples_own", None)
-        r = row(m, tr.accuracy_metrics(m["accuracy"][1], ref_acc), ref)
+        r = row(m, tr.with_paired_bias(tr.accuracy_metrics(m["accuracy"][1], ref_acc), m["accuracy"][0], ref_acc), ref)
         rows.append(r)
         say(f"  {s.error_px:g} px, imposter {s.imposter_px:g} px, hysteresis {s.hysteresis:g}: "
             f"{r['triangles']:,} triangles, frame {r['frame_s'] * 1e3:.1f} ms, "

@@ -13,7 +13,8 @@ Metrics (small pure functions over numpy arrays; leading axes, e.g. frames, are 
 
 * :func:`coverage_error` ``= sum_blocks |C_b - R_b| / sum R`` with ``C_b`` the coverage summed over a
   4 x 4 pixel block: 0 for the same image, 2 for disjoint ones; a shift within a block costs nothing.
-* :func:`coverage_bias` ``= sum C / sum R - 1``: objects that thin out (< 0) or fatten (> 0).
+* :func:`coverage_bias` ``= sum C / sum R - 1``: objects that thin out (< 0) or fatten (> 0); a
+  setting's is measured on a render with the reference's own seed (:func:`with_paired_bias`).
 * :func:`psnr_db` of the shaded sRGB image (peak 1).
 * :func:`depth_error`: median and 95th percentile of ``|z - z_ref| / z_ref`` over the pixels where
   both see an instance, ``z`` the mean hit distance of a pixel's samples that hit an instance.
@@ -217,6 +218,20 @@ def sample_rays(camera: Camera, pixel_samples: np.ndarray, samples: int, seed: i
     px, inv = np.unique(ps[:, 0], return_inverse=True)
     off = stratified_offsets(px, samples, seed)[inv, ps[:, 1]]
     return camera.rays(off[:, None, :], ps[:, 0])
+
+
+def with_paired_bias(metrics: dict, paired: dict, reference: dict) -> dict:
+    """``metrics`` (of a setting rendered with another seed than the reference) with its frame's and
+    groups' ``coverage_bias`` measured instead on ``paired``: the setting rendered with the
+    reference's own seed, so the same rays and alpha draws (common random numbers).  The bias is a
+    difference of two totals; from independent seeds it carries both frames' sampling noise (several
+    points where instances cover a few dozen pixels), from the same rays only what the setting changes.
+    The error keeps the independent seed, to compare with the noise floor."""
+    paired_m = accuracy_metrics(paired, reference)
+    out = dict(metrics, coverage_bias=paired_m["coverage_bias"])
+    if metrics.get("groups") is not None and paired_m.get("groups") is not None:
+        out["groups"] = [dict(g, coverage_bias=p["coverage_bias"]) for g, p in zip(metrics["groups"], paired_m["groups"])]
+    return out
 
 
 def accuracy_metrics(frames: dict, reference: dict) -> dict:

@@ -259,6 +259,25 @@ def test_bench_writes_the_table_the_rows_and_the_plot(scene_file, tmp_path):
     assert meta["samples"] == 16 and meta["accuracy_frames"] == [0, 2] and meta["width"] == 48
 
 
+def test_a_setting_that_draws_lod0_has_no_bias_and_the_floor_s_error(scene_file):
+    """The bias is measured on a render with the reference's own seed (the same rays and alpha draws),
+    the error on one with the floor's: a budget so tight that every instance stays LOD0 (no imposter)
+    has bias exactly 0 for the frame and its group, and exactly the floor's error; a setting that does
+    change levels has a bias that is not 0."""
+    r = bench(scene_file, "--budgets", "0,0.0001,8", "--imposter-px", "0,16", "--width", "48", "--height", "32",
+              "--frames", "3", "--accuracy-frames", "2", "--no-isolate", "--json")
+    assert r.exit_code == 0, r.output
+    rows = json.loads(r.stdout)["rows"]
+    floor = next(x for x in rows if x["floor"])
+    same = next(x for x in rows if x["error_px"] == 0.0001 and x["imposter_px"] == 0 and not x["reference"])
+    assert same["instances_per_level"][0] == 25
+    assert same["coverage_bias"] == 0.0 and same["groups"][0]["coverage_bias"] == 0.0
+    assert same["coverage_error"] == floor["coverage_error"] > 0.0
+    assert floor["coverage_bias"] != 0.0  # the floor's two references: independent seeds
+    changed = next(x for x in rows if x["error_px"] == 8 and x["imposter_px"] == 16)
+    assert changed["instances_per_level"][0] < 25 and changed["coverage_bias"] != 0.0
+
+
 def test_bench_in_fresh_processes_measures_memory(scene_file):
     r = bench(scene_file, "--budgets", "0,2", "--imposter-px", "16", "--width", "32", "--height", "24",
               "--frames", "2", "--accuracy-frames", "1", "--json")
