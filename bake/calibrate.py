@@ -35,15 +35,15 @@ import numpy as np
 #: up sees a taller object from 0 to a few degrees below its centre, one 60 degrees down from 60) ...
 ELEVATIONS_DEG = (-3.0, 0.0, 3.0, 15.0, 25.0, 40.0, 60.0)
 #: ... each a knot of the pack's slab table, and azimuths per elevation, spread by the golden angle
-#: (so that they fall between the 8 views at every elevation, never on one).
+#: (evenly, and in no step with the views' 45-degree spacing).
 AZIMUTHS = 12
 GOLDEN_DEG = 137.50776405003785
 #: Rays a side of each direction's window, and stratified samples a ray position.
 RAYS = 40
 SAMPLES = 4
-#: The scales the bisection may reach, the relative coverage difference a pack keeps scale 1 within
-#: (about the fit's own noise: ~10,000 rays of LOD0 hit for a lattice), the one the bisection stops
-#: within, and its steps.
+#: The scales the bisection may reach, the relative coverage difference a knot keeps scale 1 within
+#: (about a knot's own noise: ~3,000 of its rays hit LOD0 for the lattice tower, ~2 %), the one the
+#: bisection stops within, and its steps.
 SLAB_RANGE = (1.0 / 16.0, 16.0)
 TOLERANCE = 0.01
 STOP = 0.005
