@@ -100,12 +100,13 @@ def covered_groups(pack, level: int, groups, *, table=None, threads: int = 2, se
     """Per group of cameras, the rays (:data:`SAMPLES` stratified samples a pixel, alpha draws from
     ``seed``) that hit one instance of ``pack`` at ``level`` (the imposter: ``len(pack.levels)``) whose
     imposter has the slab table ``table`` ((elevations_deg, scales); default scale 1)."""
+    from instlod.runtime.imposter import UNIFORM_SLABS  # noqa: PLC0415
     from instlod.runtime.sampling import Stratified  # noqa: PLC0415
     from instlod.runtime.scene import Scene  # noqa: PLC0415
     from instlod.runtime.trace import trace_camera  # noqa: PLC0415
 
     if pack.imposter is not None:  # read by the tracer when the imposter is attached
-        pack.imposter.slab_table = table if table is not None else ((0.0,), (1.0,))
+        pack.imposter.slab_table = table if table is not None else UNIFORM_SLABS
     sc = Scene(up="+Y", arrangement="native", threads=threads)
     sc.add_group(pack, np.zeros((1, 3)))
     sc.set_levels([np.array([level])])

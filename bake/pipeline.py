@@ -637,7 +637,7 @@ def _calibrate_imposter(*, imposter, **pack) -> tuple:
     LOD0) and removed."""
     import tempfile  # noqa: PLC0415
 
-    from instlod.bake.calibrate import fit_slab_scale  # noqa: PLC0415
+    from instlod.bake.calibrate import ELEVATIONS_DEG, fit_slab_scale  # noqa: PLC0415
     from instlod.runtime import native  # noqa: PLC0415
 
     ok, why = native.available()
@@ -649,8 +649,6 @@ def _calibrate_imposter(*, imposter, **pack) -> tuple:
         fit = fit_slab_scale(path)
     if fit is None:
         return None, "imposter not calibrated: LOD0 covers nothing from the fit's directions"
-    from instlod.bake.calibrate import ELEVATIONS_DEG  # noqa: PLC0415
-
     scales = "/".join(f"{s:.3g}" for s in fit.scales)
     where = f" at {ELEVATIONS_DEG[0]:g}..{ELEVATIONS_DEG[-1]:g} deg" if len(set(fit.scales)) > 1 else ""
     return fit, (f"imposter slabs x{scales if where else f'{fit.scales[0]:.3g}'}{where}: coverage between views "

@@ -23,6 +23,9 @@ import numpy as np
 from instlod.runtime.errors import PackFormatError
 from instlod.runtime.pack_format import MAX_SLAB_KNOTS, SLAB_SCALE_RANGE, SLAB_VERSION
 
+#: The slab table of an imposter without a calibration, (elevations_deg, scales): scale 1 everywhere.
+UNIFORM_SLABS = ((0.0,), (1.0,))
+
 #: Up axis of the object space (glTF).
 UP = np.array([0.0, 1.0, 0.0])
 #: The version of the imposter entry this reader understands.
@@ -193,7 +196,7 @@ class Imposter:
         #: How deep the relief's slabs of partly covered texels are, against a texel times its alpha
         #: (and how far they join), by the elevation of the ray (``docs/imposters.md``, "Slabs"):
         #: (elevations_deg (K,) increasing, scales (K,)); fitted at bake so that the imposter covers what
-        #: LOD0 covers from directions between its views; ((0.0,), (1.0,)) where not recorded.
+        #: LOD0 covers from directions between its views; :data:`UNIFORM_SLABS` where not recorded.
         self.slab_table = table
         self.tile = tile
         #: The tile the views were rendered at (a scene-aware atlas is area-resampled from a larger

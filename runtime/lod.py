@@ -449,7 +449,7 @@ def apply_level_rule(rule: LevelRule, distance: np.ndarray, x: np.ndarray, curre
         mesh = count_at_or_above(m, rule.raw)
     else:
         mesh = _clip_known(cur, count_at_or_above(m, rule.lo), count_at_or_above(m, rule.hi),
-                           count_at_or_above(m, rule.raw), L, cur == L)
+                           count_at_or_above(m, rule.raw), L)
     if rule.imposter is not None:
         fresh, leave, enter = rule.imposter
         if cur is None:
@@ -487,7 +487,7 @@ def select_levels(distance: np.ndarray, scale, pack: PackLevels, view: ViewParam
     return apply_level_rule(rule, d, level_metric(d, scale, view), current)
 
 
-def _clip_known(cur, lo, hi, raw, n_levels, cur_imp):
+def _clip_known(cur, lo, hi, raw, n_levels):
     # The imposter (``n_levels``) is the level beyond the last mesh level: an instance leaving it
     # clips down to ``hi``, the coarsest mesh level whose widened interval holds it.
     known = (cur >= 0) & (cur <= n_levels)

@@ -336,7 +336,9 @@ class NativeScene:
         scale = float(imp.tile) / float(getattr(imp, "rendered_tile", imp.tile))
         # The bake's calibration (format 1.5, docs/imposters.md "Slabs"): by the ray's elevation,
         # partly covered texels' slabs s times as deep, joined over min(1, s)^(1/3) times the lengths.
-        elev, scales = getattr(imp, "slab_table", ((0.0,), (1.0,)))
+        from instlod.runtime.imposter import UNIFORM_SLABS  # noqa: PLC0415 (as pack.py: the optional part)
+
+        elev, scales = getattr(imp, "slab_table", UNIFORM_SLABS)
         knot_sin = _c(np.sin(np.radians(np.asarray(elev, dtype=np.float64))), np.float32)
         knot_scale = _c(scales, np.float32)
         st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
