@@ -29,6 +29,7 @@ codec version must be one this reader decodes, and every failure is one
 """
 from __future__ import annotations
 
+import ctypes
 import math
 from typing import Any, Callable, Mapping
 
@@ -53,6 +54,8 @@ _ITEMSIZE = {"<f4": 4, "<u4": 4, "<u1": 1, "<f2": 2, "<i4": 4, "<f8": 8, "<u2": 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 Fail = Callable[[str], Exception]
+#: The range of a quantized step: the powers of two a float32 holds.
+_STEP_MIN, _STEP_MAX = 2.0 ** -149, 2.0 ** 127
 
 
 # ----------------------------------------------------------------------------------------------
@@ -100,8 +103,6 @@ def _c_decoders():
     if not _C_DECODERS:
         fns = None
         try:
-            import ctypes  # noqa: PLC0415
-
             from meshoptimizer._loader import lib  # noqa: PLC0415 (the package's handle on its own library)
 
             proto = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_size_t,
@@ -309,11 +310,14 @@ def _check_quantized(where: str, q: Any, shape, dtype: str, stride: int, fail: F
     if not isinstance(offset, list) or len(offset) != k:
         raise fail(f"{where} quantized offset must list {k} numbers")
     top = float(2 ** (8 * _ITEMSIZE[code]) - 1)
+    frexp, isfinite = math.frexp, math.isfinite
     for st, o in zip(step, offset):
-        if not _is_power_of_two(st) or not 2.0 ** -149 <= st <= 2.0 ** 127:
+        # (floats, what the writer writes, checked inline; anything else through the general tests)
+        if not (type(st) is float and _STEP_MIN <= st <= _STEP_MAX and frexp(st)[0] == 0.5) and (
+                not _is_power_of_two(st) or not _STEP_MIN <= st <= _STEP_MAX):
             raise fail(f"{where} quantized steps must be powers of two a float32 holds (2^-149 to 2^127), "
                        f"not {step}")
-        if not _finite(o):
+        if not (type(o) is float and isfinite(o)) and not _finite(o):
             raise fail(f"{where} quantized offsets must be finite numbers")
         if abs(o) + st * top > FLOAT32_MAX:
             raise fail(f"{where} quantized values would exceed float32 (offset {offset}, step {step})")
@@ -333,6 +337,11 @@ def decode(name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.
                    f"reader ({max(versions)}); upgrade instlod")
     index = m["stream"] == "index"
     c = _c_decoders()
+    quant = m.get("quantized")
+    if quant is not None:
+        fused = _fused_decoder()
+        if fused is not None:  # decode, padding check and dequantize in one compiled call
+            return _decode_fused(fused, name, blob, stream, fail)
     if c is not None:  # the library's decoders called directly: the binding's wrappers cost ~50 us a call
         out = np.empty(count if index else count * stride, np.uint32 if index else np.uint8)
         src = np.frombuffer(stream, np.uint8)
@@ -352,7 +361,6 @@ def decode(name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.
         except (RuntimeError, ValueError) as err:
             raise fail(f"blob {name!r}: meshopt stream does not decode ({err})") from err
         raw = np.ascontiguousarray(raw).view(np.uint8).reshape(count, stride)
-    quant = m.get("quantized")
     if quant is None:
         return raw.view(np.dtype(blob["dtype"])).reshape(blob["shape"])
     q = raw.view(np.dtype(quant["dtype"])).reshape(count, quant["components"])
@@ -360,3 +368,37 @@ def decode(name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.
     if k < quant["components"] and q[:, k:].any():
         raise fail(f"blob {name!r}: meshopt padding components are not zero")
     return dequantize(q, quant, k)
+
+
+_FUSED: list = []
+
+
+def _fused_decoder():
+    """(``inl_decode_quantized`` of the compiled library, the address of meshopt_decodeVertexBuffer),
+    or None where either is missing (:func:`instlod.runtime.native.quantized_decoder`): looked up once."""
+    if not _FUSED:
+        from instlod.runtime import native  # noqa: PLC0415
+
+        fn, c = native.quantized_decoder(), _c_decoders()
+        _FUSED.append(None if fn is None or c is None else (fn, ctypes.cast(c[0], ctypes.c_void_p).value))
+    return _FUSED[0]
+
+
+def _decode_fused(fused, name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.ndarray:
+    """:func:`decode` of a quantized vertex stream in compiled code: the same checks, messages and
+    floats as the numpy path (``tests/test_codec.py`` compares them)."""
+    fn, decoder = fused
+    m = blob["meshopt"]
+    quant, count, k = m["quantized"], m["count"], blob["shape"][1]
+    out = np.empty((count, k), np.float32)
+    params = (ctypes.c_double * (2 * k))(*quant["step"], *quant["offset"])
+    rc_out = ctypes.c_int(0)
+    rc = fn(decoder, stream, len(stream), count, m["stride"], _ITEMSIZE[quant["dtype"]], quant["components"], k,
+            params, out.ctypes.data, ctypes.byref(rc_out))
+    if rc == 1:
+        raise fail(f"blob {name!r}: meshopt stream does not decode (error code {rc_out.value})")
+    if rc == 2:
+        raise fail(f"blob {name!r}: meshopt padding components are not zero")
+    if rc != 0:  # arguments the entry's checks should have refused
+        raise fail(f"blob {name!r}: meshopt stream does not decode (bad arguments)")
+    return out

@@ -40,7 +40,7 @@ RELIEF_JOIN_TEXELS = 2.0
 RELIEF_JOIN_OPAQUE_TEXELS = 8.0
 _F32_EPS = 2.0 ** -23
 #: The C ABI of runtime/native/tracer.cpp this module calls (``inl_abi_version``).
-ABI_VERSION = 2
+ABI_VERSION = 3
 #: Transform rows checked for finiteness at a time (a small temporary at any scene size).
 FINITE_BLOCK = 1 << 16
 
@@ -55,6 +55,7 @@ class NativeError(InstlodError, RuntimeError):
 
 _load_lock = threading.Lock()
 _state: dict = {}
+_lib_state: list = []  # [(library or None, reason or None)] once opened
 
 
 def _library_path() -> Path | None:
@@ -111,6 +112,8 @@ def _declare(lib) -> None:
         "inl_selftest_embree_error": (c.c_int, [P]),
         "inl_select_levels": (c.c_int, [c.c_size_t, P, P, P, P, c.c_int, c.c_float, P, c.c_double, c.c_int,
                                         c.c_int, P, P, P, P, c.c_int, c.c_int, P, P]),
+        "inl_decode_quantized": (c.c_int, [P, P, c.c_size_t, c.c_size_t, c.c_size_t, c.c_int, c.c_int, c.c_int,
+                                           P, P, c.POINTER(c.c_int)]),
     }
     for name, (res, args) in sigs.items():
         fn = getattr(lib, name)
@@ -118,32 +121,44 @@ def _declare(lib) -> None:
         fn.argtypes = args
 
 
+def _open_library() -> tuple:
+    """(library, None) or (None, why not): the compiled library opened and its ABI checked, once per
+    process (thread-safe; no Embree device: the pack reader's decoder needs none)."""
+    with _load_lock:
+        if not _lib_state:
+            _lib_state.append(_open_library_unlocked())
+        return _lib_state[0]
+
+
+def _open_library_unlocked() -> tuple:
+    if os.environ.get("INSTLOD_NATIVE", "1").strip().lower() in ("0", "no", "off", "false"):
+        return None, "INSTLOD_NATIVE=0"
+    lib_path = _library_path()
+    if lib_path is None:
+        return None, "the compiled tracer is not built (pip install . or make setup builds it)"
+    try:
+        lib = ctypes.CDLL(str(lib_path))
+        if lib.inl_abi_version() != ABI_VERSION:  # a library built from other sources (rebuild it)
+            return None, (f"{lib_path.name} is ABI {lib.inl_abi_version()}, this runtime needs {ABI_VERSION} "
+                          f"(pip install . or make setup rebuilds it)")
+        _declare(lib)
+    except (OSError, AttributeError) as err:
+        return None, f"cannot load {lib_path.name}: {err}"
+    return lib, None
+
+
 def _load() -> dict:
     """{"lib", "device", "reason", "embree"}: loaded once per process (thread-safe)."""
+    lib, reason = _open_library()
     with _load_lock:
         if _state:
             return _state
-        _state.update(lib=None, device=None, reason=None, embree=None)
-        if os.environ.get("INSTLOD_NATIVE", "1").strip().lower() in ("0", "no", "off", "false"):
-            _state["reason"] = "INSTLOD_NATIVE=0"
-            return _state
-        lib_path = _library_path()
-        if lib_path is None:
-            _state["reason"] = "the compiled tracer is not built (pip install . or make setup builds it)"
+        _state.update(lib=None, device=None, reason=reason, embree=None)
+        if lib is None:
             return _state
         emb = embree_library_path()
         if emb is None:
             _state["reason"] = "no libembree4 found beside embreex (embreex.libs/libembree4*.so*)"
-            return _state
-        try:
-            lib = ctypes.CDLL(str(lib_path))
-            _declare(lib)
-        except (OSError, AttributeError) as err:
-            _state["reason"] = f"cannot load {lib_path.name}: {err}"
-            return _state
-        if lib.inl_abi_version() != ABI_VERSION:  # a library built from other sources (rebuild it)
-            _state["reason"] = (f"{lib_path.name} is ABI {lib.inl_abi_version()}, this runtime needs {ABI_VERSION} "
-                                f"(pip install . or make setup rebuilds it)")
             return _state
         threads = os.environ.get("INSTLOD_BUILD_THREADS")
         config = f"threads={int(threads)}" if threads else ""
@@ -153,6 +168,14 @@ def _load() -> dict:
             return _state
         _state.update(lib=lib, device=dev, embree=str(emb), version=int(lib.inl_device_version(dev)))
         return _state
+
+
+def quantized_decoder():
+    """The compiled library's ``inl_decode_quantized`` (see ``runtime/native/tracer.cpp``), or None
+    where the library is not built, is disabled (``INSTLOD_NATIVE=0``) or is of another ABI: the pack
+    reader (:func:`instlod.runtime.codec.decode`) then dequantizes with numpy, to the same floats."""
+    lib, _ = _open_library()
+    return None if lib is None else lib.inl_decode_quantized
 
 
 def available() -> tuple[bool, str | None]:

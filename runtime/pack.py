@@ -102,26 +102,66 @@ class _BlobReader:
                 self._cache[name] = arr
         return arr
 
-    def _read(self, name: str) -> np.ndarray:
+    def get_many(self, names: list[str]) -> None:
+        """Read, check and cache every blob of ``names`` not yet cached, with one read of the file
+        where they lie together (a level's arrays do: the writer stores them side by side)."""
+        if all(n in self._cache for n in names):
+            return
+        with self._lock:
+            todo = sorted({n for n in names if n not in self._cache}, key=lambda n: self._meta(n)["offset"])
+            if not todo:
+                return
+            first = self.meta[todo[0]]
+            span = max(self.meta[n]["offset"] + self.meta[n]["nbytes"] for n in todo) - first["offset"]
+            if len(todo) == 1 or span > sum(self.meta[n]["nbytes"] for n in todo) + ALIGN * len(todo):
+                for n in todo:  # apart in the file: each its own read
+                    self._cache[n] = self._read(n)
+                return
+            base = first["offset"]
+            data = self._bytes(todo[0], span=span, names=todo)
+            view = memoryview(data)
+            for n in todo:
+                m = self.meta[n]
+                self._cache[n] = self._decode(n, view[m["offset"] - base:m["offset"] - base + m["nbytes"]])
+
+    def _meta(self, name: str) -> Mapping[str, Any]:
         meta = self.meta.get(name)
         if meta is None:
             raise _fail(self.path, f"manifest refers to a missing blob {name!r}")
+        return meta
+
+    def _read(self, name: str) -> np.ndarray:
+        return self._decode(name, self._bytes(name))
+
+    def _bytes(self, name: str, span: int | None = None, names: list[str] = ()) -> bytes:
+        """The stored bytes of blob ``name``, or ``span`` bytes from its start: those of ``names``
+        (in file order, ``name`` the first); a short read names the first blob it cuts."""
+        meta = self._meta(name)
         start = self.data_start + meta["offset"]
+        size = meta["nbytes"] if span is None else span
         try:
             with _open_regular(self.path) as f:
                 f.seek(start)
-                data = f.read(meta["nbytes"])
+                data = f.read(size)
         except OSError as err:  # removed or replaced since it was opened
             raise _fail(self.path, f"cannot read blob {name!r} ({err.strerror or err})") from err
-        if len(data) != meta["nbytes"]:
-            raise _fail(self.path, f"blob {name!r} is truncated")
+        if len(data) != size:
+            base = meta["offset"]
+            cut = next((n for n in names if self.meta[n]["offset"] - base + self.meta[n]["nbytes"] > len(data)), name)
+            raise _fail(self.path, f"blob {cut!r} is truncated")
+        return data
+
+    def _decode(self, name: str, data) -> np.ndarray:
+        """Blob ``name``'s array from its stored bytes (``data``: bytes or a memoryview of them, the
+        length already checked): checksum, then the encoding's decoding and checks."""
+        meta = self.meta[name]
         self.bytes_read += len(data)
         if hashlib.sha256(data).hexdigest() != meta["sha256"]:
             raise _fail(self.path, f"blob {name!r} fails its checksum (corrupt file)")
         if meta["encoding"] == "meshopt":
             from instlod.runtime import codec  # noqa: PLC0415 (meshoptimizer, only for meshopt blobs)
 
-            arr = codec.decode(name, meta, data, self._fail)
+            arr = codec.decode(name, meta, bytes(data) if isinstance(data, memoryview) else data, self._fail)
             arr.flags.writeable = False
             return arr
         if meta["encoding"] == "zlib":
@@ -337,6 +377,7 @@ class Level:
         for role, columns in (("normals", 3), ("uvs", 2)):
             if arrays.get(role) is not None:
                 r.check_declared(arrays[role], (self.vertices, columns), "<f4", f"level {self.index}: {role}")
+        r.get_many([arrays[role] for role in ("positions", "indices", "normals", "uvs") if arrays.get(role)])
         pos = r.get(arrays["positions"])
         idx = r.get(arrays["indices"])
         if pos.dtype != np.float32 or pos.ndim != 2 or pos.shape[1] != 3:  # (the count: check_declared)

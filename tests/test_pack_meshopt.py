@@ -29,7 +29,7 @@ def _pack(path, positions, indices, *, normals=None, how="meshopt", version=None
          "levels": [{"index": 0, "triangles": len(indices), "vertices": len(positions), "error_max": 0.0,
                      "error_rms": 0.0, "arrays": names, "groups": [{"material": 0, "first": 0, "count": len(indices)}]}],
          "imposter": None}
-    compress = {n: ("meshopt_triangles" if n.endswith("indices") else how) for n in arrays}
+    compress = {n: ("meshopt_triangles" if n.endswith("indices") and how else how) for n in arrays}
     write_pack(path, m, arrays, compress=compress, version=version)
     return load_pack(path)
 
@@ -232,3 +232,95 @@ def test_info_shows_bytes_per_part_in_its_table(tmp_path):
     parts = load_pack(tmp_path / "a.lodpack").parts()
     assert rows["levels"][1:] == [f"{parts['levels']['bytes']:,}", "60", "meshopt"]
     assert rows["atlas"][1:] == ["0", "0", "-"]
+
+
+# --- the compiled decoder against numpy's -----------------------------------------------------
+
+def _quantized_stream(q: np.ndarray, k: int, step, offset):
+    """(stream, blob entry) of integers ``q`` (n, comps) as a quantized vertex stream of k values."""
+    import meshoptimizer as mo
+
+    q = np.ascontiguousarray(q)
+    stride = q.shape[1] * q.dtype.itemsize
+    mo.encode_vertex_version(1)
+    stream = mo.encode_vertex_buffer(q, q.shape[0], stride)
+    quant = {"dtype": {1: "<u1", 2: "<u2", 4: "<u4"}[q.dtype.itemsize], "components": q.shape[1], "step": list(step), "offset": list(offset)}
+    entry = {"stream": "vertex", "count": q.shape[0], "stride": stride, "quantized": quant}
+    return stream, {"meshopt": entry, "shape": [q.shape[0], k], "dtype": "<f4", "nbytes": len(stream)}
+
+
+def _both_decoders(monkeypatch, name, blob, stream):
+    """(compiled result or exception text, numpy result or exception text)."""
+    from tests.conftest import NATIVE_OK
+
+    compiled = codec._fused_decoder()
+    if not NATIVE_OK or compiled is None:
+        pytest.skip("the compiled library is not built")
+    out = []
+    for fused in (compiled, None):
+        monkeypatch.setattr(codec, "_FUSED", [fused])
+        try:
+            out.append(codec.decode(name, blob, stream, PackFormatError))
+        except PackFormatError as err:
+            out.append(str(err))
+    monkeypatch.setattr(codec, "_FUSED", [compiled])
+    return out
+
+
+@pytest.mark.parametrize("dtype, comps, k", [(np.uint8, 4, 3), (np.uint8, 4, 2), (np.uint8, 4, 4), (np.uint16, 4, 3),
+                                             (np.uint16, 2, 2), (np.uint16, 4, 4), (np.uint32, 3, 3), (np.uint32, 2, 1)])
+@pytest.mark.parametrize("grid", ["writer", "tiny_steps", "rounding"])
+def test_the_compiled_decoder_gives_numpys_floats_bit_for_bit(monkeypatch, dtype, comps, k, grid):
+    rng = np.random.default_rng(11)
+    n = 1000
+    q = rng.integers(0, np.iinfo(dtype).max, (n, comps), endpoint=True).astype(dtype)
+    q[:, k:] = 0
+    q[:3, :k] = [[0] * k, [np.iinfo(dtype).max] * k, [1] * k]
+    if grid == "writer":  # what a bake writes: every value a float32 exactly
+        step, offset = [2.0 ** -12, 2.0 ** -3, 1.0, 0.5][:k], [-0.6929931640625, 0.0, 3.5, -1.0][:k]
+    elif grid == "tiny_steps":  # steps below 2^-100 (numpy's column path) and subnormal products
+        step, offset = [2.0 ** -149, 2.0 ** -120, 2.0 ** -101, 2.0 ** -140][:k], [0.0, -1e-35, 1e-38, 0.0][:k]
+    else:  # offsets no float32 holds, u4 integers past 2^24: every sum rounds
+        step, offset = [2.0 ** 5, 0.25, 2.0 ** -7, 8.0][:k], [0.1, -1234.567, 1e7 + 0.3, -3.3e-5][:k]
+    stream, blob = _quantized_stream(q, k, step, offset)
+    fused, numpy_ = _both_decoders(monkeypatch, "levels/0/positions", blob, stream)
+    assert fused.dtype == numpy_.dtype == np.float32 and fused.shape == numpy_.shape == (n, k)
+    np.testing.assert_array_equal(_bits(fused), _bits(numpy_))
+    want = q[:, :k].astype(np.float64) * np.array(step) + np.array(offset)  # within float32's roundings
+    assert (np.abs(fused - want) <= 2.0 ** -22 * (np.abs(want) + np.abs(offset)) + 2.0 ** -126).all()
+
+
+def test_the_compiled_decoder_refuses_what_numpys_refuses_with_the_same_line(monkeypatch):
+    q = np.zeros((40, 4), np.uint16)
+    q[:, :3] = 7
+    q[17, 3] = 1  # a padding component that is not zero
+    stream, blob = _quantized_stream(q, 3, [1.0] * 3, [0.0] * 3)
+    fused, numpy_ = _both_decoders(monkeypatch, "levels/0/positions", blob, stream)
+    assert fused == numpy_ == "blob 'levels/0/positions': meshopt padding components are not zero"
+    q[17, 3] = 0
+    stream, blob = _quantized_stream(q, 3, [1.0] * 3, [0.0] * 3)
+    cut = stream[:-4]  # a stream four bytes short
+    fused, numpy_ = _both_decoders(monkeypatch, "levels/0/positions", blob, cut)
+    assert isinstance(fused, str) and fused == numpy_
+    assert fused.startswith("blob 'levels/0/positions': meshopt stream does not decode (error code ")
+
+
+def test_a_levels_arrays_are_read_from_the_file_in_one_read(tmp_path, monkeypatch):
+    from instlod.runtime import pack as pack_module
+
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    idx = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+    nrm = np.array([[0, 0, 1]] * 4, np.float32)
+    for how in ("meshopt", None):
+        p = _pack(tmp_path / f"{how}.lodpack", pos, idx, normals=nrm, how=how or False)
+        opened = []
+        real_open = pack_module._open_regular
+        monkeypatch.setattr(pack_module, "_open_regular", lambda path: opened.append(path) or real_open(path))
+        lv = p.levels[0]
+        np.testing.assert_array_equal(lv.normals, nrm)  # the first use reads positions, indices and normals
+        assert len(opened) == 1 and p._reader.bytes_read == sum(
+            b["nbytes"] for n, b in p.manifest["blobs"].items() if n.startswith("levels/0/"))
+        np.testing.assert_array_equal(lv.positions, pos)
+        np.testing.assert_array_equal(lv.indices, idx)
+        assert len(opened) == 1
+        monkeypatch.undo()

@@ -32,6 +32,8 @@
 #include <cstring>
 #include <cstdlib>
 #include <limits>
+#include <memory>
+#include <new>
 #include <mutex>
 #include <string>
 #include <thread>
@@ -1165,7 +1167,7 @@ RTCScene new_scene(Device* d) {
 
 INL_EXPORT const char* inl_last_error() { return t_error.c_str(); }
 
-INL_EXPORT int inl_abi_version() { return 2; }  // runtime/native.py ABI_VERSION
+INL_EXPORT int inl_abi_version() { return 3; }  // runtime/native.py ABI_VERSION
 
 // Open ``lib_path`` (a libembree4), create a device with ``config``, verify the ABI; nullptr on failure.
 INL_EXPORT void* inl_device_new(const char* lib_path, const char* config) {
@@ -1810,6 +1812,81 @@ INL_EXPORT int inl_select_levels(size_t n, const float* cx, const float* cy, con
     out[i] = static_cast<int16_t>(lv);
   }
   return 0;
+}
+
+// A pack's quantized meshopt vertex stream decoded and dequantized in one call (runtime/codec.py
+// `decode`, whose numpy path gives the same floats bit for bit; the reader has checked the entry:
+// count, stride, components, steps and offsets).  decode is meshopt_decodeVertexBuffer of the
+// meshoptimizer package's own library.  The stream (src, src_size bytes) holds count vertices of
+// stride bytes, comps integers of itemsize bytes each (1, 2 or 4); params: the k steps, then the k
+// offsets; out (count, k) float32 gets q[:, j] * step[j] + offset[j]: in float32 arithmetic for itemsize 1 and 2 (two roundings: the
+// product, exact for the writer's power-of-two steps, then the sum), in float64 then rounded to
+// float32 for itemsize 4, as codec.dequantize computes it.  Returns 0; 1 when the stream does not
+// decode (*decode_rc: the decoder's code); 2 when a padding component (past k) is not zero.
+typedef int (*inl_vertex_decoder)(void* dst, size_t count, size_t size, const unsigned char* src, size_t src_size);
+
+// One pass: the padding components (past k) OR-ed together, the values written.  K > 0: k known at
+// compile time (the usual 2, 3 and 4 columns), else the loop over k.
+template <typename Q, int K>
+static int dequantize_rows(const unsigned char* raw, size_t count, int comps, int k_rt, const double* step,
+                           const double* offset, float* out) {
+  const int k = K > 0 ? K : k_rt;
+  const Q* q = reinterpret_cast<const Q*>(raw);
+  unsigned pad = 0;
+  if (sizeof(Q) < 4) {
+    float s[64], o[64];
+    for (int j = 0; j < k; ++j) { s[j] = static_cast<float>(step[j]); o[j] = static_cast<float>(offset[j]); }
+    for (size_t i = 0; i < count; ++i, q += comps, out += k) {
+      for (int j = 0; j < k; ++j) {
+        const float p = static_cast<float>(q[j]) * s[j];
+        out[j] = p + o[j];
+      }
+      for (int j = k; j < comps; ++j) pad |= q[j];
+    }
+  } else {
+    for (size_t i = 0; i < count; ++i, q += comps, out += k) {
+      for (int j = 0; j < k; ++j) {
+        const double p = static_cast<double>(q[j]) * step[j];
+        out[j] = static_cast<float>(p + offset[j]);
+      }
+      for (int j = k; j < comps; ++j) pad |= q[j];
+    }
+  }
+  return pad != 0 ? 2 : 0;
+}
+
+template <typename Q>
+static int dequantize_any(const unsigned char* raw, size_t count, int comps, int k, const double* step,
+                          const double* offset, float* out) {
+  switch (k) {
+    case 2: return dequantize_rows<Q, 2>(raw, count, comps, k, step, offset, out);
+    case 3: return dequantize_rows<Q, 3>(raw, count, comps, k, step, offset, out);
+    case 4: return dequantize_rows<Q, 4>(raw, count, comps, k, step, offset, out);
+    default: return dequantize_rows<Q, 0>(raw, count, comps, k, step, offset, out);
+  }
+}
+
+INL_EXPORT int inl_decode_quantized(void* decode, const unsigned char* src, size_t src_size, size_t count,
+                                    size_t stride, int itemsize, int comps, int k, const double* params,
+                                    float* out, int* decode_rc) {
+  const double* step = params;
+  const double* offset = params + k;
+  *decode_rc = 0;
+  if (!decode || comps < 1 || comps > 64 || k < 1 || k > comps || (itemsize != 1 && itemsize != 2 && itemsize != 4) ||
+      static_cast<size_t>(comps) * itemsize != stride)
+    return fail("bad quantized stream arguments");
+  std::unique_ptr<unsigned char[]> raw(new (std::nothrow) unsigned char[count * stride + 1]);
+  if (!raw) return fail("out of memory decoding a vertex stream");
+  const int rc = reinterpret_cast<inl_vertex_decoder>(decode)(raw.get(), count, stride, src, src_size);
+  if (rc != 0) {
+    *decode_rc = rc;
+    return 1;
+  }
+  switch (itemsize) {
+    case 1: return dequantize_any<uint8_t>(raw.get(), count, comps, k, step, offset, out);
+    case 2: return dequantize_any<uint16_t>(raw.get(), count, comps, k, step, offset, out);
+    default: return dequantize_any<uint32_t>(raw.get(), count, comps, k, step, offset, out);
+  }
 }
 
 // Provoke an Embree error (a geometry of an unknown type) and report it as every call reports errors:
