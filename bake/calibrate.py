@@ -15,10 +15,11 @@ their slabs), and this module fits it per knot of :data:`ELEVATIONS_DEG`: the sc
 imposter covers what LOD0 covers from :data:`AZIMUTHS` directions at that elevation, between the views
 (orthographic rays over the imposter's window, the same rays and alpha draws for every scale), all
 knots bisected together in log scale.  Coverage grows with the scale (deeper slabs meet more texels;
-the test asserts it), so the bisection holds; a knot within :data:`TOLERANCE` at scale 1 keeps 1, and
-so does one whose difference the whole range of scales does not halve (then the slabs are not what
-is off: a solid's silhouette grown by coarse texels, say).  Equal scales at every knot are recorded
-as one number, scale 1 everywhere as nothing.
+the test asserts it), so the bisection holds; a knot within :data:`TOLERANCE` at scale 1 keeps 1; one
+whose difference keeps its sign over the whole range of scales (the slabs are not all that is off: a
+solid's silhouette grown by coarse texels, LOD0's horizontal members vanishing edge-on at exactly 0
+degrees) takes the range's end where that halves it or brings it closer by more than
+:data:`TOLERANCE` (:func:`take_range_end`), else keeps 1.  Equal scales at every knot are recorded as one number, scale 1 everywhere as nothing.
 
 Needs the compiled tracer (``instlod.runtime.native``): without it nothing is fitted (the pack holds
 no ``slab_scale``; the stage says so).
@@ -129,6 +130,13 @@ def covered(pack, level: int, cameras, *, slab_scale: float = 1.0, threads: int 
     return covered_groups(pack, level, [cameras], table=((0.0,), (float(slab_scale),)), threads=threads, seed=seed)[0]
 
 
+def take_range_end(before: float, at_end: float) -> bool:
+    """Whether a knot whose coverage difference (imposter against LOD0, relative) is ``before`` at
+    scale 1 and keeps its sign at the range's end (``at_end``) takes the end: where that halves the
+    difference or brings it closer by more than :data:`TOLERANCE` (a knot's noise); else it keeps 1."""
+    return abs(at_end) <= abs(before) / 2 or abs(at_end) < abs(before) - TOLERANCE
+
+
 def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS, seed: int = 0) -> SlabFit | None:
     """The slab table of the pack at ``pack_path`` (see the module docstring): per knot of
     :data:`ELEVATIONS_DEG`, the scale at which the imposter covers what LOD0 covers from that
@@ -171,9 +179,9 @@ def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS,
         b_end = biases([ends[q] if q in active else 1.0 for q in range(K)])
         still = []
         for q in active:
-            if (b_end[q] > 0) == (b1[q] > 0):  # the range's end still errs the same way: the scale is not
-                # what is off (a solid's silhouette grown by coarse texels); the end only if it halves it
-                if abs(b_end[q]) <= abs(b1[q]) / 2:
+            if (b_end[q] > 0) == (b1[q] > 0):  # the range's end still errs the same way: the slabs are not
+                # all that is off; the end where it is much or measurably closer
+                if take_range_end(b1[q], b_end[q]):
                     best[q] = (ends[q], b_end[q])
             else:
                 if abs(b_end[q]) < abs(best[q][1]):

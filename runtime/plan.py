@@ -54,10 +54,11 @@ DEFAULT_TILE_PX = 128
 #: Tiles are a multiple of this many texels.
 TILE_STEP_PX = 8
 #: Texels per pixel of the largest on-screen imposter: a margin over one texel a pixel (24 px tiles for
-#: 16 px imposters) for the detail a pixel's samples see inside a texel.  With the atlas resampled from
-#: a full-size render (bake/atlas.py) the 40 px tile keeps the far-tower frame of
-#: benchmarks/bench_plan.py at the noise floor; a chosen margin, not a measured optimum (24 px resampled
-#: tiles were not measured).
+#: 16 px imposters) for the detail a pixel's samples see inside a texel.  A chosen margin, not a
+#: measured optimum: with the atlas resampled from a full-size render (bake/atlas.py) the 40 px tile
+#: kept the far-tower frame of benchmarks/bench_plan.py at the noise floor while slabs had one scale
+#: a pack; against a default pack calibrated by elevation it covers +6.7 % more, and 3 or 4 texels a
+#: pixel (56, 72 px) only +5.7 / +5.6 % (README, "Scene-aware packs").
 TEXELS_PER_PX = 2
 
 

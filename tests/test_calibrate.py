@@ -261,3 +261,14 @@ def test_a_ray_takes_the_slabs_of_its_elevations_knot_and_between_two_a_mixture(
         assert cov(e, table) == cov(e, thick)
     lo, hi = cov(15.0, thin), cov(15.0, thick)
     assert lo < cov(15.0, table) < hi, (lo, cov(15.0, table), hi)
+
+
+def test_a_knot_the_range_cannot_fix_takes_its_end_only_where_that_is_much_or_measurably_closer():
+    from instlod.bake.calibrate import TOLERANCE, take_range_end  # noqa: PLC0415
+
+    assert TOLERANCE == 0.01
+    # the tower's 40-texel scene-aware atlas at exactly 0 degrees: +18.9 % at scale 1, +13.0 % at 1/16
+    assert take_range_end(0.189, 0.130) and take_range_end(-0.05, -0.035)
+    assert take_range_end(0.098, 0.022) and take_range_end(0.0116, 0.0058)  # halved
+    assert not take_range_end(0.052, 0.045) and not take_range_end(-0.03, -0.02)  # within a knot's noise
+    assert not take_range_end(0.03, 0.0201) and not take_range_end(0.0116, 0.0059)

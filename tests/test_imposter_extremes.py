@@ -173,3 +173,30 @@ def test_an_imposter_a_thousand_pixels_across_has_no_holes_and_the_coverage_of_a
             assert holes <= (0.0 if azimuth_deg == 22.5 else OFF_VIEW_HOLES), holes
         ratios[size] = float(imp.coverage.sum() / ref.coverage.sum())
     assert abs(ratios[1100] - 1.0) <= abs(ratios[100] - 1.0) + 0.01, ratios
+
+
+@pytest.mark.skipif(not __import__("conftest").NATIVE_OK, reason="the relief imposter is the compiled tracer's")
+@pytest.mark.parametrize("elevation_deg, hit", [(50.0, False), (60.0, False), (67.0, False), (68.0, True),
+                                                (80.0, True), (89.0, True)])
+def test_the_opposite_view_is_tried_only_steeper_than_halfway_from_the_highest_views_to_straight_down(
+        tmp_path, elevation_deg, hit):
+    """An atlas empty but for the opaque block of one 45-degree view: a ray from the other side (its
+    nearest view the empty one opposite, at the same azimuth) meets the block through the opposite-view
+    pass, which only rays steeper than (45 + 90) / 2 = 67.5 degrees take (docs/imposters.md)."""
+    from packs import AZIMUTHS_DEG, ELEVATIONS_DEG, box_mesh, imposter_entry, make_pack  # noqa: PLC0415
+
+    from instlod.runtime.imposter import view_directions  # noqa: PLC0415
+
+    t, n = 16, len(ELEVATIONS_DEG) * len(AZIMUTHS_DEG)
+    m = len(AZIMUTHS_DEG) + 4  # the 45-degree view at azimuth 202.5: opposite of the one at 22.5
+    alpha = np.zeros((n, t, t), np.uint8)
+    alpha[m, 4:12, 4:12] = 255
+    c = (0.0, 0.5, 0.0)
+    pack = make_pack(tmp_path / "one_view.lodpack", [box_mesh()], imposter=imposter_entry(c, 0.9, alpha))
+    w = view_directions([elevation_deg], [22.5])[0]  # toward the camera, object space (+Y up)
+    sc = Scene(up="+Y", arrangement="native")
+    sc.add_group(pack, np.zeros((1, 3)))
+    sc.set_levels([np.array([1], np.int16)])
+    origin = np.asarray(c) + 10.0 * w
+    hits = sc.trace(origin[None], -w[None], attributes=False)
+    assert bool(hits.instance[0] >= 0) == hit

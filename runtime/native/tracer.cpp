@@ -162,6 +162,7 @@ struct Imposter {
   float plane_reach = 0.0f;             // how far a plane stands in front of / behind its texel's depth
   std::vector<int> opposite;            // (V,) the view facing view k from the other side (same elevation)
   float top_sin = 1.0f;                 // sin of the highest view elevation
+  float far_side_sin = 1.0f;            // sin of halfway from it to straight down: rays steeper try the opposite view
   bool relief = false;                  // depth given: the parallax-corrected (relief) intersection
 };
 
@@ -519,7 +520,7 @@ inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, 
 // The relief imposter (docs/imposters.md, "Relief"): the ray against the view nearest to it, and where
 // that view has nothing, against the second nearest's opaque interior texels (an opaque texel whose 4
 // neighbours are opaque too: the inside of a solid surface, never a strut or a leaf's edge), and for a
-// ray steeper than the highest views, the opposite view's too.  A solid
+// ray steeper than halfway from the highest views to straight down, the opposite view's too.  A solid
 // object seen between two views shows surfaces that one view saw at a grazing angle or not at all (a
 // roof from 25 degrees up, a truck's far side from above); the second view fills them, while thin
 // parts, whose coverage only the nearest view gets right, are taken from it alone.
@@ -538,7 +539,7 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   float c1, c2;
   two_nearest_views(im, -dx * il, -dy * il, -dz * il, &k1, &c1, &k2, &c2);
   CardHit h1, h2;
-  const bool steep = -dy * il > im.top_sin;
+  const bool far_side = -dy * il > im.far_side_sin;
   int set = 0;
   if (im.n_sets > 1) {  // the slab set of the knot nearest the ray's elevation (sine of -d's)
     const float s = -dy * il;
@@ -558,10 +559,12 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true, set);
   if (b2) { *out = h2; return true; }
   if (b1) { *out = h1; return true; }
-  // Seen from above the highest views, the far side of the object (what the nearest views saw least
-  // of) is the opposite view's: its opaque interior too.
+  // Seen from high above the highest views (steeper than halfway from them to straight down), the far
+  // side of the object (what the nearest views saw least of) is the opposite view's: its opaque
+  // interior too.  (From just above the highest views it only adds coverage: every steep row of
+  // benchmarks/bench_accuracy.py covered 0.2-2.6 points more with it from 45 degrees on.)
   const int k3 = im.opposite[k1];
-  if (steep && k3 != k1 && k3 != k2 &&
+  if (far_side && k3 != k1 && k3 != k2 &&
       relief_view(im, k3, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h2, true, set)) {
     *out = h2;
     return true;
@@ -1340,6 +1343,10 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
       const float c = -v[0] * w[0] + v[1] * w[1] - v[2] * w[2];
       if (c > best) { best = c; im.opposite[k] = m; }
     }
+  }
+  {
+    const double top = std::asin(std::min(1.0, std::max(-1.0, static_cast<double>(im.top_sin))));
+    im.far_side_sin = static_cast<float>(std::sin(0.5 * (top + 1.5707963267948966)));
   }
   im.zmin.assign(n_views, std::numeric_limits<float>::infinity());
   im.zmax.assign(n_views, -std::numeric_limits<float>::infinity());
