@@ -386,7 +386,7 @@ def _fused_decoder():
 
 def _decode_fused(fused, name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.ndarray:
     """:func:`decode` of a quantized vertex stream in compiled code: the same checks, messages and
-    floats as the numpy path (``tests/test_codec.py`` compares them)."""
+    floats as the numpy path (``tests/test_pack_meshopt.py`` compares them)."""
     fn, decoder = fused
     m = blob["meshopt"]
     quant, count, k = m["quantized"], m["count"], blob["shape"][1]
