@@ -310,14 +310,11 @@ def _check_quantized(where: str, q: Any, shape, dtype: str, stride: int, fail: F
     if not isinstance(offset, list) or len(offset) != k:
         raise fail(f"{where} quantized offset must list {k} numbers")
     top = float(2 ** (8 * _ITEMSIZE[code]) - 1)
-    frexp, isfinite = math.frexp, math.isfinite
     for st, o in zip(step, offset):
-        # (floats, what the writer writes, checked inline; anything else through the general tests)
-        if not (type(st) is float and _STEP_MIN <= st <= _STEP_MAX and frexp(st)[0] == 0.5) and (
-                not _is_power_of_two(st) or not _STEP_MIN <= st <= _STEP_MAX):
+        if not _is_power_of_two(st) or not _STEP_MIN <= st <= _STEP_MAX:
             raise fail(f"{where} quantized steps must be powers of two a float32 holds (2^-149 to 2^127), "
                        f"not {step}")
-        if not (type(o) is float and isfinite(o)) and not _finite(o):
+        if not _finite(o):
             raise fail(f"{where} quantized offsets must be finite numbers")
         if abs(o) + st * top > FLOAT32_MAX:
             raise fail(f"{where} quantized values would exceed float32 (offset {offset}, step {step})")
@@ -336,12 +333,12 @@ def decode(name: str, blob: Mapping[str, Any], stream: bytes, fail: Fail) -> np.
         raise fail(f"blob {name!r}: meshopt {m['stream']} stream version {head & 0x0F} is newer than this "
                    f"reader ({max(versions)}); upgrade instlod")
     index = m["stream"] == "index"
-    c = _c_decoders()
     quant = m.get("quantized")
     if quant is not None:
         fused = _fused_decoder()
         if fused is not None:  # decode, padding check and dequantize in one compiled call
             return _decode_fused(fused, name, blob, stream, fail)
+    c = _c_decoders()
     if c is not None:  # the library's decoders called directly: the binding's wrappers cost ~50 us a call
         out = np.empty(count if index else count * stride, np.uint32 if index else np.uint8)
         src = np.frombuffer(stream, np.uint8)

@@ -60,7 +60,9 @@ _ENCODINGS = ("raw", "zlib", "meshopt")
 
 def _finite(x: Any) -> bool:
     """A JSON number (not a bool) that is finite as a float (huge integers are not)."""
-    if type(x) not in (int, float):
+    if type(x) is float:  # (most numbers of a manifest)
+        return math.isfinite(x)
+    if type(x) is not int:
         return False
     try:
         return math.isfinite(float(x))
