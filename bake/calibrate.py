@@ -21,6 +21,13 @@ solid's silhouette grown by coarse texels, LOD0's horizontal members vanishing e
 degrees) takes the range's end where that halves it or brings it closer by more than
 :data:`TOLERANCE` (:func:`take_range_end`), else keeps 1.  Equal scales at every knot are recorded as one number, scale 1 everywhere as nothing.
 
+Where the slabs leave a knot more than :data:`ALPHA_TOLERANCE` off, a second bisection (the same rules, over
+:data:`ALPHA_RANGE`, the slabs kept, but never the range's end: only where some scale in the range
+crosses LOD0's coverage) fits that knot's *alpha scale* (format 1.6, ``alpha_scale``): what
+the nearest view's partly covered texels' alpha is multiplied by for a ray of that elevation (a coarse
+texel lends a ray the alpha of its whole footprint, which no slab depth takes back: the tower's
+40-texel scene-aware atlas at exactly 0 degrees).  Each round measures only the knots still open.
+
 Needs the compiled tracer (``instlod.runtime.native``): without it nothing is fitted (the pack holds
 no ``slab_scale``; the stage says so).
 """
@@ -46,6 +53,19 @@ SAMPLES = 4
 #: (about a knot's own noise: ~3,000 of its rays hit LOD0 for the lattice tower, ~2 %), the one the
 #: bisection stops within, and its steps.
 SLAB_RANGE = (1.0 / 16.0, 16.0)
+#: The alpha scales the second bisection may reach (for knots the slabs leave off by more than
+#: :data:`ALPHA_TOLERANCE`; within the reader's ``ALPHA_SCALE_RANGE``).  A knot that no scale in it brings
+#: to LOD0's coverage keeps 1 (no range's end): what is off there is not partly covered texels'
+#: share (a solid's silhouette grown by coarse texels: the box 64-texel atlas +3.3 % at 0 degrees
+#: needed x0.25 on its edge texels to come to +0.9 %, which doubled its per-pixel coverage error).
+ALPHA_RANGE = (0.5, 2.0)
+#: How far off the slabs may leave a knot before its alpha is scaled: the bias target of issue 11
+#: (3 %), not a knot's noise.  The alpha scale is the blunter tool: unlike the slabs it moves the
+#: coverage on the views' own directions too, and at exactly 0 degrees it answers LOD0's edge-on dip
+#: (the tower's horizontal members vanish there), which cameras a degree above do not see: the
+#: default tower pack's 0-degree knot, +2.2 % after the slabs, scaled by 0.98 took the tower from 25 m
+#: up (rays at 0.3-3 degrees) from -2.6 to -3.3 % (``bench_accuracy.py --layouts 3``).
+ALPHA_TOLERANCE = 0.03
 TOLERANCE = 0.01
 STOP = 0.005
 STEPS = 8
@@ -55,9 +75,11 @@ STEPS = 8
 class SlabFit:
     """The fit: ``slab_scale`` (what the pack records: a number, or {"elevations_deg", "scale"} where
     the knots differ), per knot of :data:`ELEVATIONS_DEG` the scale (``scales``) and the imposter's
-    coverage against LOD0's (relative difference) at scale 1 (``before``) and at the fitted scale
-    (``after``); ``bias_before`` / ``bias_after`` the same summed over every knot's rays;
-    ``evaluations``: rounds of measurement (scale 1 included)."""
+    coverage against LOD0's (relative difference) at scale 1 (``before``), at the fitted slab scales
+    (``after_slabs``) and with the fitted alpha scales too (``after``); ``alpha_scale`` what the pack
+    records of the alpha scales (None: 1 at every knot, no key), ``alphas`` per knot; ``bias_before`` /
+    ``bias_after`` the differences summed over every knot's rays; ``evaluations``: rounds of
+    measurement (scale 1 included)."""
 
     slab_scale: float | dict
     scales: tuple
@@ -66,10 +88,15 @@ class SlabFit:
     bias_before: float
     bias_after: float
     evaluations: int
+    alpha_scale: float | dict | None = None
+    alphas: tuple = ()
+    after_slabs: tuple = ()
 
     def to_json(self) -> dict:
         return {"slab_scale": self.slab_scale, "elevations_deg": list(ELEVATIONS_DEG), "scales": list(self.scales),
-                "before": [round(b, 5) for b in self.before], "after": [round(b, 5) for b in self.after],
+                "alpha_scale": self.alpha_scale, "alphas": list(self.alphas),
+                "before": [round(b, 5) for b in self.before],
+                "after_slabs": [round(b, 5) for b in self.after_slabs], "after": [round(b, 5) for b in self.after],
                 "bias_before": round(self.bias_before, 5), "bias_after": round(self.bias_after, 5),
                 "evaluations": self.evaluations}
 
@@ -97,10 +124,14 @@ def _cameras(imp, dirs: np.ndarray, rays: int):
     return cams
 
 
-def covered_groups(pack, level: int, groups, *, table=None, threads: int = 2, seed: int = 0) -> list[int]:
+def covered_groups(pack, level: int, groups, *, table=None, threads: int = 2, seed: int = 0,
+                   alphas=None, ordinals=None) -> list[int]:
     """Per group of cameras, the rays (:data:`SAMPLES` stratified samples a pixel, alpha draws from
     ``seed``) that hit one instance of ``pack`` at ``level`` (the imposter: ``len(pack.levels)``) whose
-    imposter has the slab table ``table`` ((elevations_deg, scales); default scale 1)."""
+    imposter has the slab table ``table`` ((elevations_deg, scales); default scale 1) and per knot of it
+    the alpha scales ``alphas`` (default 1).  The draws of a group's cameras are those of its place in
+    the whole list the caller measures (``ordinals``, a number per group; default: their order here),
+    so that a few groups measured alone see the same rays as in the whole."""
     from instlod.runtime.imposter import UNIFORM_SLABS  # noqa: PLC0415
     from instlod.runtime.sampling import Stratified  # noqa: PLC0415
     from instlod.runtime.scene import Scene  # noqa: PLC0415
@@ -108,18 +139,19 @@ def covered_groups(pack, level: int, groups, *, table=None, threads: int = 2, se
 
     if pack.imposter is not None:  # read by the tracer when the imposter is attached
         pack.imposter.slab_table = table if table is not None else UNIFORM_SLABS
+        pack.imposter.alpha_scales = alphas
     sc = Scene(up="+Y", arrangement="native", threads=threads)
     sc.add_group(pack, np.zeros((1, 3)))
     sc.set_levels([np.array([level])])
     arr = sc.arrangement_snapshot()
-    out, i = [], 0
-    for cams in groups:
+    out = []
+    for g, cams in enumerate(groups):
         n = 0
-        for cam in cams:
+        for j, cam in enumerate(cams):
+            i = (g if ordinals is None else ordinals[g]) * len(cams) + j
             hits = trace_camera(arr, cam, offsets=Stratified(SAMPLES, seed + i),
                                 seeds=np.arange(SAMPLES) + 7919 * (seed + i), threads=threads, attributes=False)
             n += int(np.count_nonzero(hits.hits.instance >= 0))
-            i += 1
         out.append(n)
     return out
 
@@ -137,11 +169,67 @@ def take_range_end(before: float, at_end: float) -> bool:
     return abs(at_end) <= abs(before) / 2 or abs(at_end) < abs(before) - TOLERANCE
 
 
+def _bisect_knots(measure, before: list[float], value_range: tuple[float, float], *,
+                  range_end: bool = True, tolerance: float = TOLERANCE) -> tuple[list, list]:
+    """Per knot, (the value, its coverage difference) closest to LOD0's that ``measure(values, knots)``
+    (the differences at the knots listed, one round of measurement of those knots alone) finds in ``value_range`` (coverage grows with the
+    value), starting from ``before`` (the differences at value 1): a knot within ``tolerance``
+    keeps 1; one whose difference keeps its sign at the range's end takes the end where
+    :func:`take_range_end` says so (and ``range_end``), else keeps 1; the others are bisected in log scale, all together,
+    until within :data:`STOP` or :data:`STEPS` rounds."""
+    K = len(before)
+    best = {q: (1.0, before[q]) for q in range(K)}  # knot -> (value, its difference), the closest seen
+    lo, hi, ends, active = [1.0] * K, [1.0] * K, [1.0] * K, []
+    for q in range(K):
+        if abs(before[q]) > tolerance:
+            lo[q], hi[q] = (value_range[0], 1.0) if before[q] > 0 else (1.0, value_range[1])
+            ends[q] = lo[q] if before[q] > 0 else hi[q]
+            active.append(q)
+    if active:
+        b_end = measure([ends[q] if q in active else 1.0 for q in range(K)], active)
+        still = []
+        for q in active:
+            if (b_end[q] > 0) == (before[q] > 0):  # the range's end still errs the same way: the end where
+                # it is much or measurably closer
+                if range_end and take_range_end(before[q], b_end[q]):
+                    best[q] = (ends[q], b_end[q])
+            else:
+                if abs(b_end[q]) < abs(best[q][1]):
+                    best[q] = (ends[q], b_end[q])
+                still.append(q)
+        for _ in range(STEPS):
+            if not still:
+                break
+            mids = [math.sqrt(lo[q] * hi[q]) if q in still else best[q][0] for q in range(K)]
+            b = measure(mids, still)
+            nxt = []
+            for q in still:
+                if abs(b[q]) < abs(best[q][1]):
+                    best[q] = (mids[q], b[q])
+                if abs(b[q]) <= STOP:
+                    continue
+                if b[q] > 0:
+                    hi[q] = mids[q]
+                else:
+                    lo[q] = mids[q]
+                nxt.append(q)
+            still = nxt
+    return [float(best[q][0]) for q in range(K)], [float(best[q][1]) for q in range(K)]
+
+
+def _record(knots: tuple, values) -> float | dict:
+    """What the pack records of per-knot values: one number where they are equal, else a table."""
+    values = list(values)
+    return values[0] if len(set(values)) == 1 else {"elevations_deg": list(knots), "scale": values}
+
+
 def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS, seed: int = 0) -> SlabFit | None:
-    """The slab table of the pack at ``pack_path`` (see the module docstring): per knot of
-    :data:`ELEVATIONS_DEG`, the scale at which the imposter covers what LOD0 covers from that
-    elevation, all knots bisected together; None where there is nothing to fit (no imposter, no LOD0
-    arrays, no compiled tracer, LOD0 covering nothing from some knot)."""
+    """The slab table and the alpha scales of the pack at ``pack_path`` (see the module docstring): per
+    knot of :data:`ELEVATIONS_DEG`, the slab scale at which the imposter covers what LOD0 covers from
+    that elevation, and where the slabs alone cannot bring it within :data:`ALPHA_TOLERANCE`, the alpha
+    scale (over :data:`ALPHA_RANGE`) that does, the slabs kept; all knots bisected together; None
+    where there is nothing to fit (no imposter, no LOD0 arrays, no compiled tracer, LOD0 covering
+    nothing from some knot)."""
     from instlod.runtime import native  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
@@ -158,59 +246,26 @@ def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS,
         return None
     imp_level = len(pack.levels)
     rounds = [0]
-
-    def biases(scales) -> list[float]:
-        rounds[0] += 1
-        got = covered_groups(pack, imp_level, groups, table=(knots, tuple(scales)), threads=threads, seed=seed)
-        return [g / m - 1.0 for g, m in zip(got, mesh)]
-
     K = len(knots)
-    scale = [1.0] * K
-    b1 = biases(scale)
-    best = {q: (1.0, b1[q]) for q in range(K)}  # knot -> (scale, its difference), the closest seen
-    lo, hi, active = [0.0] * K, [0.0] * K, []
-    ends = [1.0] * K
-    for q in range(K):
-        if abs(b1[q]) > TOLERANCE:
-            lo[q], hi[q] = (SLAB_RANGE[0], 1.0) if b1[q] > 0 else (1.0, SLAB_RANGE[1])
-            ends[q] = lo[q] if b1[q] > 0 else hi[q]
-            active.append(q)
-    if active:
-        b_end = biases([ends[q] if q in active else 1.0 for q in range(K)])
-        still = []
-        for q in active:
-            if (b_end[q] > 0) == (b1[q] > 0):  # the range's end still errs the same way: the slabs are not
-                # all that is off; the end where it is much or measurably closer
-                if take_range_end(b1[q], b_end[q]):
-                    best[q] = (ends[q], b_end[q])
-            else:
-                if abs(b_end[q]) < abs(best[q][1]):
-                    best[q] = (ends[q], b_end[q])
-                still.append(q)
-        for _ in range(STEPS):
-            if not still:
-                break
-            mids = [math.sqrt(lo[q] * hi[q]) if q in still else best[q][0] for q in range(K)]
-            b = biases(mids)
-            nxt = []
-            for q in still:
-                if abs(b[q]) < abs(best[q][1]):
-                    best[q] = (mids[q], b[q])
-                if abs(b[q]) <= STOP:
-                    continue
-                if b[q] > 0:
-                    hi[q] = mids[q]
-                else:
-                    lo[q] = mids[q]
-                nxt.append(q)
-            still = nxt
-    scales = tuple(float(best[q][0]) for q in range(K))
-    after = biases(scales) if any(s != 1.0 for s in scales) else list(b1)
+
+    def biases(scales, at, alphas=None) -> dict:
+        """{knot: coverage difference} at the knots ``at`` (each knot's rays see only its own value)."""
+        rounds[0] += 1
+        at = sorted(at)
+        got = covered_groups(pack, imp_level, [groups[q] for q in at], table=(knots, tuple(scales)),
+                             threads=threads, seed=seed, alphas=None if alphas is None else tuple(alphas),
+                             ordinals=at)
+        return {q: g / mesh[q] - 1.0 for q, g in zip(at, got)}
+
+    b1 = [biases([1.0] * K, range(K))[q] for q in range(K)]
+    scales, b_slab = _bisect_knots(biases, b1, SLAB_RANGE)
+    alphas, after = _bisect_knots(lambda a, at: biases(scales, at, a), b_slab, ALPHA_RANGE, range_end=False,
+                                  tolerance=ALPHA_TOLERANCE)
     total = float(sum(mesh))
 
     def summed(b):
         return sum((1.0 + x) * m for x, m in zip(b, mesh)) / total - 1.0
 
-    record = scales[0] if len(set(scales)) == 1 else {"elevations_deg": list(knots), "scale": list(scales)}
-    return SlabFit(record, scales, tuple(b1), tuple(after), summed(b1), summed(after), rounds[0])
-
+    return SlabFit(_record(knots, scales), tuple(scales), tuple(b1), tuple(after), summed(b1), summed(after),
+                   rounds[0], None if all(a == 1.0 for a in alphas) else _record(knots, alphas), tuple(alphas),
+                   tuple(b_slab))

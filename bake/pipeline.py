@@ -606,6 +606,8 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
                                                 quantization=quantization)
         if calibration is not None and calibration.slab_scale != 1.0:  # 1: no key, the pack as before 1.5
             imposter[0]["slab_scale"] = calibration.slab_scale
+        if calibration is not None and calibration.alpha_scale is not None:  # none: no key, as before 1.6
+            imposter[0]["alpha_scale"] = calibration.alpha_scale
         seconds["calibrate"] = time.perf_counter() - t
         say("calibrate", seconds["calibrate"], note)
 
@@ -649,7 +651,10 @@ def _calibrate_imposter(*, imposter, **pack) -> tuple:
         fit = fit_slab_scale(path)
     if fit is None:
         return None, "imposter not calibrated: LOD0 covers nothing from the fit's directions"
-    scales = "/".join(f"{s:.3g}" for s in fit.scales)
-    where = f" at {ELEVATIONS_DEG[0]:g}..{ELEVATIONS_DEG[-1]:g} deg" if len(set(fit.scales)) > 1 else ""
-    return fit, (f"imposter slabs x{scales if where else f'{fit.scales[0]:.3g}'}{where}: coverage between views "
+    def knots(values) -> str:
+        where = f" at {ELEVATIONS_DEG[0]:g}..{ELEVATIONS_DEG[-1]:g} deg" if len(set(values)) > 1 else ""
+        return ("/".join(f"{v:.3g}" for v in values) if where else f"{values[0]:.3g}") + where
+
+    alpha = "" if fit.alpha_scale is None else f", partly covered texels' alpha x{knots(fit.alphas)}"
+    return fit, (f"imposter slabs x{knots(fit.scales)}{alpha}: coverage between views "
                  f"{fit.bias_before:+.1%} -> {fit.bias_after:+.1%} of LOD0's ({fit.evaluations} measurements)")

@@ -15,7 +15,8 @@ Scenes (``assets/make_plan_scenes.py``, written into ``out/bench-plan/``): **far
    pack's own frames with seeds 2-9 against them (16 pairs); the scene-aware pack's frames with the
    same seeds 2-9 are compared the same way (``coverage_error``, ``coverage_bias``, 4 x 4 blocks).
    Target: the scene-aware mean within the floor's mean plus two standard errors of it.  Both are also
-   compared with the LOD0-everywhere frame (``mode: full`` on the default pack, seed 1), for scale.
+   compared with the LOD0-everywhere frame (``mode: full`` on the default pack, seed 1), for scale:
+   coverage error and bias against it.
 4. **Memory** of a far-only frame (each pack in a fresh process: load the scene, render once at 1 spp):
    peak resident size above the size after imports (the compiled tracer and Embree loaded; the frame's
    ray and output buffers are most of it), ``pack_bytes`` read, and which level arrays were read
@@ -185,7 +186,9 @@ def frames(scenes: dict, samples: int = 16, other: str = "far_aware") -> dict:
            "floor_coverage_bias": [coverage_bias(c, r) for c in full for r in refs],
            "aware_coverage_bias": [coverage_bias(c, r) for c in aware for r in refs],
            "default_vs_lod0_coverage_error": [coverage_error(c, lod0) for c in full],
-           "aware_vs_lod0_coverage_error": [coverage_error(c, lod0) for c in aware]}
+           "aware_vs_lod0_coverage_error": [coverage_error(c, lod0) for c in aware],
+           "default_vs_lod0_coverage_bias": [coverage_bias(c, lod0) for c in full],
+           "aware_vs_lod0_coverage_bias": [coverage_bias(c, lod0) for c in aware]}
     out["floor_mean"], out["aware_mean"] = float(np.mean(fe)), float(np.mean(ae))
     out["floor_stderr"] = float(np.std(fe, ddof=1) / np.sqrt(len(fe)))
     out["within_floor"] = out["aware_mean"] <= out["floor_mean"] + 2.0 * out["floor_stderr"]
@@ -274,12 +277,14 @@ def main(argv=None) -> int:
         return f"{np.mean(xs):{sign}.4f} (min {np.min(xs):{sign}.4f}, max {np.max(xs):{sign}.4f})"
 
     print("| frame, 16 spp, far scene: vs the default pack's seeds 1 and 11 | coverage_error, 16 pairs | "
-          "coverage_bias | coverage_error vs LOD0 |")
-    print("|---|---|---|---|")
+          "coverage_bias | coverage_error vs LOD0 | coverage_bias vs LOD0 |")
+    print("|---|---|---|---|---|")
     print(f"| default pack, seeds 2-9 (the noise floor) | {stat(fr['floor_coverage_error'])} | "
-          f"{stat(fr['floor_coverage_bias'], '+')} | {stat(fr['default_vs_lod0_coverage_error'])} |")
+          f"{stat(fr['floor_coverage_bias'], '+')} | {stat(fr['default_vs_lod0_coverage_error'])} | "
+          f"{stat(fr['default_vs_lod0_coverage_bias'], '+')} |")
     print(f"| scene-aware pack, seeds 2-9 | {stat(fr['aware_coverage_error'])} | "
-          f"{stat(fr['aware_coverage_bias'], '+')} | {stat(fr['aware_vs_lod0_coverage_error'])} |")
+          f"{stat(fr['aware_coverage_bias'], '+')} | {stat(fr['aware_vs_lod0_coverage_error'])} | "
+          f"{stat(fr['aware_vs_lod0_coverage_bias'], '+')} |")
     print(f"\nscene-aware mean {fr['aware_mean']:.4f} vs floor {fr['floor_mean']:.4f} + 2 x {fr['floor_stderr']:.4f}: "
           f"{'within' if fr['within_floor'] else 'NOT within'} the noise floor "
           f"({fr['covered_px_reference']:.0f} px covered in the reference)\n")

@@ -46,10 +46,11 @@ def command(pack: str, limits, as_json: bool):
     else:
         brief = {k: imp[k] for k in ("tile", "elevations_deg", "azimuths_deg") if k in imp}
         brief["half_extent"] = f"{imp['half_extent']:.4g}"
-        if "slab_scale" in imp:  # format 1.5: the bake's calibration (docs/imposters.md, "Slabs")
-            sl = imp["slab_scale"]
-            brief["slab_scale"] = (f"{sl:.3g}" if not isinstance(sl, dict) else
-                                   " ".join(f"{s:.3g}@{e:g}deg" for e, s in zip(sl["elevations_deg"], sl["scale"])))
+        for key in ("slab_scale", "alpha_scale"):  # formats 1.5, 1.6: the bake's calibration (docs/imposters.md)
+            if key in imp:
+                sl = imp[key]
+                brief[key] = (f"{sl:.3g}" if not isinstance(sl, dict) else
+                              " ".join(f"{s:.3g}@{e:g}deg" for e, s in zip(sl["elevations_deg"], sl["scale"])))
         click.echo(f"imposter: {len(imp.get('alpha_bounds', [])) or 16} views, "
                    + ", ".join(f"{k} {v}" for k, v in brief.items()))
     if partial is not None:

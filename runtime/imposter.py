@@ -21,7 +21,8 @@ from typing import Any, Mapping
 import numpy as np
 
 from instlod.runtime.errors import PackFormatError
-from instlod.runtime.pack_format import MAX_SLAB_KNOTS, SLAB_SCALE_RANGE, SLAB_VERSION
+from instlod.runtime.pack_format import (ALPHA_SCALE_RANGE, ALPHA_VERSION, MAX_SLAB_KNOTS, SLAB_SCALE_RANGE,
+                                         SLAB_VERSION)
 
 #: The slab table of an imposter without a calibration, (elevations_deg, scales): scale 1 everywhere.
 UNIFORM_SLABS = ((0.0,), (1.0,))
@@ -192,12 +193,17 @@ class Imposter:
             table = ((0.0,), (float(slab),))
         else:
             raise self._fail(f"slab_scale must be a number in [{lo:g}, {hi:g}] or a table, not {_short(slab)}")
+        table, alphas = self._alpha_table(e, table)
         self.version = version
         #: How deep the relief's slabs of partly covered texels are, against a texel times its alpha
         #: (and how far they join), by the elevation of the ray (``docs/imposters.md``, "Slabs"):
         #: (elevations_deg (K,) increasing, scales (K,)); fitted at bake so that the imposter covers what
         #: LOD0 covers from directions between its views; :data:`UNIFORM_SLABS` where not recorded.
         self.slab_table = table
+        #: Format 1.6: per knot of :attr:`slab_table`, what the nearest view's partly covered texels'
+        #: alpha is multiplied by for a ray of that elevation (fitted at bake where the slabs alone
+        #: cannot bring the coverage to LOD0's); None: 1 everywhere (no ``alpha_scale`` in the file).
+        self.alpha_scales = alphas
         self.tile = tile
         #: The tile the views were rendered at (a scene-aware atlas is area-resampled from a larger
         #: render; else ``tile``).
@@ -226,6 +232,35 @@ class Imposter:
                                      f"{tuple(meta.get('shape', ()))} {found.name if found else meta.get('dtype')}")
         self._forward, self._right, self._up = view_basis(self.views)
 
+    def _alpha_table(self, e: Mapping, table: tuple) -> tuple[tuple, tuple | None]:
+        """(the slab table, the alpha scale per knot of it or None) from the entry's ``alpha_scale``
+        (format 1.6): a number (every knot), or a table {"elevations_deg", "scale"} whose knots are the
+        slab table's (a slab table of one number takes the alpha table's knots)."""
+        if "alpha_scale" not in e:
+            return table, None
+        if tuple(getattr(self._pack, "version", ALPHA_VERSION)) < ALPHA_VERSION:
+            raise self._fail(f"key 'alpha_scale' needs format {ALPHA_VERSION[0]}.{ALPHA_VERSION[1]}")
+        a, (lo, hi) = e["alpha_scale"], ALPHA_SCALE_RANGE
+        if isinstance(a, Mapping):
+            ke, ks = a.get("elevations_deg"), a.get("scale")
+            if not (isinstance(ke, list) and isinstance(ks, list) and len(ke) == len(ks) and _numbers(ke)
+                    and (tuple(float(x) for x in ke) == table[0]
+                         or (len(table[0]) == 1 and 1 <= len(ke) <= MAX_SLAB_KNOTS
+                             and all(-90.0 <= float(x) <= 90.0 for x in ke)
+                             and all(float(y) > float(x) for x, y in zip(ke, ke[1:]))))):
+                raise self._fail("alpha_scale table must list the slab_scale table's elevations_deg (or, beside a "
+                                 f"single slab_scale, 1 to {MAX_SLAB_KNOTS} increasing ones in [-90, 90]) and as many "
+                                 f"scales, not {_short(a)}")
+            if not (_numbers(ks) and all(lo <= float(x) <= hi for x in ks)):
+                raise self._fail(f"alpha_scale table scales must be numbers in [{lo:g}, {hi:g}], not {_short(ks)}")
+            knots = tuple(float(x) for x in ke)
+            if knots != table[0]:  # one slab scale: the same at each of the alpha table's knots
+                table = (knots, table[1] * len(knots))
+            return table, tuple(float(x) for x in ks)
+        if _numbers([a]) and lo <= float(a) <= hi:
+            return table, (float(a),) * len(table[0])
+        raise self._fail(f"alpha_scale must be a number in [{lo:g}, {hi:g}] or a table, not {_short(a)}")
+
     @property
     def slab_scale(self) -> float | None:
         """The one slab scale of a table of one knot (a number in the file), else None."""
@@ -234,6 +269,7 @@ class Imposter:
     @slab_scale.setter
     def slab_scale(self, value: float) -> None:
         self.slab_table = ((0.0,), (float(value),))
+        self.alpha_scales = None
 
     @property
     def n_views(self) -> int:

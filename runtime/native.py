@@ -40,7 +40,7 @@ RELIEF_JOIN_TEXELS = 2.0
 RELIEF_JOIN_OPAQUE_TEXELS = 8.0
 _F32_EPS = 2.0 ** -23
 #: The C ABI of runtime/native/tracer.cpp this module calls (``inl_abi_version``).
-ABI_VERSION = 3
+ABI_VERSION = 4
 #: Transform rows checked for finiteness at a time (a small temporary at any scene size).
 FINITE_BLOCK = 1 << 16
 
@@ -95,7 +95,7 @@ def _declare(lib) -> None:
         "inl_pack_new": (c.c_int, [P, c.c_int, c.c_int, c.POINTER(c.c_int), F, F, c.POINTER(c.c_int), c.c_int,
                                    c.POINTER(c.c_int), c.POINTER(c.c_int), c.POINTER(U8), F, F]),
         "inl_pack_imposter": (c.c_int, [P, c.c_int, c.c_int, c.c_int, F, F, F, F, c.c_float, U8, F, c.c_float,
-                                        c.c_float, c.c_int, F, F]),
+                                        c.c_float, c.c_int, F, F, F]),
         "inl_level_build": (c.c_int, [P, c.c_int, c.c_int, F, c.c_size_t, U32, c.c_size_t, F, U16]),
         "inl_level_release": (c.c_int, [P, c.c_int, c.c_int]),
         "inl_group_new": (c.c_int, [P, c.c_int, c.c_size_t, F, c.c_int64]),
@@ -364,6 +364,11 @@ class NativeScene:
         elev, scales = getattr(imp, "slab_table", UNIFORM_SLABS)
         knot_sin = _c(np.sin(np.radians(np.asarray(elev, dtype=np.float64))), np.float32)
         knot_scale = _c(scales, np.float32)
+        # Format 1.6: by the same knots, what partly covered texels' alpha is multiplied by (None: 1).
+        alphas = getattr(imp, "alpha_scales", None)
+        knot_alpha = None if alphas is None else _c(alphas, np.float32)
+        if knot_alpha is not None and knot_alpha.shape != knot_scale.shape:
+            raise ValueError(f"the alpha scales ({knot_alpha.size}) must be as many as the slab knots ({knot_scale.size})")
         st = self.lib.inl_pack_imposter(self.handle, pid, int(imp.tile), int(imp.n_views),
                                         _ptr(views, ctypes.c_float), _ptr(right, ctypes.c_float),
                                         _ptr(up, ctypes.c_float), _ptr(_c(imp.center, np.float32), ctypes.c_float),
@@ -371,7 +376,8 @@ class NativeScene:
                                         None if depth is None else _ptr(depth, ctypes.c_float),
                                         RELIEF_JOIN_TEXELS * scale, RELIEF_JOIN_OPAQUE_TEXELS * scale,
                                         int(knot_sin.size), _ptr(knot_sin, ctypes.c_float),
-                                        _ptr(knot_scale, ctypes.c_float))
+                                        _ptr(knot_scale, ctypes.c_float),
+                                        None if knot_alpha is None else _ptr(knot_alpha, ctypes.c_float))
         _check(self.lib, st, "cannot hand the imposter to the tracer")
 
     def build_level(self, pid: int, pack, level: int) -> None:

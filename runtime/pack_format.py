@@ -17,10 +17,11 @@ FORMAT_NAME = "instlod-pack"
 #: imposter atlas.  1.2: optional per-level ``coverage_loss`` and ``projected_area``.  1.3: adds the
 #: optional ``partial`` key: a pack baked for one scene, holding only the levels that scene's camera can
 #: select.  1.4: the ``meshopt`` blob encoding (:mod:`instlod.runtime.codec`).  1.5: the imposter's
-#: optional ``slab_scale`` (its relief slabs calibrated at bake, ``docs/imposters.md``).  Every 1.x
+#: optional ``slab_scale`` (its relief slabs calibrated at bake, ``docs/imposters.md``).  1.6: the
+#: imposter's optional ``alpha_scale`` (partly covered texels' alpha calibrated at bake).  Every 1.x
 #: file up to this one is read; the writer labels a file with the lowest version that describes it
 #: (:func:`lowest_version`; ``docs/pack-format.md``).
-FORMAT_VERSION = (1, 5)
+FORMAT_VERSION = (1, 6)
 #: The first version with per-level ``coverage_loss`` / ``projected_area`` keys.
 LEVEL_AREA_VERSION = (1, 2)
 #: The first version whose packs may be partial.
@@ -33,6 +34,10 @@ SLAB_VERSION = (1, 5)
 SLAB_SCALE_RANGE = (1.0 / 64.0, 64.0)
 #: The most knots a ``slab_scale`` table may have (the compiled tracer holds 64).
 MAX_SLAB_KNOTS = 16
+#: The first minor version whose imposter entry may hold ``alpha_scale``.
+ALPHA_VERSION = (1, 6)
+#: The range of ``alpha_scale`` a reader accepts (the bake's calibration stays inside it).
+ALPHA_SCALE_RANGE = (1.0 / 16.0, 16.0)
 #: The version of a pack that uses none of the above (the optional imposter atlas is 1.1's).
 BASE_VERSION = (1, 1)
 #: The per-level keys that make a pack 1.2.

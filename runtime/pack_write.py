@@ -15,7 +15,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from instlod.runtime.errors import OutputError
-from instlod.runtime.pack_format import (FORMAT_NAME, LEVEL_AREA_VERSION, PARTIAL_VERSION, MESHOPT_VERSION, SLAB_VERSION,
+from instlod.runtime.pack_format import (ALPHA_VERSION, FORMAT_NAME, LEVEL_AREA_VERSION, PARTIAL_VERSION, MESHOPT_VERSION, SLAB_VERSION,
                                          BASE_VERSION, LEVEL_AREA_KEYS, MAGIC, HEADER, ALIGN, _NAME_RE,
                                          _DTYPES)  # noqa: F401
 
@@ -113,11 +113,13 @@ def _encode(name: str, arr: np.ndarray, how: Any) -> tuple[str, bytes, dict | No
 
 
 def lowest_version(manifest: Mapping[str, Any], blobs: Mapping[str, Mapping[str, Any]]) -> tuple[tuple[int, int], str]:
-    """(the lowest format version that describes a pack, what needs it): 1.5 if the imposter entry
-    has a ``slab_scale``, else 1.4 if any blob is meshopt-encoded, else 1.3 if the manifest has a
+    """(the lowest format version that describes a pack, what needs it): 1.6 if the imposter entry
+    has an ``alpha_scale``, else 1.5 if it has a ``slab_scale``, else 1.4 if any blob is meshopt-encoded, else 1.3 if the manifest has a
     ``partial`` entry, else 1.2 if any level entry has a ``coverage_loss`` or ``projected_area`` key,
     else 1.1."""
     imp = manifest.get("imposter")
+    if isinstance(imp, Mapping) and "alpha_scale" in imp:
+        return ALPHA_VERSION, "imposter key 'alpha_scale'"
     if isinstance(imp, Mapping) and "slab_scale" in imp:
         return SLAB_VERSION, "imposter key 'slab_scale'"
     meshopt = sorted(name for name, b in blobs.items() if b.get("encoding") == "meshopt")

@@ -395,7 +395,8 @@ def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
                               depth=np.zeros((16, tile, tile), np.float32), tile=tile, rendered_tile=rendered,
                               n_views=16, center=np.zeros(3), half_extent=1.0, slab_table=table)
         native.NativeScene.attach_imposter(SimpleNamespace(lib=Lib(), handle=None), 0, imp)
-        join, join_opaque, n_knots, knot_sin, knot_scale = calls[-1][-5:]
+        join, join_opaque, n_knots, knot_sin, knot_scale, knot_alpha = calls[-1][-6:]
+        assert knot_alpha is None  # no alpha scales: the tracer takes 1 at every knot
         assert join == pytest.approx(native.RELIEF_JOIN_TEXELS * tile / rendered, rel=1e-12)
         assert join_opaque == pytest.approx(native.RELIEF_JOIN_OPAQUE_TEXELS * tile / rendered, rel=1e-12)
         # The slab table goes as it is: sines of the knots' elevations, and their scales.

@@ -76,16 +76,16 @@ def test_opening_reads_no_arrays_and_levels_load_on_first_use(tmp_path):
 def test_newer_major_version_is_refused(tmp_path):
     m, arrays = _manifest()
     write_pack(tmp_path / "v2.lodpack", m, arrays, version=(FORMAT_VERSION[0] + 1, 0))
-    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.5\); upgrade instlod"):
+    with pytest.raises(PackFormatError, match=r"v2.lodpack: pack format version 2.0 is newer than this reader \(1.6\); upgrade instlod"):
         load_pack(tmp_path / "v2.lodpack")
 
 
-@pytest.mark.parametrize("minor", [0, 1, 2, 3, 4, 5])
-def test_every_minor_version_up_to_1_5_is_read(tmp_path, minor):
+@pytest.mark.parametrize("minor", [0, 1, 2, 3, 4, 5, 6])
+def test_every_minor_version_up_to_1_6_is_read(tmp_path, minor):
     m, arrays = _manifest()
     write_pack(tmp_path / f"v1{minor}.lodpack", m, arrays, version=(1, minor))
     pack = load_pack(tmp_path / f"v1{minor}.lodpack")
-    assert pack.version == (1, minor) and FORMAT_VERSION == (1, 5)
+    assert pack.version == (1, minor) and FORMAT_VERSION == (1, 6)
     np.testing.assert_array_equal(pack.levels[0].positions, arrays["levels/0/positions"])
 
 

@@ -153,8 +153,9 @@ def test_a_scene_aware_bake_holds_what_the_plan_selects_and_records_for_what(sph
     assert doc["partial"]["levels_held"] == [] and doc["partial"]["scene"] == "scene.json"
     assert doc["partial"]["scene_sha256"] == read_scene_file(scene, open_packs=False).sha256
     p = load_pack(out)
-    # 1.3 (partial), or 1.5 where the bake calibrated the imposter's slabs
-    assert p.version == ((1, 5) if p.imposter.slab_scale != 1.0 else (1, 3))
+    # 1.3 (partial), 1.5 where the bake calibrated the imposter's slabs, 1.6 where its alpha too
+    assert p.version == ((1, 6) if p.imposter.alpha_scales is not None else
+                         (1, 5) if p.imposter.slab_table != ((0.0,), (1.0,)) else (1, 3))
     assert p.held_levels == [] and p.imposter.tile == 40
     assert [lv["index"] for lv in doc["levels"]] == [0, 1, 2]  # every level listed, with its measured error
     assert all(lv.error_max > 0 for lv in p.levels[1:])

@@ -141,6 +141,8 @@ struct Imposter {
   int n_sets = 1;
   std::vector<float> knot_sin;          // (K,) increasing sines of the knots' elevations
   std::vector<int> knot_set;            // (K,) the slab set of each knot
+  std::vector<float> knot_alpha;        // (K,) what each knot multiplies partly covered texels' alpha by (format 1.6)
+  bool alpha_scaled = false;            // some knot's alpha scale is not 1
   std::vector<float> thickness;         // (S,) the largest of ``thick`` per set (object units)
   std::vector<float> thick;             // (S, V, T, T) how far behind its depth each texel is solid
   std::vector<uint8_t> solid;           // (V, T, T) 255 where the texel and its 4 neighbours are opaque
@@ -375,7 +377,8 @@ constexpr int BLOCK = 1 << BLOCK_SHIFT;
 // the hit: silhouettes and depths right from directions the view was not baked at.  ``interior``:
 // only the view's opaque interior texels count.
 inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz, float dx, float dy, float dz,
-                        float tnear, float tfar, double draw, CardHit* out, bool interior, int set) {
+                        float tnear, float tfar, double draw, CardHit* out, bool interior, int set,
+                        float alpha_mul) {
   if (!(im.zmin[k] <= im.zmax[k])) return false;  // an empty view
   const float* v = &im.views[3 * k];               // toward the view's camera: f = -v
   const float* r = &im.right[3 * k];
@@ -486,7 +489,10 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
       if (zo >= D && zi <= D + thick[idx]) {  // the ray is inside this texel's slab
         float th = (D - Z0) / dZ;
         if (th < t_in) th = t_in;
-        if (draw < static_cast<double>(BYTE_ALPHA.v[ab])) {
+        // A partly covered texel's alpha times the knot's alpha scale (the bake's calibration; 1 where
+        // none): the probability the ray is covered there.  Opaque texels stay opaque.
+        const double a_eff = ab == 255 ? 1.0 : static_cast<double>(BYTE_ALPHA.v[ab] * alpha_mul);
+        if (draw < a_eff) {
           // (th = t_in = tnear: the ray starts inside the slab, as one clipped to the scene's box may.)
           if (!(th >= tnear && th < tfar)) return false;
           const float x = (c0 + dc * th) / halfT - 1.0f, y = 1.0f - (r0 + dr * th) / halfT;
@@ -541,7 +547,9 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   CardHit h1, h2;
   const bool far_side = -dy * il > im.far_side_sin;
   int set = 0;
-  if (im.n_sets > 1) {  // the slab set of the knot nearest the ray's elevation (sine of -d's)
+  float alpha_mul = 1.0f;
+  if (im.n_sets > 1 || im.alpha_scaled) {  // the knot nearest the ray's elevation (sine of -d's): its slab set
+    // and alpha scale
     const float s = -dy * il;
     const int K = static_cast<int>(im.knot_sin.size());
     int kn = 0;
@@ -554,9 +562,10 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
       kn = hash_uniform3(seed, static_cast<uint64_t>(instance), SLAB_KEY) < w ? a + 1 : a;
     }
     set = im.knot_set[kn];
+    alpha_mul = im.knot_alpha[kn];
   }
-  const bool b1 = relief_view(im, k1, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h1, false, set);
-  const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true, set);
+  const bool b1 = relief_view(im, k1, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h1, false, set, alpha_mul);
+  const bool b2 = k2 != k1 && relief_view(im, k2, ox, oy, oz, dx, dy, dz, tnear, b1 ? h1.t : tfar, draw, &h2, true, set, 1.0f);
   if (b2) { *out = h2; return true; }
   if (b1) { *out = h1; return true; }
   // Seen from high above the highest views (steeper than halfway from them to straight down), the far
@@ -565,7 +574,7 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   // benchmarks/bench_accuracy.py covered 0.2-2.6 points more with it from 45 degrees on.)
   const int k3 = im.opposite[k1];
   if (far_side && k3 != k1 && k3 != k2 &&
-      relief_view(im, k3, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h2, true, set)) {
+      relief_view(im, k3, ox, oy, oz, dx, dy, dz, tnear, tfar, draw, &h2, true, set, 1.0f)) {
     *out = h2;
     return true;
   }
@@ -1170,7 +1179,7 @@ RTCScene new_scene(Device* d) {
 
 INL_EXPORT const char* inl_last_error() { return t_error.c_str(); }
 
-INL_EXPORT int inl_abi_version() { return 3; }  // runtime/native.py ABI_VERSION
+INL_EXPORT int inl_abi_version() { return 4; }  // runtime/native.py ABI_VERSION
 
 // Open ``lib_path`` (a libembree4), create a device with ``config``, verify the ABI; nullptr on failure.
 INL_EXPORT void* inl_device_new(const char* lib_path, const char* config) {
@@ -1283,12 +1292,14 @@ INL_EXPORT int inl_pack_new(void* scene, int n_levels, int n_mats, const int* mo
 // (``join_opaque_texels`` between two opaque texels); without, the flat card (card_intersect).  The
 // slab table (the bake's calibration; one knot of scale 1 where none): ``n_knots`` knots, increasing
 // sines of elevation ``knot_sin`` and scales ``knot_scale``: at a knot of scale s a partly covered
-// texel's own slab is s times its width times its alpha, and its joins min(1, s)^(1/3) times as long.
+// texel's own slab is s times its width times its alpha, and its joins min(1, s)^(1/3) times as long;
+// ``knot_alpha`` (nullptr: 1 at every knot) what a ray of that knot multiplies the alpha of the nearest
+// view's partly covered texels by (format 1.6; the second and opposite views' opaque texels keep theirs).
 INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, const float* views,
                                  const float* right, const float* up, const float* center, float half_extent,
                                  const uint8_t* alpha, const float* depth, float join_texels,
                                  float join_opaque_texels, int n_knots, const float* knot_sin,
-                                 const float* knot_scale) {
+                                 const float* knot_scale, const float* knot_alpha) {
   Scene* s = static_cast<Scene*>(scene);
   if (pack < 0 || pack >= static_cast<int>(s->packs.size())) return fail("no such pack");
   if (tile <= 0 || n_views <= 0 || !(half_extent > 0.0f)) return fail("a degenerate imposter");
@@ -1297,6 +1308,8 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
     if (!(knot_scale[q] > 0.0f && knot_scale[q] < 1.0e4f)) return fail("a slab scale out of range");
     if (!(knot_sin[q] >= -1.0f && knot_sin[q] <= 1.0f) || (q > 0 && !(knot_sin[q] > knot_sin[q - 1])))
       return fail("slab knots must have increasing elevations");
+    if (knot_alpha != nullptr && !(knot_alpha[q] > 0.0f && knot_alpha[q] < 1.0e4f))
+      return fail("an alpha scale out of range");
   }
   std::vector<float> set_scale;  // the distinct scales of the table, one slab set each
   std::vector<int> knot_set(n_knots, 0);
@@ -1311,6 +1324,12 @@ INL_EXPORT int inl_pack_imposter(void* scene, int pack, int tile, int n_views, c
   Imposter& im = p->imp;
   im.knot_sin.assign(knot_sin, knot_sin + n_knots);
   im.knot_set = knot_set;
+  im.knot_alpha.assign(n_knots, 1.0f);
+  im.alpha_scaled = false;
+  if (knot_alpha != nullptr) {
+    im.knot_alpha.assign(knot_alpha, knot_alpha + n_knots);
+    for (int q = 0; q < n_knots; ++q) im.alpha_scaled = im.alpha_scaled || knot_alpha[q] != 1.0f;
+  }
   im.n_sets = static_cast<int>(set_scale.size());
   im.tile = tile;
   im.n_views = n_views;
