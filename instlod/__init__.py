@@ -13,4 +13,4 @@ The distribution has four parts, each a package of its own (``docs/architecture.
 This module holds the version only, so ``import instlod`` costs nothing.
 """
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
