@@ -177,7 +177,7 @@ MUTANTS = [
     # have exactly those shapes, so the same check on first use can no longer fail): the bug there.
     M("P13", "pack", PACK_CHECKS, 't["shape"][2] == 4\n                 and t["shape"][0] >= 1 and t["shape"][1] >= 1,',
       't["shape"][2] == 4,', "empty textures accepted (the bug fixed in this branch)"),
-    M("P14", "pack", PACK, "                if not np.isfinite(a).all():  # texture lookups index with them\n",
+    M("P14", "pack", PACK, "                if not r.finite_by_construction(name) and not np.isfinite(a).all():  # texture lookups index with them\n",
       "                if False:\n", "non-finite UVs accepted (the bug fixed in this branch)"),
     M("P15", "pack", PACK, 'if hashlib.sha256(data).hexdigest() != meta["sha256"]:', "if False:",
       "blob checksums not verified"),
@@ -436,6 +436,8 @@ MUTANTS = [
       "            out.append(lv)\n            continue\n", "partial packs not mapped: unheld levels drawn"),
     M("L14", "plan", "runtime/scene.py", "misses = sum(int(np.count_nonzero((g.selected >= 0) & (g.selected != g.level)))",
       "misses = sum(int(np.count_nonzero((g.selected > 0) & (g.selected != g.level)))", "LOD0 misses not counted"),
+    M("P44", "pack", PACK, "        return isinstance(m, Mapping) and m.get(\"quantized\") is not None",
+      "        return True", "every blob's finite check skipped"),
     # --- the imposter's slab calibration (bake/calibrate.py, its reader and tracer side) ----------
     M("SL1", "calibrate", "bake/calibrate.py",
       "lo[q], hi[q] = (value_range[0], 1.0) if before[q] > 0 else (1.0, value_range[1])",

@@ -124,6 +124,13 @@ class _BlobReader:
                 m = self.meta[n]
                 self._cache[n] = self._decode(n, view[m["offset"] - base:m["offset"] - base + m["nbytes"]])
 
+    def finite_by_construction(self, name: str) -> bool:
+        """Whether blob ``name`` decodes to finite numbers whatever its stream holds: a quantized meshopt
+        vertex stream (integers times a power-of-two step plus a finite offset, the entry checked so
+        that no value can exceed float32: ``codec._check_quantized``), which needs no finite check."""
+        m = self.meta[name].get("meshopt")
+        return isinstance(m, Mapping) and m.get("quantized") is not None
+
     def _meta(self, name: str) -> Mapping[str, Any]:
         meta = self.meta.get(name)
         if meta is None:
@@ -389,7 +396,7 @@ class Level:
         if idx.size and int(idx.max()) >= pos.shape[0]:
             raise _fail(path, f"level {self.index}: index {int(idx.max())} out of range for "
                               f"{pos.shape[0]} vertices")
-        if not np.isfinite(pos).all():
+        if not r.finite_by_construction(arrays["positions"]) and not np.isfinite(pos).all():
             raise _fail(path, f"level {self.index}: positions are not all finite")
         for key, width in (("normals", 3), ("uvs", 2)):
             name = arrays.get(key)
@@ -398,7 +405,7 @@ class Level:
                 if a.dtype != np.float32 or a.shape != (self.vertices, width):
                     raise _fail(path, f"level {self.index}: {key} must be ({self.vertices}, {width}) "
                                       f"float32, found {a.shape} {a.dtype}")
-                if not np.isfinite(a).all():  # texture lookups index with them
+                if not r.finite_by_construction(name) and not np.isfinite(a).all():  # texture lookups index with them
                     raise _fail(path, f"level {self.index}: {key} are not all finite")
         self._checked = True
 

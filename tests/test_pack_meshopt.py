@@ -324,3 +324,34 @@ def test_a_levels_arrays_are_read_from_the_file_in_one_read(tmp_path, monkeypatc
         np.testing.assert_array_equal(lv.indices, idx)
         assert len(opened) == 1
         monkeypatch.undo()
+
+
+@pytest.mark.parametrize("step, offset", [(2.0 ** 112, 2.0 ** 112 - 2.0 ** 104), (2.0 ** -149, -float(np.finfo(np.float32).max))])
+def test_a_quantized_stream_the_entry_checks_pass_decodes_finite_at_its_extremes(monkeypatch, step, offset):
+    """Why the reader skips the finite check of quantized arrays (``_BlobReader.finite_by_construction``):
+    an entry passes only if |offset| + step x the type's top <= float32's largest, so even the
+    extreme integers decode to finite numbers (here float32's largest itself, or its negative), with
+    either decoder."""
+    q = np.zeros((8, 4), np.uint16)
+    q[0, :3] = np.iinfo(np.uint16).max
+    stream, blob = _quantized_stream(q, 3, [step] * 3, [offset] * 3)
+    codec.check_entry("levels/0/positions", {**blob, "nbytes": len(stream)}, PackFormatError)
+    for got in _both_decoders(monkeypatch, "levels/0/positions", blob, stream):
+        assert np.isfinite(got).all() and np.abs(got).max() == np.finfo(np.float32).max
+    if step > 1:  # a step twice as large: refused
+        stream, blob = _quantized_stream(q, 3, [step * 2] * 3, [offset] * 3)
+        with pytest.raises(PackFormatError, match="would exceed float32"):
+            codec.check_entry("levels/0/positions", {**blob, "nbytes": len(stream)}, PackFormatError)
+
+
+def test_only_quantized_vertex_blobs_skip_the_finite_check(tmp_path):
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    idx = np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+    p = _pack(tmp_path / "q.lodpack", pos, idx, how="meshopt")
+    r = p._reader
+    kinds = {n: (b["encoding"], (b.get("meshopt") or {}).get("quantized") is not None) for n, b in r.meta.items()
+             if n.startswith("levels/")}
+    assert {n: r.finite_by_construction(n) for n in kinds} == {n: q for n, (_, q) in kinds.items()}
+    assert kinds == {"levels/0/indices": ("meshopt", False), "levels/0/positions": ("meshopt", True)}
+    raw = _pack(tmp_path / "r.lodpack", pos, idx, how=False)
+    assert not any(raw._reader.finite_by_construction(n) for n in raw._reader.meta if n.startswith("levels/"))
