@@ -513,14 +513,41 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
 // The two views nearest to direction w (unit): indices and cosines (k2 = k1 when there is one view).
 inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, int* k1, float* c1, int* k2,
                               float* c2) {
-  *k1 = *k2 = 0;
-  *c1 = *c2 = -2.0f;
-  for (int k = 0; k < im.n_views; ++k) {
-    const float c = im.views[3 * k] * wx + im.views[3 * k + 1] * wy + im.views[3 * k + 2] * wz;
-    if (c > *c1) { *k2 = *k1; *c2 = *c1; *k1 = k; *c1 = c; }
-    else if (c > *c2) { *k2 = k; *c2 = c; }
+  // As a loop over the views keeping the two largest dot products would (the first of equal ones
+  // wins; k2 = k1 for a single view), four views at a time (SSE): the largest, the first view that
+  // holds it, then the largest of the others (that view and the padding lanes, copies of view 0, set
+  // aside) and the first view that holds that.
+  const int groups = static_cast<int>(im.vx.size()) / 4;
+  const __m128 x = _mm_set1_ps(wx), y = _mm_set1_ps(wy), z = _mm_set1_ps(wz);
+  const float ninf = -std::numeric_limits<float>::infinity();
+  alignas(16) float dots[64];
+  __m128 best = _mm_set1_ps(ninf);
+  for (int gi = 0; gi < groups; ++gi) {
+    const __m128 d = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_loadu_ps(&im.vx[4 * gi]), x),
+                                           _mm_mul_ps(_mm_loadu_ps(&im.vy[4 * gi]), y)),
+                                _mm_mul_ps(_mm_loadu_ps(&im.vz[4 * gi]), z));
+    _mm_store_ps(&dots[4 * gi], d);
+    best = _mm_max_ps(best, d);
   }
-  if (*c2 < -1.5f) { *k2 = *k1; *c2 = *c1; }
+  for (int k = im.n_views; k < 4 * groups; ++k) dots[k] = ninf;  // the padding never counts
+  auto first_of_max = [&](__m128 m) {
+    m = _mm_max_ps(m, _mm_shuffle_ps(m, m, _MM_SHUFFLE(2, 3, 0, 1)));
+    m = _mm_max_ps(m, _mm_shuffle_ps(m, m, _MM_SHUFFLE(1, 0, 3, 2)));
+    for (int gi = 0; gi < groups; ++gi) {
+      const int bits = _mm_movemask_ps(_mm_cmpeq_ps(_mm_load_ps(&dots[4 * gi]), m));
+      if (bits) return 4 * gi + __builtin_ctz(static_cast<unsigned>(bits));
+    }
+    return -1;
+  };
+  *k1 = first_of_max(best);  // (view 0's padding copies equal it only where view 0 itself does)
+  if (*k1 < 0) *k1 = 0;
+  *c1 = dots[*k1];
+  dots[*k1] = ninf;
+  __m128 second = _mm_set1_ps(ninf);
+  for (int gi = 0; gi < groups; ++gi) second = _mm_max_ps(second, _mm_load_ps(&dots[4 * gi]));
+  const int k = im.n_views > 1 ? first_of_max(second) : -1;
+  if (k < 0) { *k2 = *k1; *c2 = *c1; }
+  else { *k2 = k; *c2 = dots[k]; }
 }
 
 // The relief imposter (docs/imposters.md, "Relief"): the ray against the view nearest to it, and where
