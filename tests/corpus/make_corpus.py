@@ -149,6 +149,17 @@ def _edit(fn: Callable[[dict], None]) -> Callable[[bytes], bytes]:
     return build
 
 
+def _labelled(fn: Callable[[dict], None], minor: int) -> Callable[[bytes], bytes]:
+    """A manifest edit, the pack labelled 1.``minor`` (header and manifest agreeing), re-checksummed."""
+    def build(base: bytes) -> bytes:
+        _, m, region = split(base)
+        m = copy.deepcopy(m)
+        fn(m)
+        m["version"] = f"1.{minor}"
+        return assemble(m, region, minor=minor)
+    return build
+
+
 def _blob(name: str, make: Callable[[np.ndarray], bytes], **fields) -> Callable[[bytes], bytes]:
     """Replace a blob's payload (re-checksummed); ``make`` gets the original array."""
     def build(base: bytes) -> bytes:
@@ -474,6 +485,17 @@ DEFECTS: dict[str, tuple[str, str, Callable[[bytes], bytes]]] = {
     "imposter_elevations_10_400": ("open", "imposter: needs 1-16 elevations and 1-64 azimuths (finite numbers)",
                                    _edit(_imposter(elevations_deg=[10 ** 400]))),
     "imposter_not_object": ("open", "manifest 'imposter' must be an object or null", _edit(_set("imposter", [1]))),
+    # the bake's calibration (formats 1.5, 1.6: docs/imposters.md, "Slabs", "Alpha scale")
+    "imposter_slab_scale_10_400": ("open", "imposter: slab_scale must be a number in [0.015625, 64] or a table",
+                                   _labelled(_imposter(slab_scale=10 ** 400), 5)),
+    "imposter_alpha_scale_2_70": ("open", "imposter: alpha_scale must be a number in [0.0625, 16] or a table",
+                                  _labelled(_imposter(alpha_scale=2 ** 70), 6)),
+    "imposter_alpha_scale_knots_differ": ("open", "imposter: alpha_scale table must list the slab_scale table's "
+                                          "elevations_deg", _labelled(_imposter(
+                                              slab_scale={"elevations_deg": [0.0, 10.0], "scale": [1.0, 2.0]},
+                                              alpha_scale={"elevations_deg": [0.0, 20.0], "scale": [1.0, 1.0]}), 6)),
+    "imposter_alpha_scale_in_1_5": ("open", "imposter: key 'alpha_scale' needs format 1.6",
+                                    _labelled(_imposter(alpha_scale=0.5), 5)),
 }
 
 
@@ -799,11 +821,18 @@ def mutate(base: bytes, rng, kind: str | None = None) -> tuple[str, bytes]:
         depth = np.full((4, 4), np.inf if rng.random() < 0.5 else 0.0, np.float32)
         region = put_blob(m, region, "imposter/depth", depth.astype("<f4").tobytes(), dtype="<f4", shape=[4, 4])
         for _ in range(rng.randint(0, 3)):
-            key = rng.choice(sorted(entry) + ["depth_reference"])
+            key = rng.choice(sorted(entry) + ["depth_reference", "slab_scale", "alpha_scale"])
             entry[key] = rng.choice([2 ** 70, 10 ** 400, -1, 0, 8193, [], [1e308], [[0, 0, 4, 4]] * 2, "x", None,
-                                     {"albedo": "textures/0"}, [10.0, 89.5], 1e-300]) \
+                                     {"albedo": "textures/0"}, [10.0, 89.5], 1e-300, 0.5, 3.0,
+                                     {"elevations_deg": [0.0, 10.0], "scale": [0.5, 2.0]},
+                                     {"elevations_deg": [10.0, 0.0], "scale": [1.0, 1.0]},
+                                     {"elevations_deg": [0.0], "scale": [2 ** 70]},
+                                     {"elevations_deg": [0.0, 10.0], "scale": [1.0]}]) \
                 if rng.random() < 0.8 else _hostile(rng, m)
         m["imposter"] = entry
+        if rng.random() < 0.5:  # labelled 1.6, so that the calibration keys are read, not refused
+            fields = (fields[0], fields[1], 6) + tuple(fields[3:])
+            m["version"] = "1.6"
         text = canonical(m)
         if rng.random() < 0.3:  # numbers JSON cannot write: 1e999 parses as inf
             text = text.replace(b'"half_extent":1.0', b'"half_extent":1e999', 1) if rng.random() < 0.5 else \
