@@ -78,8 +78,9 @@ class SlabFit:
     coverage against LOD0's (relative difference) at scale 1 (``before``), at the fitted slab scales
     (``after_slabs``) and with the fitted alpha scales too (``after``); ``alpha_scale`` what the pack
     records of the alpha scales (None: 1 at every knot, no key), ``alphas`` per knot; ``bias_before`` /
-    ``bias_after`` the differences summed over every knot's rays; ``evaluations``: rounds of
-    measurement (scale 1 included)."""
+    ``bias_after`` the differences summed over every fitted knot's rays; ``evaluations``: rounds of
+    measurement (scale 1 included); ``knots_fitted`` the elevations of the knots measured (all but
+    where a scene-aware bake's plan needs fewer; the others' differences read 0)."""
 
     slab_scale: float | dict
     scales: tuple
@@ -91,6 +92,7 @@ class SlabFit:
     alpha_scale: float | dict | None = None
     alphas: tuple = ()
     after_slabs: tuple = ()
+    knots_fitted: tuple = tuple(ELEVATIONS_DEG)
 
     def to_json(self) -> dict:
         return {"slab_scale": self.slab_scale, "elevations_deg": list(ELEVATIONS_DEG), "scales": list(self.scales),
@@ -98,7 +100,7 @@ class SlabFit:
                 "before": [round(b, 5) for b in self.before],
                 "after_slabs": [round(b, 5) for b in self.after_slabs], "after": [round(b, 5) for b in self.after],
                 "bias_before": round(self.bias_before, 5), "bias_after": round(self.bias_after, 5),
-                "evaluations": self.evaluations}
+                "evaluations": self.evaluations, "knots_fitted_deg": list(self.knots_fitted)}
 
 
 def directions(elevations_deg=ELEVATIONS_DEG, azimuths: int = AZIMUTHS) -> np.ndarray:
@@ -223,13 +225,30 @@ def _record(knots: tuple, values) -> float | dict:
     return values[0] if len(set(values)) == 1 else {"elevations_deg": list(knots), "scale": values}
 
 
-def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS, seed: int = 0) -> SlabFit | None:
+def knots_used(elevation_range_deg) -> list[int]:
+    """The knots of :data:`ELEVATIONS_DEG` that rays of elevations within ``elevation_range_deg``
+    ((lowest, highest) degrees; None: any) take (``docs/imposters.md``, "Slabs": a ray at or beyond an
+    end knot takes it, a ray between two knots one of them): from the last knot at or below the lowest
+    to the first at or above the highest."""
+    K = len(ELEVATIONS_DEG)
+    if elevation_range_deg is None:
+        return list(range(K))
+    lo, hi = (float(x) for x in elevation_range_deg)
+    first = max([q for q in range(K) if ELEVATIONS_DEG[q] <= lo], default=0)
+    last = min([q for q in range(K) if ELEVATIONS_DEG[q] >= hi], default=K - 1)
+    return list(range(first, max(first, last) + 1))
+
+
+def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS, seed: int = 0,
+                   elevation_range_deg=None) -> SlabFit | None:
     """The slab table and the alpha scales of the pack at ``pack_path`` (see the module docstring): per
     knot of :data:`ELEVATIONS_DEG`, the slab scale at which the imposter covers what LOD0 covers from
     that elevation, and where the slabs alone cannot bring it within :data:`ALPHA_TOLERANCE`, the alpha
     scale (over :data:`ALPHA_RANGE`) that does, the slabs kept; all knots bisected together; None
     where there is nothing to fit (no imposter, no LOD0 arrays, no compiled tracer, LOD0 covering
-    nothing from some knot)."""
+    nothing from some knot).  ``elevation_range_deg`` (a scene-aware bake's plan: the elevations from
+    which its scene's rays can meet the imposter): only the knots such rays use
+    (:func:`knots_used`) are measured and fitted; the others keep 1 (no ray of the scene takes them)."""
     from instlod.runtime import native  # noqa: PLC0415
     from instlod.runtime.pack import load_pack  # noqa: PLC0415
 
@@ -239,14 +258,16 @@ def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS,
     if pack.imposter is None or not pack.levels or not pack.levels[0].held:
         return None
     knots = tuple(float(e) for e in ELEVATIONS_DEG)
+    K = len(knots)
+    used = knots_used(elevation_range_deg)
     dirs = directions(knots)  # elevation-major: AZIMUTHS directions a knot
-    groups = [_cameras(pack.imposter, dirs[q * AZIMUTHS:(q + 1) * AZIMUTHS], rays) for q in range(len(knots))]
-    mesh = covered_groups(pack, 0, groups, threads=threads, seed=seed)
-    if min(mesh) == 0:
+    groups = {q: _cameras(pack.imposter, dirs[q * AZIMUTHS:(q + 1) * AZIMUTHS], rays) for q in used}
+    mesh = dict(zip(used, covered_groups(pack, 0, [groups[q] for q in used], threads=threads, seed=seed,
+                                         ordinals=used)))
+    if min(mesh.values()) == 0:
         return None
     imp_level = len(pack.levels)
     rounds = [0]
-    K = len(knots)
 
     def biases(scales, at, alphas=None) -> dict:
         """{knot: coverage difference} at the knots ``at`` (each knot's rays see only its own value)."""
@@ -257,15 +278,16 @@ def fit_slab_scale(pack_path: str | Path, *, threads: int = 2, rays: int = RAYS,
                              ordinals=at)
         return {q: g / mesh[q] - 1.0 for q, g in zip(at, got)}
 
-    b1 = [biases([1.0] * K, range(K))[q] for q in range(K)]
+    b1 = biases([1.0] * K, used)
+    b1 = [b1.get(q, 0.0) for q in range(K)]  # a knot no ray of the scene takes: as if it agreed (kept at 1)
     scales, b_slab = _bisect_knots(biases, b1, SLAB_RANGE)
     alphas, after = _bisect_knots(lambda a, at: biases(scales, at, a), b_slab, ALPHA_RANGE, range_end=False,
                                   tolerance=ALPHA_TOLERANCE)
-    total = float(sum(mesh))
+    total = float(sum(mesh.values()))
 
     def summed(b):
-        return sum((1.0 + x) * m for x, m in zip(b, mesh)) / total - 1.0
+        return sum((1.0 + b[q]) * m for q, m in mesh.items()) / total - 1.0
 
     return SlabFit(_record(knots, scales), tuple(scales), tuple(b1), tuple(after), summed(b1), summed(after),
                    rounds[0], None if all(a == 1.0 for a in alphas) else _record(knots, alphas), tuple(alphas),
-                   tuple(b_slab))
+                   tuple(b_slab), tuple(knots[q] for q in used))

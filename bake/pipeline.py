@@ -603,7 +603,9 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
         t = time.perf_counter()
         calibration, note = _calibrate_imposter(source=source, settings=settings, bounds=bounds, materials=materials,
                                                 levels=levels, hygiene=hygiene, imposter=imposter,
-                                                quantization=quantization)
+                                                quantization=quantization,
+                                                elevation_range_deg=None if pack_plan is None
+                                                else pack_plan.imposter_elevation_deg)
         if calibration is not None and calibration.slab_scale != 1.0:  # 1: no key, the pack as before 1.5
             imposter[0]["slab_scale"] = calibration.slab_scale
         if calibration is not None and calibration.alpha_scale is not None:  # none: no key, as before 1.6
@@ -633,10 +635,10 @@ def _bake(src: Path, out: Path, settings: BakeSettings, progress: Progress | Non
     return result.to_json()
 
 
-def _calibrate_imposter(*, imposter, **pack) -> tuple:
+def _calibrate_imposter(*, imposter, elevation_range_deg=None, **pack) -> tuple:
     """(the imposter's slab fit (:mod:`instlod.bake.calibrate`) or None, the stage line): measured on a
     pack of LOD0 and this imposter written to a temporary folder (a scene-aware bake's pack may not hold
-    LOD0) and removed."""
+    LOD0) and removed; only at the knots rays of ``elevation_range_deg`` take (a scene-aware plan's)."""
     import tempfile  # noqa: PLC0415
 
     from instlod.bake.calibrate import ELEVATIONS_DEG, fit_slab_scale  # noqa: PLC0415
@@ -648,7 +650,7 @@ def _calibrate_imposter(*, imposter, **pack) -> tuple:
     with tempfile.TemporaryDirectory(prefix="instlod-calibrate-") as tmp:
         path = Path(tmp) / "calibrate.lodpack"
         write_source_pack(path, imposter=imposter, partial=None, **{**pack, "levels": pack["levels"][:1]})
-        fit = fit_slab_scale(path)
+        fit = fit_slab_scale(path, elevation_range_deg=elevation_range_deg)
     if fit is None:
         return None, "imposter not calibrated: LOD0 covers nothing from the fit's directions"
     def knots(values) -> str:
@@ -656,5 +658,8 @@ def _calibrate_imposter(*, imposter, **pack) -> tuple:
         return ("/".join(f"{v:.3g}" for v in values) if where else f"{values[0]:.3g}") + where
 
     alpha = "" if fit.alpha_scale is None else f", partly covered texels' alpha x{knots(fit.alphas)}"
-    return fit, (f"imposter slabs x{knots(fit.scales)}{alpha}: coverage between views "
+    only = ("" if len(fit.knots_fitted) == len(ELEVATIONS_DEG) else
+            f" (fitted at {'/'.join(f'{e:g}' for e in fit.knots_fitted)} deg only: the scene's imposters are seen "
+            f"from {elevation_range_deg[0]:.1f}..{elevation_range_deg[1]:.1f} deg)")
+    return fit, (f"imposter slabs x{knots(fit.scales)}{alpha}{only}: coverage between views "
                  f"{fit.bias_before:+.1%} -> {fit.bias_after:+.1%} of LOD0's ({fit.evaluations} measurements)")

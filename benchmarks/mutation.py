@@ -459,6 +459,17 @@ MUTANTS = [
       "if calibration is not None and calibration.slab_scale == 1.0:", "the fitted scale not written"),
     M("SL7", "calibrate", "runtime/pack_write.py", "    if isinstance(imp, Mapping) and \"slab_scale\" in imp:",
       "    if isinstance(imp, Mapping) and \"slab_scale\" in imp and False:", "a pack with a slab scale labelled below 1.5"),
+    # --- a scene-aware bake calibrates at the knots its scene's rays take -------------------------
+    M("EK1", "calibrate", "bake/calibrate.py", "    first = max([q for q in range(K) if ELEVATIONS_DEG[q] <= lo], default=0)",
+      "    first = max([q for q in range(K) if ELEVATIONS_DEG[q] < lo], default=0)", "a knot at the range's end left out",
+      ("tests/test_plan.py::test_the_knots_a_range_of_elevations_uses",)),
+    M("EK2", "calibrate", PIPE, "                                                elevation_range_deg=None if pack_plan is None\n",
+      "                                                elevation_range_deg=None if True\n", "a scene-aware bake fits every knot",
+      ("tests/test_plan_cli.py::test_a_scene_aware_bake_holds_what_the_plan_selects_and_records_for_what",)),
+    M("EK3", "plan", PLAN, "    spread = np.where(near > r, spread, 180.0)", "    spread = 0.0 * spread",
+      "the spheres' angular radius not added"),
+    M("EK4", "plan", PLAN, "    e_lo = np.degrees(np.arctan2(dz_lo, np.where(dz_lo >= 0.0, h_far, h_near)))",
+      "    e_lo = np.degrees(np.arctan2(dz_lo, np.where(dz_lo >= 0.0, h_near, h_far)))", "the lowest elevation at the wrong distance"),
     # --- the alpha scale (format 1.6): its fit, reader, hand-over and writer ---------------------
     M("AS1", "calibrate", "bake/calibrate.py",
       "alphas, after = _bisect_knots(lambda a, at: biases(scales, at, a), b_slab, ALPHA_RANGE, range_end=False,\n"

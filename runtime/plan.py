@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from instlod.runtime.imposter import MARGIN_TEXELS
-from instlod.runtime.lod import LodSettings, PackLevels, ViewParams, select_levels, sphere_diameter_px
+from instlod.runtime.lod import LodSettings, PackLevels, ViewParams, parse_up, select_levels, sphere_diameter_px
 from instlod.runtime.pack import canonical_json
 
 #: Relative widening of every distance interval (and of the distances from the scene origin that the
@@ -243,6 +243,61 @@ def distance_intervals(centres: np.ndarray, camera_position: np.ndarray, camera_
     return out
 
 
+#: Degrees the elevation range of a plan's imposters is widened by (float32 rounding of positions
+#: and rays moves a direction by far less; this keeps the range conservative without argument).
+ELEVATION_MARGIN_DEG = 0.5
+
+
+def box_elevations_deg(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, up: str) -> tuple[np.ndarray, np.ndarray]:
+    """(lowest, highest) elevation (N,), degrees above the ground plane, of the direction from each of
+    ``points`` (N, 3) toward any point of the box ``lo``-``hi`` (world, ``up`` up).  With the height
+    difference dz and the horizontal distance h, the elevation atan2(dz, h) falls with h where dz > 0
+    and rises with it where dz < 0, so its extremes are at the box's lowest / highest height and its
+    nearest / farthest horizontal distance."""
+    axis, sign = parse_up(up)
+    other = [a for a in range(3) if a != axis]
+    pts = np.asarray(points, dtype=np.float64)
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    z_lo, z_hi = sorted((sign * lo[axis], sign * hi[axis]))
+    pz = sign * pts[:, axis]
+    ph = pts[:, other]
+    h_near = _norm(ph - np.clip(ph, lo[other], hi[other]))
+    h_far = _norm(np.maximum(np.abs(ph - lo[other]), np.abs(ph - hi[other])))
+    dz_lo, dz_hi = z_lo - pz, z_hi - pz
+    e_lo = np.degrees(np.arctan2(dz_lo, np.where(dz_lo >= 0.0, h_far, h_near)))
+    e_hi = np.degrees(np.arctan2(dz_hi, np.where(dz_hi >= 0.0, h_near, h_far)))
+    return e_lo, e_hi
+
+
+def elevation_range_deg(centres: np.ndarray, radii_world: np.ndarray, up: str, camera_position, camera_path,
+                        camera_region) -> tuple[float, float]:
+    """(lowest, highest) elevation, degrees, of any ray from the camera set (the camera point, every
+    segment of the path, the region) through any of the spheres ``centres`` (N, 3) / ``radii_world``
+    (N,), as the object sees it (the direction toward the camera; instances turn only about the up
+    axis, so this is the object-space elevation a ray's imposter views and calibration knots are
+    chosen by): each centre's range over each part's box (a path segment's bounding box), widened by
+    the sphere's angular radius from its nearest camera point and :data:`ELEVATION_MARGIN_DEG`."""
+    cam = np.asarray(camera_position, dtype=np.float64)
+    boxes = [(cam, cam)]
+    if camera_path is not None:
+        pts = np.asarray(camera_path, dtype=np.float64)
+        boxes += [(np.minimum(a, b), np.maximum(a, b)) for a, b in zip(pts[:-1], pts[1:])]
+    if camera_region is not None:
+        boxes.append((np.asarray(camera_region[0], dtype=np.float64), np.asarray(camera_region[1], dtype=np.float64)))
+    lo, hi = np.full(len(centres), np.inf), np.full(len(centres), -np.inf)
+    near = np.full(len(centres), np.inf)
+    for b0, b1 in boxes:
+        e0, e1 = box_elevations_deg(centres, b0, b1, up)
+        np.minimum(lo, e0, out=lo)
+        np.maximum(hi, e1, out=hi)
+        np.minimum(near, box_distances(centres, b0, b1)[0], out=near)
+    r = np.asarray(radii_world, dtype=np.float64)
+    spread = np.degrees(np.arcsin(np.clip(np.divide(r, near, out=np.ones_like(r), where=near > 0), 0.0, 1.0)))
+    spread = np.where(near > r, spread, 180.0)  # a camera inside a sphere: every direction
+    return (float(max(-90.0, (lo - spread).min() - ELEVATION_MARGIN_DEG)),
+            float(min(90.0, (hi + spread).max() + ELEVATION_MARGIN_DEG)))
+
+
 # ----------------------------------------------------------------------------------------------
 # Reachable levels (select_levels as the oracle)
 # ----------------------------------------------------------------------------------------------
@@ -342,6 +397,10 @@ class PackPlan:
     imposter_selectable: bool = False
     imposter_px_max: float | None = None   # the largest on-screen diameter of an imposter, pixels
     atlas_tile_px: int | None = None       # the tile a scene-aware pack bakes (None: no atlas)
+    #: [lowest, highest] elevation (degrees) from which a ray can meet an instance that can be the
+    #: imposter (:func:`elevation_range_deg`); None when none can: a scene-aware bake calibrates the
+    #: imposter only at the knots such rays use (``bake/calibrate.py``)
+    imposter_elevation_deg: list | None = None
     levels_held: list = field(default_factory=list)          # what a scene-aware pack stores
     #: False where every instance is the imposter from every camera, whatever the levels cover: a
     #: scene-aware bake then does not measure the levels' coverage (:func:`imposter_whatever_the_coverage`)
@@ -424,6 +483,11 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
         size = sphere_diameter_px(radius, req.scales[can], imp_near[can], req.view)
         plan.imposter_px_max = float(size.max())
         plan.atlas_tile_px = atlas_tile_px(plan.imposter_px_max, req.lod.imposter_px)
+        rot = object_rotations(req.yaw_rad, None, req.n, req.up)
+        centres = sphere_centres(req.positions, rot, req.scales, np.asarray(center_obj, dtype=np.float64))
+        plan.imposter_elevation_deg = list(elevation_range_deg(
+            centres[can], float(radius) * np.abs(req.scales[can]), req.up, req.view.position, req.camera_path,
+            req.camera_region))
     plan.levels_held = list(plan.levels_selectable)
     if not plan.levels_held and not plan.imposter_selectable:
         plan.levels_held = [L - 1]

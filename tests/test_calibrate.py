@@ -483,3 +483,40 @@ def test_the_fits_rules_on_a_model_of_coverage(monkeypatch):
     assert abs(fit.after[3]) <= calibrate.STOP
     assert a[4] == 1.0 and fit.after[4] == fit.after_slabs[4] == pytest.approx(0.4 * 1.08 - 1)
     assert fit.alpha_scale == {"elevations_deg": list(calibrate.ELEVATIONS_DEG), "scale": list(a)}
+
+
+def test_a_scene_aware_fit_measures_only_the_knots_its_scenes_rays_take(monkeypatch):
+    """With the plan's elevations (-0.9 .. 2.3 degrees: knots -3, 0 and 3), the fit traces those knots'
+    rays alone (LOD0's and the imposter's, with the draws they have among all seven), fits them as the
+    full fit does, and keeps 1 at the others."""
+    from types import SimpleNamespace  # noqa: PLC0415
+
+    from instlod.bake import calibrate  # noqa: PLC0415
+    from instlod.runtime import native, pack  # noqa: PLC0415
+
+    d = [0.04, 0.15, 0.05, 0.3, -0.3, 0.2, 0.2]
+    asked = []
+
+    def model(_pack, level, groups, *, table=None, threads=2, seed=0, alphas=None, ordinals=None):
+        asked.append(list(ordinals))
+        assert list(groups) == list(ordinals)  # each group is its knot (the _cameras below)
+        if level == 0:
+            return [1000.0 for _ in groups]
+        al = alphas or (1.0,) * len(table[1])
+        return [1000.0 * (1 + d[q]) * (1 + 0.02 * math.log2(table[1][q])) * al[q] for q in groups]
+
+    monkeypatch.setattr(native, "available", lambda: (True, ""))
+    monkeypatch.setattr(pack, "load_pack", lambda p: SimpleNamespace(imposter=SimpleNamespace(center=(0, 0, 0),
+                                                                                              half_extent=1.0),
+                                                                     levels=[SimpleNamespace(held=True)]))
+    knot_of = {round(e): q for q, e in enumerate(calibrate.ELEVATIONS_DEG)}  # a knot's "cameras": its number
+    monkeypatch.setattr(calibrate, "_cameras", lambda imp, dirs, rays: knot_of[round(math.degrees(math.asin(dirs[0][1])))])
+    monkeypatch.setattr(calibrate, "covered_groups", model)
+    fit = calibrate.fit_slab_scale("model.lodpack", elevation_range_deg=(-0.9, 2.3))
+    assert all(set(a) <= {0, 1, 2} for a in asked) and asked[0] == [0, 1, 2]
+    assert fit.knots_fitted == (-3.0, 0.0, 3.0) and fit.to_json()["knots_fitted_deg"] == [-3.0, 0.0, 3.0]
+    assert fit.scales[3:] == (1.0,) * 4 and fit.alphas[3:] == (1.0,) * 4 and fit.before[3:] == (0.0,) * 4
+    assert all(s < 1.0 for s in fit.scales[:3]) and all(abs(a) <= calibrate.STOP for a in fit.after[:3])
+    whole = calibrate.fit_slab_scale("model.lodpack")
+    assert whole.scales[:3] == fit.scales[:3] and whole.alphas[:3] == fit.alphas[:3]
+    assert whole.knots_fitted == calibrate.ELEVATIONS_DEG and whole.scales[3] != 1.0

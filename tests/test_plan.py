@@ -293,3 +293,77 @@ def test_a_plan_of_a_camera_that_stays_put_is_exactly_what_it_selects(tmp_path):
     got = sorted(set(np.concatenate([g.selected for g in sf.scene.groups]).tolist()))
     L = plan["n_levels"]
     assert got == plan["levels_selectable"] + ([L] if plan["imposter_selectable"] else [])
+
+
+# ----------------------------------------------------------------------------------------------
+# The elevations from which the imposter can be seen (what a scene-aware bake calibrates)
+# ----------------------------------------------------------------------------------------------
+
+def test_box_elevations_are_the_extremes_of_height_and_horizontal_distance():
+    from instlod.runtime.plan import box_elevations_deg  # noqa: PLC0415
+
+    pts = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 20.0], [15.0, 5.0, 5.0]])
+    lo, hi = np.array([10.0, -10.0, 0.0]), np.array([30.0, 10.0, 10.0])
+    e_lo, e_hi = box_elevations_deg(pts, lo, hi, "+Z")
+    # below the box: lowest toward its far bottom corner (0 up, atan2(0, ...) = 0), highest toward its
+    # nearest top edge (10 up, 10 away)
+    assert e_lo[0] == pytest.approx(0.0) and e_hi[0] == pytest.approx(45.0)
+    # above it: lowest toward its nearest bottom edge (20 down, 10 away), highest toward its far top
+    assert e_lo[1] == pytest.approx(-math.degrees(math.atan2(20, 10)))
+    assert e_hi[1] == pytest.approx(-math.degrees(math.atan2(10, math.hypot(30, 10))))
+    # inside its footprint: straight down and straight up reach it
+    assert e_lo[2] == pytest.approx(-90.0) and e_hi[2] == pytest.approx(90.0)
+    # the up axis is the scene's: the same box and points with +Y up and y, z swapped
+    sw = [0, 2, 1]
+    e2 = box_elevations_deg(pts[:, sw], lo[sw], hi[sw], "+Y")
+    np.testing.assert_allclose(e2, (e_lo, e_hi))
+    e3 = box_elevations_deg(-pts, -hi, -lo, "-Z")  # down is -Z: mirrored, the same elevations
+    np.testing.assert_allclose(e3, (e_lo, e_hi), atol=1e-12)
+
+
+def test_no_ray_from_the_camera_set_meets_an_instance_from_outside_the_plans_elevations(tmp_path):
+    """Rays from random cameras on the path, in the region and at the scene camera, through random
+    points of every instance's bounding sphere: each one's elevation toward the camera lies within the
+    pack's imposter_elevation_deg."""
+    from instlod.runtime.plan import elevation_range_deg  # noqa: PLC0415
+
+    rng = np.random.default_rng(3)
+    centres = np.column_stack([rng.uniform(-500, 500, 60), rng.uniform(200, 900, 60), rng.uniform(0, 30, 60)])
+    radii = rng.uniform(1.0, 12.0, 60)
+    cam = np.array([0.0, 0.0, 2.0])
+    path = np.array([[0.0, 0.0, 2.0], [50.0, 30.0, 40.0], [-20.0, 80.0, 5.0]])
+    region = (np.array([-100.0, -50.0, 1.0]), np.array([100.0, 20.0, 60.0]))
+    lo, hi = elevation_range_deg(centres, radii, "+Z", cam, path, region)
+    cams = [cam] + [path[i] + rng.random() * (path[i + 1] - path[i]) for i in rng.integers(0, 2, 400)]
+    cams += list(rng.uniform(region[0], region[1], (400, 3)))
+    cams += [np.where(rng.random(3) < 0.5, region[0], region[1]) for _ in range(50)]
+    seen = []
+    for c in cams:
+        u = rng.normal(size=(60, 3))
+        q = centres + radii[:, None] * u / np.linalg.norm(u, axis=1, keepdims=True) * rng.random((60, 1)) ** (1 / 3)
+        d = c - q
+        seen.append(np.degrees(np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))))
+    seen = np.concatenate(seen)
+    assert lo <= seen.min() and seen.max() <= hi, (lo, seen.min(), seen.max(), hi)
+    assert hi - lo < 40.0  # and not everything
+
+
+def test_a_far_scenes_plan_sees_its_imposters_from_near_the_horizon():
+    p = plan_of(camera_d=3000.0, region_d=(2500.0, 4500.0))
+    lo, hi = p.imposter_elevation_deg
+    # the instance's unit sphere 2500-4500 away, level with the thin region: +-asin(1 / 2500) + 0.5
+    assert lo == pytest.approx(-math.degrees(math.asin(1 / 2500)) - 0.5, abs=1e-3) and hi == pytest.approx(-lo, abs=1e-3)
+    assert plan_of(camera_d=10.0).imposter_elevation_deg is None  # no imposter from 10 away
+
+
+def test_the_knots_a_range_of_elevations_uses():
+    from instlod.bake.calibrate import ELEVATIONS_DEG, knots_used  # noqa: PLC0415
+
+    assert ELEVATIONS_DEG == (-3.0, 0.0, 3.0, 15.0, 25.0, 40.0, 60.0)
+    assert knots_used(None) == list(range(7))
+    assert knots_used((-0.9, 2.3)) == [0, 1, 2]      # between -3 and 0, and 0 and 3
+    assert knots_used((0.0, 3.0)) == [1, 2]           # exactly on knots: those alone
+    assert knots_used((-10.0, -5.0)) == [0]           # below the first knot: it alone
+    assert knots_used((70.0, 90.0)) == [6]
+    assert knots_used((16.0, 16.5)) == [3, 4]
+    assert knots_used((-90.0, 90.0)) == list(range(7))

@@ -157,6 +157,13 @@ def test_a_scene_aware_bake_holds_what_the_plan_selects_and_records_for_what(sph
     assert p.version == ((1, 6) if p.imposter.alpha_scales is not None else
                          (1, 5) if p.imposter.slab_table != ((0.0,), (1.0,)) else (1, 3))
     assert p.held_levels == [] and p.imposter.tile == 40
+    # calibrated only at the knots the scene's rays take (the compiled tracer fits; without it, no fit)
+    from instlod.bake.calibrate import ELEVATIONS_DEG, knots_used  # noqa: PLC0415
+
+    used = [ELEVATIONS_DEG[q] for q in knots_used(doc["plan"]["imposter_elevation_deg"])]
+    assert 1 <= len(used) < len(ELEVATIONS_DEG)
+    if doc["calibration"] is not None:
+        assert doc["calibration"]["knots_fitted_deg"] == used
     assert [lv["index"] for lv in doc["levels"]] == [0, 1, 2]  # every level listed, with its measured error
     assert all(lv.error_max > 0 for lv in p.levels[1:])
     assert not any(name.startswith("levels/") for name in p.manifest["blobs"])
