@@ -59,13 +59,12 @@ SLAB_RANGE = (1.0 / 16.0, 16.0)
 #: share (a solid's silhouette grown by coarse texels: the box 64-texel atlas +3.3 % at 0 degrees
 #: needed x0.25 on its edge texels to come to +0.9 %, which doubled its per-pixel coverage error).
 ALPHA_RANGE = (0.5, 2.0)
-#: How far off the slabs may leave a knot before its alpha is scaled: the bias target of issue 11
-#: (3 %), not a knot's noise.  The alpha scale is the blunter tool: unlike the slabs it moves the
-#: coverage on the views' own directions too, and at exactly 0 degrees it answers LOD0's edge-on dip
-#: (the tower's horizontal members vanish there), which cameras a degree above do not see: the
-#: default tower pack's 0-degree knot, +2.2 % after the slabs, scaled by 0.98 took the tower from 25 m
-#: up (rays at 0.3-3 degrees) from -2.6 to -3.3 % (``bench_accuracy.py --layouts 3``).
-ALPHA_TOLERANCE = 0.03
+#: How far off the slabs may leave a knot before its alpha is scaled: :data:`TOLERANCE`, a knot's noise,
+#: as for the slabs.  (A 3 % threshold, the bias target, was tried: measured on three random layouts it
+#: seemed to spare the tower from 25 m up a miss, -2.6 % against -3.3 %; on ten layouts a row
+#: (``bench_accuracy.py --layouts 10``) the 1 % threshold takes that row from -0.7 to -1.3 % and the tower
+#: from the ground from +3.3 to +1.7 %, which 3 % left off the target.)
+ALPHA_TOLERANCE = 0.01
 TOLERANCE = 0.01
 STOP = 0.005
 STEPS = 8

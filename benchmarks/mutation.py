@@ -476,7 +476,7 @@ MUTANTS = [
       "                                  tolerance=ALPHA_TOLERANCE)",
       "alphas, after = [1.0] * K, b_slab", "no alpha fit"),
     M("AS10", "calibrate", "bake/calibrate.py", "                                  tolerance=ALPHA_TOLERANCE)",
-      "                                  tolerance=TOLERANCE)", "alpha scaled where the slabs leave 1-3 %"),
+      "                                  tolerance=3 * ALPHA_TOLERANCE)", "no alpha scale where the slabs leave 1-3 %"),
     M("AS2", "calibrate", "bake/calibrate.py", "                if range_end and take_range_end(before[q], b_end[q]):",
       "                if take_range_end(before[q], b_end[q]):", "the alpha fit takes its range's end"),
     M("AS3", "calibrate", "bake/calibrate.py", "            i = (g if ordinals is None else ordinals[g]) * len(cams) + j",

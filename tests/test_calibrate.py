@@ -450,8 +450,9 @@ def test_the_fits_rules_on_a_model_of_coverage(monkeypatch):
     """fit_slab_scale against a model of coverage (no tracing: ``covered_groups`` replaced), 1,000 rays
     a knot on LOD0 and (1 + d) (1 + 0.02 log2 s) a imposter rays at slab scale s and alpha scale a, d
     per knot: within 1 % keeps 1 and 1; 5 % / -4 % bisected by the slabs alone; 10 % takes the slabs'
-    end (1/16: +1.2 % left, within the alpha's 3 %: alpha 1); 15 % takes the end and an alpha scale of
-    1/1.058; -60 % takes the end (16) and no alpha scale (it would take 2.3, beyond 0.5 .. 2)."""
+    end (1/16: +1.2 % left, more than the alpha stage's 1 %: an alpha scale of 1/1.012); 15 % takes
+    the end and an alpha scale of 1/1.058; -60 % takes the end (16) and no alpha scale (it would take
+    2.3, beyond 0.5 .. 2)."""
     from types import SimpleNamespace  # noqa: PLC0415
 
     from instlod.bake import calibrate  # noqa: PLC0415
@@ -478,7 +479,8 @@ def test_the_fits_rules_on_a_model_of_coverage(monkeypatch):
     assert s[1] < 1.0 < s[5] and abs(fit.after_slabs[1]) <= calibrate.STOP and abs(fit.after_slabs[5]) <= calibrate.STOP
     assert a[1] == a[5] == 1.0
     assert s[2] == s[3] == calibrate.SLAB_RANGE[0] and s[4] == calibrate.SLAB_RANGE[1]
-    assert fit.after_slabs[2] == pytest.approx(1.10 * 0.92 - 1) and a[2] == 1.0
+    assert fit.after_slabs[2] == pytest.approx(1.10 * 0.92 - 1) and a[2] == pytest.approx(1 / (1.10 * 0.92), abs=0.01)
+    assert abs(fit.after[2]) <= calibrate.STOP
     assert fit.after_slabs[3] == pytest.approx(1.15 * 0.92 - 1) and a[3] == pytest.approx(1 / (1.15 * 0.92), abs=0.01)
     assert abs(fit.after[3]) <= calibrate.STOP
     assert a[4] == 1.0 and fit.after[4] == fit.after_slabs[4] == pytest.approx(0.4 * 1.08 - 1)
