@@ -36,6 +36,13 @@ IMPOSTER_VERSION = 1
 MAX_TILE = 8192
 
 
+def _knot_elevations(ke: Any) -> bool:
+    """A calibration table's knots (``slab_scale``, ``alpha_scale``): a list of 1 to
+    :data:`MAX_SLAB_KNOTS` strictly increasing finite numbers in [-90, 90]."""
+    return (isinstance(ke, list) and 1 <= len(ke) <= MAX_SLAB_KNOTS and _numbers(ke)
+            and all(-90.0 <= float(x) <= 90.0 for x in ke) and all(float(b) > float(a) for a, b in zip(ke, ke[1:])))
+
+
 def _numbers(v: Any) -> bool:
     """A list of finite JSON numbers (not bools; huge integers are not finite as floats)."""
     if not isinstance(v, list):
@@ -181,9 +188,7 @@ class Imposter:
         lo, hi = SLAB_SCALE_RANGE
         if isinstance(slab, Mapping):
             ke, ks = slab.get("elevations_deg"), slab.get("scale")
-            if not (isinstance(ke, list) and isinstance(ks, list) and 1 <= len(ke) == len(ks) <= MAX_SLAB_KNOTS
-                    and _numbers(ke) and all(-90.0 <= float(x) <= 90.0 for x in ke)
-                    and all(float(b) > float(a) for a, b in zip(ke, ke[1:]))):
+            if not (_knot_elevations(ke) and isinstance(ks, list) and len(ks) == len(ke)):
                 raise self._fail(f"slab_scale table must list 1 to {MAX_SLAB_KNOTS} increasing elevations_deg "
                                  f"in [-90, 90] and as many scales, not {_short(slab)}")
             if not (_numbers(ks) and all(lo <= float(x) <= hi for x in ks)):
@@ -244,10 +249,7 @@ class Imposter:
         if isinstance(a, Mapping):
             ke, ks = a.get("elevations_deg"), a.get("scale")
             if not (isinstance(ke, list) and isinstance(ks, list) and len(ke) == len(ks) and _numbers(ke)
-                    and (tuple(float(x) for x in ke) == table[0]
-                         or (len(table[0]) == 1 and 1 <= len(ke) <= MAX_SLAB_KNOTS
-                             and all(-90.0 <= float(x) <= 90.0 for x in ke)
-                             and all(float(y) > float(x) for x, y in zip(ke, ke[1:]))))):
+                    and (tuple(float(x) for x in ke) == table[0] or (len(table[0]) == 1 and _knot_elevations(ke)))):
                 raise self._fail("alpha_scale table must list the slab_scale table's elevations_deg (or, beside a "
                                  f"single slab_scale, 1 to {MAX_SLAB_KNOTS} increasing ones in [-90, 90]) and as many "
                                  f"scales, not {_short(a)}")

@@ -410,13 +410,20 @@ class PackPlan:
         return asdict(self)
 
 
-def _instance_distances(req: PlanRequest, center_obj) -> tuple[list, list]:
-    """([lo (N,)], [hi (N,)]): per part of the camera set, the distances from it to every instance's
-    bounding-sphere centre (:func:`distance_intervals`, widened by the float32 margin)."""
+def _sphere_centres(req: PlanRequest, center_obj) -> np.ndarray:
+    """(N, 3) float64 world bounding-sphere centres of the instances ``req`` places."""
     from instlod.runtime.scene import object_rotations, sphere_centres  # noqa: PLC0415
 
     rot = object_rotations(req.yaw_rad, None, req.n, req.up)
-    centres = sphere_centres(req.positions, rot, req.scales, np.asarray(center_obj, dtype=np.float64))
+    return sphere_centres(req.positions, rot, req.scales, np.asarray(center_obj, dtype=np.float64))
+
+
+def _instance_distances(req: PlanRequest, center_obj, centres: np.ndarray | None = None) -> tuple[list, list]:
+    """([lo (N,)], [hi (N,)]): per part of the camera set, the distances from it to every instance's
+    bounding-sphere centre (``centres``, default :func:`_sphere_centres`; :func:`distance_intervals`,
+    widened by the float32 margin)."""
+    if centres is None:
+        centres = _sphere_centres(req, center_obj)
     # The runtime's float32 distances: centres and camera rounded relative to the scene origin.
     reach_world = req.extent_world + float(np.max(req.scales)) * float(np.linalg.norm(center_obj))
     margin = MARGIN_REL * (2.0 * reach_world + 1e-300)
@@ -463,14 +470,13 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
     ``levels_held``: the selectable mesh levels; a pack no instance can draw at any level (no instance
     at all) holds its coarsest mesh level.  ``atlas_tile_px``: :func:`atlas_tile_px` of the largest
     imposter, or None when no instance can be an imposter."""
-    from instlod.runtime.scene import object_rotations, sphere_centres  # noqa: PLC0415
-
     L = pack.n_levels
     plan = PackPlan(req.pack, req.n, L, None, None, instances_per_level=[0] * (L + 1))
     if req.n == 0:
         plan.levels_held = [L - 1]
         return plan
-    lo, hi = _instance_distances(req, center_obj)
+    centres = _sphere_centres(req, center_obj)
+    lo, hi = _instance_distances(req, center_obj, centres)
     plan.distance_min_world = float(min(x.min() for x in lo))
     plan.distance_max_world = float(max(x.max() for x in hi))
     reach, imp_near = reachable_levels(lo, hi, req.scales, pack, req.view, req.lod)
@@ -483,8 +489,6 @@ def plan_pack(req: PlanRequest, pack: PackLevels, center_obj, radius: float) -> 
         size = sphere_diameter_px(radius, req.scales[can], imp_near[can], req.view)
         plan.imposter_px_max = float(size.max())
         plan.atlas_tile_px = atlas_tile_px(plan.imposter_px_max, req.lod.imposter_px)
-        rot = object_rotations(req.yaw_rad, None, req.n, req.up)
-        centres = sphere_centres(req.positions, rot, req.scales, np.asarray(center_obj, dtype=np.float64))
         plan.imposter_elevation_deg = list(elevation_range_deg(
             centres[can], float(radius) * np.abs(req.scales[can]), req.up, req.view.position, req.camera_path,
             req.camera_region))

@@ -297,31 +297,49 @@ struct CardHit {
   int view;
 };
 
-// The baked view nearest the unit direction w: the first of the largest dot products (numpy's argmax, as
-// runtime/imposter.py nearest_view), four views at a time (SSE) without a branch per view.
-inline int nearest_view(const Imposter& im, float wx, float wy, float wz) {
+// The largest of the four lanes, in every lane.
+inline __m128 lanes_max(__m128 m) {
+  m = _mm_max_ps(m, _mm_shuffle_ps(m, m, _MM_SHUFFLE(2, 3, 0, 1)));
+  return _mm_max_ps(m, _mm_shuffle_ps(m, m, _MM_SHUFFLE(1, 0, 3, 2)));
+}
+
+// The dot products of the unit direction w with every baked view, four views at a time (SSE), into
+// ``dots`` (the padding lanes, copies of view 0, set to -inf: they never count); returns the groups of
+// four and sets ``*best`` to the largest in every lane.
+inline int view_dots(const Imposter& im, float wx, float wy, float wz, float* dots, __m128* best) {
   const int groups = static_cast<int>(im.vx.size()) / 4;
   const __m128 x = _mm_set1_ps(wx), y = _mm_set1_ps(wy), z = _mm_set1_ps(wz);
-  __m128 best = _mm_set1_ps(-std::numeric_limits<float>::infinity());
-  __m128 dots[16];
+  __m128 m = _mm_set1_ps(-std::numeric_limits<float>::infinity());
   for (int gi = 0; gi < groups; ++gi) {
-    __m128 d = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_loadu_ps(&im.vx[4 * gi]), x),
-                                     _mm_mul_ps(_mm_loadu_ps(&im.vy[4 * gi]), y)),
-                          _mm_mul_ps(_mm_loadu_ps(&im.vz[4 * gi]), z));
-    dots[gi] = d;
-    best = _mm_max_ps(best, d);
+    const __m128 d = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_loadu_ps(&im.vx[4 * gi]), x),
+                                           _mm_mul_ps(_mm_loadu_ps(&im.vy[4 * gi]), y)),
+                                _mm_mul_ps(_mm_loadu_ps(&im.vz[4 * gi]), z));
+    _mm_store_ps(&dots[4 * gi], d);
+    m = _mm_max_ps(m, d);
   }
-  // The largest value in all lanes, then the first group and lane that hold it.
-  best = _mm_max_ps(best, _mm_shuffle_ps(best, best, _MM_SHUFFLE(2, 3, 0, 1)));
-  best = _mm_max_ps(best, _mm_shuffle_ps(best, best, _MM_SHUFFLE(1, 0, 3, 2)));
+  for (int k = im.n_views; k < 4 * groups; ++k) dots[k] = -std::numeric_limits<float>::infinity();
+  *best = lanes_max(m);
+  return groups;
+}
+
+// The first view whose dot product equals ``m`` (the same value in every lane), or -1.
+inline int first_equal(const float* dots, int groups, __m128 m) {
   for (int gi = 0; gi < groups; ++gi) {
-    int m = _mm_movemask_ps(_mm_cmpeq_ps(dots[gi], best));
-    if (m) {
-      int k = 4 * gi + __builtin_ctz(static_cast<unsigned>(m));
-      return k < im.n_views ? k : 0;
-    }
+    const int bits = _mm_movemask_ps(_mm_cmpeq_ps(_mm_load_ps(&dots[4 * gi]), m));
+    if (bits) return 4 * gi + __builtin_ctz(static_cast<unsigned>(bits));
   }
-  return 0;
+  return -1;
+}
+
+// The baked view nearest the unit direction w: the first of the largest dot products (numpy's argmax, as
+// runtime/imposter.py nearest_view), four views at a time without a branch per view.  (A padding lane
+// equals view 0's dot product, so the largest is always a real view's.)
+inline int nearest_view(const Imposter& im, float wx, float wy, float wz) {
+  alignas(16) float dots[64];
+  __m128 best;
+  const int groups = view_dots(im, wx, wy, wz, dots, &best);
+  const int k = first_equal(dots, groups, best);
+  return k < 0 ? 0 : k;
 }
 
 // Object-space ray (o, d) against pack p's imposter card: the upright card through the imposter centre
@@ -514,38 +532,18 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
 inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, int* k1, float* c1, int* k2,
                               float* c2) {
   // As a loop over the views keeping the two largest dot products would (the first of equal ones
-  // wins; k2 = k1 for a single view), four views at a time (SSE): the largest, the first view that
-  // holds it, then the largest of the others (that view and the padding lanes, copies of view 0, set
-  // aside) and the first view that holds that.
-  const int groups = static_cast<int>(im.vx.size()) / 4;
-  const __m128 x = _mm_set1_ps(wx), y = _mm_set1_ps(wy), z = _mm_set1_ps(wz);
-  const float ninf = -std::numeric_limits<float>::infinity();
+  // wins; k2 = k1 for a single view): the largest and the first view that holds it, then the largest
+  // of the others and the first view that holds that.
   alignas(16) float dots[64];
-  __m128 best = _mm_set1_ps(ninf);
-  for (int gi = 0; gi < groups; ++gi) {
-    const __m128 d = _mm_add_ps(_mm_add_ps(_mm_mul_ps(_mm_loadu_ps(&im.vx[4 * gi]), x),
-                                           _mm_mul_ps(_mm_loadu_ps(&im.vy[4 * gi]), y)),
-                                _mm_mul_ps(_mm_loadu_ps(&im.vz[4 * gi]), z));
-    _mm_store_ps(&dots[4 * gi], d);
-    best = _mm_max_ps(best, d);
-  }
-  for (int k = im.n_views; k < 4 * groups; ++k) dots[k] = ninf;  // the padding never counts
-  auto first_of_max = [&](__m128 m) {
-    m = _mm_max_ps(m, _mm_shuffle_ps(m, m, _MM_SHUFFLE(2, 3, 0, 1)));
-    m = _mm_max_ps(m, _mm_shuffle_ps(m, m, _MM_SHUFFLE(1, 0, 3, 2)));
-    for (int gi = 0; gi < groups; ++gi) {
-      const int bits = _mm_movemask_ps(_mm_cmpeq_ps(_mm_load_ps(&dots[4 * gi]), m));
-      if (bits) return 4 * gi + __builtin_ctz(static_cast<unsigned>(bits));
-    }
-    return -1;
-  };
-  *k1 = first_of_max(best);  // (view 0's padding copies equal it only where view 0 itself does)
+  __m128 best;
+  const int groups = view_dots(im, wx, wy, wz, dots, &best);
+  *k1 = first_equal(dots, groups, best);
   if (*k1 < 0) *k1 = 0;
   *c1 = dots[*k1];
-  dots[*k1] = ninf;
-  __m128 second = _mm_set1_ps(ninf);
+  dots[*k1] = -std::numeric_limits<float>::infinity();
+  __m128 second = _mm_set1_ps(-std::numeric_limits<float>::infinity());
   for (int gi = 0; gi < groups; ++gi) second = _mm_max_ps(second, _mm_load_ps(&dots[4 * gi]));
-  const int k = im.n_views > 1 ? first_of_max(second) : -1;
+  const int k = im.n_views > 1 ? first_equal(dots, groups, lanes_max(second)) : -1;
   if (k < 0) { *k2 = *k1; *c2 = *c1; }
   else { *k2 = k; *c2 = dots[k]; }
 }

@@ -571,11 +571,7 @@ def _encoded_padding() -> tuple[bytes, dict]:
 
 def _in_v1(minor: int) -> Callable[[bytes], bytes]:
     """The meshopt base labelled 1.``minor`` (header and manifest agreeing), re-checksummed."""
-    def build(base: bytes) -> bytes:
-        _, m, region = split(base)
-        m["version"] = f"1.{minor}"
-        return assemble(m, region, minor=minor)
-    return build
+    return _labelled(lambda m: None, minor)
 
 
 def _offset_infinite(base: bytes) -> bytes:
