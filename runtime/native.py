@@ -40,7 +40,7 @@ RELIEF_JOIN_TEXELS = 2.0
 RELIEF_JOIN_OPAQUE_TEXELS = 8.0
 _F32_EPS = 2.0 ** -23
 #: The C ABI of runtime/native/tracer.cpp this module calls (``inl_abi_version``).
-ABI_VERSION = 4
+ABI_VERSION = 5
 #: Transform rows checked for finiteness at a time (a small temporary at any scene size).
 FINITE_BLOCK = 1 << 16
 
@@ -90,6 +90,7 @@ def _declare(lib) -> None:
         "inl_abi_version": (c.c_int, []),
         "inl_device_new": (P, [c.c_char_p, c.c_char_p]),
         "inl_device_version": (c.c_long, [P]),
+        "inl_device_packet": (c.c_int, [P]),
         "inl_scene_new": (P, [P, D, D, D]),
         "inl_scene_free": (None, [P]),
         "inl_pack_new": (c.c_int, [P, c.c_int, c.c_int, c.POINTER(c.c_int), F, F, c.POINTER(c.c_int), c.c_int,
@@ -182,6 +183,15 @@ def available() -> tuple[bool, str | None]:
     """(True, None) if the compiled tracer can be used here, else (False, why not)."""
     st = _load()
     return st["lib"] is not None, st["reason"]
+
+
+def packet_width() -> int:
+    """Rays an Embree packet holds in the compiled tracer: the widest Embree traces natively on this CPU
+    (16 with AVX-512, 8 with AVX2, 4 with SSE only), or ``INSTLOD_PACKET`` (4, 8 or 16) where set when
+    the library is first loaded.  Hits do not depend on it; speed does (Embree emulates a width the CPU
+    lacks ray by ray)."""
+    lib, dev = _lib()
+    return int(lib.inl_device_packet(dev))
 
 
 def _lib():

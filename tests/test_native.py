@@ -372,6 +372,69 @@ print("ok")
     assert "NativeError: arrangement 'native' is not available here: INSTLOD_NATIVE=0" in forced.stderr
 
 
+_PACKET_CODE = """
+import sys
+import numpy as np
+sys.path.insert(0, {tests!r})
+from packs import box_pack
+from instlod.runtime import native, Scene, Camera
+from instlod.runtime.sampling import Stratified
+pack = box_pack({pack!r}, n_levels=3, errors=[0.0, 0.05, 0.2], imposter=True)
+x, y = np.meshgrid(np.arange(6) * 3.0, np.arange(6) * 3.0)
+pos = np.column_stack([x.ravel(), y.ravel(), np.zeros(36)])
+sc = Scene(arrangement="native", threads=2)
+sc.add_group(pack, pos, yaw_deg=np.arange(36) * 17.0)
+sc.set_levels([(np.arange(36) % 4).astype(np.int16)])  # levels 0-2 and the imposter, mixed
+cam = Camera.look_at([-4.0, -5.0, 3.0], [8.0, 8.0, 0.0], width=80, height=60, fov_y_deg=60.0)
+o, d = cam.rays(Stratified(4)(np.arange(cam.width * cam.height)), None)
+h = sc.trace(o, d, attributes=True)
+occ = sc.occluded(o, d, np.full(len(o), 12.0))
+np.savez({out!r}, width=native.packet_width(), distance=h.distance, instance=h.instance, level=h.level,
+         triangle=h.triangle, ng=h.normal_geometric, ns=h.normal_shading, uv=h.uv, occ=occ)
+"""
+
+
+def test_hits_do_not_depend_on_the_packet_width(tmp_path):
+    """Packets of 4, 8 and 16 rays (INSTLOD_PACKET; by default the widest Embree traces natively on the
+    CPU) give the same hits bit for bit: distances, ids, levels, normals, UVs and occlusion, over
+    meshes at three levels and relief imposters, 4 samples a pixel."""
+    got = {}
+    for width in (4, 8, 16):
+        out = tmp_path / f"w{width}.npz"
+        code = _PACKET_CODE.format(tests=str(ROOT / "tests"), pack=str(tmp_path / "b.lodpack"), out=str(out))
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env={**os.environ, "INSTLOD_PACKET": str(width)})
+        assert run.returncode == 0, run.stderr
+        got[width] = dict(np.load(out))
+        assert int(got[width]["width"]) == width
+    a = got[16]
+    assert np.isfinite(a["distance"]).mean() > 0.1 and (a["level"] == 3).any() and a["occ"].any()
+    for width in (4, 8):
+        for key in a:
+            if key != "width":
+                np.testing.assert_array_equal(got[width][key], a[key], err_msg=f"{key} at {width} rays a packet")
+
+
+def test_the_default_packet_is_the_widest_embree_traces_natively():
+    """Embree emulates a packet width the CPU lacks (16 rays on a CPU without AVX-512), 2-4x slower:
+    the default is the widest its device reports native (read here from Embree directly)."""
+    import ctypes
+    lib = ctypes.CDLL(str(native.embree_library_path()))
+    lib.rtcNewDevice.restype = ctypes.c_void_p
+    lib.rtcNewDevice.argtypes = [ctypes.c_char_p]
+    lib.rtcGetDeviceProperty.restype = ctypes.c_ssize_t
+    lib.rtcGetDeviceProperty.argtypes = [ctypes.c_void_p, ctypes.c_int]
+    lib.rtcReleaseDevice.argtypes = [ctypes.c_void_p]
+    dev = lib.rtcNewDevice(b"")
+    native16, native8, native4 = (lib.rtcGetDeviceProperty(dev, p) for p in (34, 33, 32))
+    lib.rtcReleaseDevice(dev)
+    expected = 16 if native16 else 8 if native8 else 4 if native4 else 16
+    run = subprocess.run([sys.executable, "-c", "from instlod.runtime import native; print(native.packet_width())"],
+                         capture_output=True, text=True, env={k: v for k, v in os.environ.items() if k != "INSTLOD_PACKET"})
+    assert run.returncode == 0, run.stderr
+    assert int(run.stdout) == expected
+
+
 def test_a_resampled_atlas_joins_over_the_lengths_of_the_render_it_came_from():
     """The relief's joins (RELIEF_JOIN_TEXELS, RELIEF_JOIN_OPAQUE_TEXELS) are lengths of the views as
     rendered: a scene-aware atlas of 40 texels area-resampled from a 128-texel render joins over

@@ -1,6 +1,7 @@
 // emb_loader.cpp -- dlopen/dlsym loader, device/error wrapper, run-time ABI verification.
 #include "emb_api.h"
 #include <dlfcn.h>
+#include <cmath>
 #include <cstring>
 #include <cstdio>
 #include <vector>
@@ -144,7 +145,7 @@ bool emb_verify_abi(EmbDevice* d, std::string* rep) {
   ia_args.context = &bc.ctx;
   A.rtcIntersect1(top, rh, &ia_args);
   const unsigned* hw = reinterpret_cast<const unsigned*>(&rh->hit);
-  snprintf(line, sizeof line, "rtcIntersect1: tfar=%g geomID=%u primID=%u hit words[7..11]= %08x %08x %08x %08x %08x",
+  snprintf(line, sizeof line, "rtcIntersect1: tfar=%.9g geomID=%u primID=%u hit words[7..11]= %08x %08x %08x %08x %08x",
            rh->ray.tfar, rh->hit.geomID, rh->hit.primID, hw[7], hw[8], hw[9], hw[10], hw[11]);
   say(line);
   bool guard_ok = true;
@@ -182,10 +183,11 @@ bool emb_verify_abi(EmbDevice* d, std::string* rep) {
   rtcInitRayQueryContext(&bc.ctx);
   A.rtcIntersect16(valid, top, p, &ia_args);
   const unsigned* ph = reinterpret_cast<const unsigned*>(&p->hit);
-  bool p_ok = ph[6 * 16 + 3] == 3 && ph[7 * 16 + 3] == 5 && ph[8 * 16 + 3] == 1 && p->ray.tfar[3] == 5.f;
+  bool p_ok = ph[6 * 16 + 3] == 3 && ph[7 * 16 + 3] == 5 && ph[8 * 16 + 3] == 1 &&
+              std::fabs(p->ray.tfar[3] - 5.f) <= 1e-5f;  // 5 to rounding: Embree's AVX2 and AVX-512 kernels differ
   bool pguard = true;
   for (size_t k = sizeof(RTCRayHit16); k < sizeof pbuf; ++k) if (pbuf[k] != 0xCD) pguard = false;
-  snprintf(line, sizeof line, "rtcIntersect16 lane3: tfar=%g geomID=%u instID=%u instPrimID=%u (SOA words 6/7/8 *16+3) -> %s; guard %s; lane0 tfar=%g (inactive lane untouched: %s)",
+  snprintf(line, sizeof line, "rtcIntersect16 lane3: tfar=%.9g geomID=%u instID=%u instPrimID=%u (SOA words 6/7/8 *16+3) -> %s; guard %s; lane0 tfar=%g (inactive lane untouched: %s)",
            p->ray.tfar[3], ph[6 * 16 + 3], ph[7 * 16 + 3], ph[8 * 16 + 3], p_ok ? "CONFIRMED" : "MISMATCH",
            pguard ? "ok" : "OVERWRITTEN", p->ray.tfar[0], p->ray.tfar[0] == 100.f ? "yes" : "no");
   say(line);

@@ -98,6 +98,30 @@ constexpr int MODE_OPAQUE = 0, MODE_MASK = 1, MODE_BLEND = 2;
 struct Device {
   EmbreeApi api;
   EmbDevice dev;
+  // Rays a packet (4, 8 or 16): the widest Embree traces natively on this CPU (16 on AVX-512, 8 on
+  // AVX2; a width it does not support natively it emulates, several times slower), or INSTLOD_PACKET.
+  unsigned packet = 16;
+};
+
+// Embree's packet types and calls by width.
+template <unsigned PW> struct Packet;
+template <> struct Packet<4> {
+  using RayHit = RTCRayHit4;
+  using Ray = RTCRay4;
+  static void intersect(const EmbreeApi& A, const int* v, RTCScene s, RayHit* r, RTCIntersectArguments* a) { A.rtcIntersect4(v, s, r, a); }
+  static void occluded(const EmbreeApi& A, const int* v, RTCScene s, Ray* r, RTCOccludedArguments* a) { A.rtcOccluded4(v, s, r, a); }
+};
+template <> struct Packet<8> {
+  using RayHit = RTCRayHit8;
+  using Ray = RTCRay8;
+  static void intersect(const EmbreeApi& A, const int* v, RTCScene s, RayHit* r, RTCIntersectArguments* a) { A.rtcIntersect8(v, s, r, a); }
+  static void occluded(const EmbreeApi& A, const int* v, RTCScene s, Ray* r, RTCOccludedArguments* a) { A.rtcOccluded8(v, s, r, a); }
+};
+template <> struct Packet<16> {
+  using RayHit = RTCRayHit16;
+  using Ray = RTCRay16;
+  static void intersect(const EmbreeApi& A, const int* v, RTCScene s, RayHit* r, RTCIntersectArguments* a) { A.rtcIntersect16(v, s, r, a); }
+  static void occluded(const EmbreeApi& A, const int* v, RTCScene s, Ray* r, RTCOccludedArguments* a) { A.rtcOccluded16(v, s, r, a); }
 };
 
 struct Texture {
@@ -638,6 +662,45 @@ inline void init_nested(QueryCtx* nested, const QueryCtx* outer, int64_t instanc
   nested->instance = instance;
 }
 
+// A packet of N <= PW lanes, all inside one instance at level L (so they share the level): traced together.
+template <unsigned PW>
+void nested_packet(const RTCIntersectFunctionNArguments* a, const EmbreeApi& A, const Level* L, RTCIntersectArguments& args,
+                   RTCRayN* ray, RTCHitN* hit, unsigned N, unsigned gid, unsigned ip) {
+  alignas(64) typename Packet<PW>::RayHit rh;
+  alignas(64) int valid[PW];
+  for (unsigned i = 0; i < PW; ++i) {
+    valid[i] = (i < N && a->valid[i] != 0) ? -1 : 0;
+    if (valid[i] == 0) {
+      rh.ray.org_x[i] = rh.ray.org_y[i] = rh.ray.org_z[i] = 0.0f;
+      rh.ray.dir_x[i] = 0.0f; rh.ray.dir_y[i] = 0.0f; rh.ray.dir_z[i] = 1.0f;
+      rh.ray.tnear[i] = 0.0f; rh.ray.tfar[i] = -1.0f; rh.ray.time[i] = 0.0f;
+      rh.ray.mask[i] = 0; rh.ray.id[i] = 0; rh.ray.flags[i] = 0;
+      rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+      continue;
+    }
+    rh.ray.org_x[i] = RTCRayN_org_x(ray, N, i); rh.ray.org_y[i] = RTCRayN_org_y(ray, N, i);
+    rh.ray.org_z[i] = RTCRayN_org_z(ray, N, i); rh.ray.tnear[i] = RTCRayN_tnear(ray, N, i);
+    rh.ray.dir_x[i] = RTCRayN_dir_x(ray, N, i); rh.ray.dir_y[i] = RTCRayN_dir_y(ray, N, i);
+    rh.ray.dir_z[i] = RTCRayN_dir_z(ray, N, i); rh.ray.time[i] = 0.0f;
+    rh.ray.tfar[i] = RTCRayN_tfar(ray, N, i); rh.ray.mask[i] = 0xFFFFFFFFu;
+    rh.ray.id[i] = RTCRayN_id(ray, N, i); rh.ray.flags[i] = 0;
+    rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
+    rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
+  }
+  Packet<PW>::intersect(A, valid, L->scene, &rh, &args);
+  for (unsigned i = 0; i < N; ++i) {
+    if (valid[i] == 0 || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
+    RTCRayN_tfar(ray, N, i) = rh.ray.tfar[i];
+    RTCHitN_Ng_x(hit, N, i) = rh.hit.Ng_x[i]; RTCHitN_Ng_y(hit, N, i) = rh.hit.Ng_y[i];
+    RTCHitN_Ng_z(hit, N, i) = rh.hit.Ng_z[i];
+    RTCHitN_u(hit, N, i) = rh.hit.u[i]; RTCHitN_v(hit, N, i) = rh.hit.v[i];
+    RTCHitN_primID(hit, N, i) = rh.hit.primID[i];
+    RTCHitN_geomID(hit, N, i) = a->geomID;
+    RTCHitN_instID(hit, N, i, 0) = gid;
+    RTCHitN_instPrimID(hit, N, i, 0) = ip;
+  }
+}
+
 void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
   const Pack* p = static_cast<const Pack*>(a->geometryUserPtr);
   const QueryCtx* ctx = reinterpret_cast<const QueryCtx*>(a->context);
@@ -697,40 +760,11 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
    }
    return;
   }
-  // A packet: all its lanes are inside this one instance, so they share the level; trace them together.
-  alignas(64) RTCRayHit16 rh;
-  alignas(64) int valid[16];
-  for (unsigned i = 0; i < 16; ++i) {
-    valid[i] = (i < N && a->valid[i] != 0) ? -1 : 0;
-    if (valid[i] == 0) {
-      rh.ray.org_x[i] = rh.ray.org_y[i] = rh.ray.org_z[i] = 0.0f;
-      rh.ray.dir_x[i] = 0.0f; rh.ray.dir_y[i] = 0.0f; rh.ray.dir_z[i] = 1.0f;
-      rh.ray.tnear[i] = 0.0f; rh.ray.tfar[i] = -1.0f; rh.ray.time[i] = 0.0f;
-      rh.ray.mask[i] = 0; rh.ray.id[i] = 0; rh.ray.flags[i] = 0;
-      rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
-      continue;
-    }
-    rh.ray.org_x[i] = RTCRayN_org_x(ray, N, i); rh.ray.org_y[i] = RTCRayN_org_y(ray, N, i);
-    rh.ray.org_z[i] = RTCRayN_org_z(ray, N, i); rh.ray.tnear[i] = RTCRayN_tnear(ray, N, i);
-    rh.ray.dir_x[i] = RTCRayN_dir_x(ray, N, i); rh.ray.dir_y[i] = RTCRayN_dir_y(ray, N, i);
-    rh.ray.dir_z[i] = RTCRayN_dir_z(ray, N, i); rh.ray.time[i] = 0.0f;
-    rh.ray.tfar[i] = RTCRayN_tfar(ray, N, i); rh.ray.mask[i] = 0xFFFFFFFFu;
-    rh.ray.id[i] = RTCRayN_id(ray, N, i); rh.ray.flags[i] = 0;
-    rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
-    rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
-  }
-  A.rtcIntersect16(valid, L->scene, &rh, &args);
-  for (unsigned i = 0; i < N; ++i) {
-    if (valid[i] == 0 || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) continue;
-    RTCRayN_tfar(ray, N, i) = rh.ray.tfar[i];
-    RTCHitN_Ng_x(hit, N, i) = rh.hit.Ng_x[i]; RTCHitN_Ng_y(hit, N, i) = rh.hit.Ng_y[i];
-    RTCHitN_Ng_z(hit, N, i) = rh.hit.Ng_z[i];
-    RTCHitN_u(hit, N, i) = rh.hit.u[i]; RTCHitN_v(hit, N, i) = rh.hit.v[i];
-    RTCHitN_primID(hit, N, i) = rh.hit.primID[i];
-    RTCHitN_geomID(hit, N, i) = a->geomID;
-    RTCHitN_instID(hit, N, i, 0) = gid;
-    RTCHitN_instPrimID(hit, N, i, 0) = ip;
-  }
+  // A packet: all its lanes are inside this one instance, so they share the level; trace them together,
+  // as a packet of the narrowest width that holds them.
+  if (N <= 4) nested_packet<4>(a, A, L, args, ray, hit, N, gid, ip);
+  else if (N <= 8) nested_packet<8>(a, A, L, args, ray, hit, N, gid, ip);
+  else nested_packet<16>(a, A, L, args, ray, hit, N, gid, ip);
 }
 
 void proxy_occluded(const RTCOccludedFunctionNArguments* a) {
@@ -963,7 +997,8 @@ inline uint32_t row_of(uint32_t px, uint32_t w, double inv_w) {
   return r;
 }
 
-void intersect_range(const Batch& b, size_t begin, size_t end) {
+template <unsigned PW>
+void intersect_range_w(const Batch& b, size_t begin, size_t end) {
   // A local copy: stores through the byte outputs may alias anything, and would reload b's pointers.
   const Out out = b.out;
   const Scene* s = b.scene;
@@ -978,9 +1013,9 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
   RTCIntersectArguments args;
   rtcInitIntersectArguments(&args);
   args.context = &ctx.base;
-  alignas(64) RTCRayHit16 rh;
-  alignas(64) int valid[16];
-  double shift[16];
+  alignas(64) typename Packet<PW>::RayHit rh;
+  alignas(64) int valid[PW];
+  double shift[PW];
   // A perspective camera near the scene: one origin for every ray, no clipping (the fast path).
   const CameraRays* cam = b.cam;
   bool fast = false;
@@ -1006,34 +1041,34 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
     f0 = cam->fwd[0]; f1 = cam->fwd[1]; f2 = cam->fwd[2];
     r0 = cam->right[0]; r1 = cam->right[1]; r2 = cam->right[2];
     u0 = cam->up[0]; u1 = cam->up[1]; u2 = cam->up[2];
-    for (unsigned i = 0; i < 16; ++i) {
+    for (unsigned i = 0; i < PW; ++i) {
       rh.ray.org_x[i] = cam_o[0]; rh.ray.org_y[i] = cam_o[1]; rh.ray.org_z[i] = cam_o[2];
       rh.ray.tnear[i] = 0.0f; rh.ray.time[i] = 0.0f;
       rh.ray.mask[i] = 0xFFFFFFFFu; rh.ray.flags[i] = 0;
     }
   }
-  for (size_t base = begin; base < end; base += 16) {
+  for (size_t base = begin; base < end; base += PW) {
     int any = 0;
-    const unsigned m = static_cast<unsigned>(end - base < 16 ? end - base : 16);
-    if (fast) {  // pixel-centre rays, 16 at a time: directions in SoA (vectorised), one shared origin
-      double xs[16], ys[16], d0[16], d1[16], d2[16];
+    const unsigned m = static_cast<unsigned>(end - base < PW ? end - base : PW);
+    if (fast) {  // pixel-centre rays, PW at a time: directions in SoA (vectorised), one shared origin
+      double xs[PW], ys[PW], d0[PW], d1[PW], d2[PW];
       const int64_t* px16 = cam->pixels + base;
-      for (unsigned i = 0; i < 16; ++i) {
+      for (unsigned i = 0; i < PW; ++i) {
         const uint32_t px = static_cast<uint32_t>(px16[i < m ? i : 0]);
         const uint32_t ir = row_of(px, W, inv_w);
         xs[i] = cam_x[px - ir * W];
         ys[i] = cam_y[ir];
       }
-      for (unsigned i = 0; i < 16; ++i) {
+      for (unsigned i = 0; i < PW; ++i) {
         d0[i] = f0 + xs[i] * r0 + ys[i] * u0;
         d1[i] = f1 + xs[i] * r1 + ys[i] * u1;
         d2[i] = f2 + xs[i] * r2 + ys[i] * u2;
       }
-      for (unsigned i = 0; i < 16; ++i) {
+      for (unsigned i = 0; i < PW; ++i) {
         const double inv = 1.0 / std::sqrt(d0[i] * d0[i] + d1[i] * d1[i] + d2[i] * d2[i]);
         d0[i] *= inv; d1[i] *= inv; d2[i] *= inv;
       }
-      for (unsigned i = 0; i < 16; ++i) {
+      for (unsigned i = 0; i < PW; ++i) {
         valid[i] = i < m ? -1 : 0;
         shift[i] = 0.0;
         rh.ray.dir_x[i] = static_cast<float>(d0[i]); rh.ray.dir_y[i] = static_cast<float>(d1[i]);
@@ -1059,7 +1094,7 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
       }
       any = m > 0;
     }
-    for (unsigned i = 0; i < 16 && !fast; ++i) {
+    for (unsigned i = 0; i < PW && !fast; ++i) {
       size_t j = base + i;
       Prepared p;
       p.live = false;
@@ -1085,7 +1120,7 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
       rh.hit.geomID[i] = RTC_INVALID_GEOMETRY_ID;
       rh.hit.instID[0][i] = RTC_INVALID_GEOMETRY_ID;
     }
-    if (any) A.rtcIntersect16(valid, s->top, &rh, &args);
+    if (any) Packet<PW>::intersect(A, valid, s->top, &rh, &args);
     for (unsigned i = 0; i < m; ++i) {
       size_t j = base + i;
       if (valid[i] == 0 || rh.hit.geomID[i] == RTC_INVALID_GEOMETRY_ID) {
@@ -1122,7 +1157,8 @@ void intersect_range(const Batch& b, size_t begin, size_t end) {
   }
 }
 
-void occluded_range(const Batch& b, size_t begin, size_t end) {
+template <unsigned PW>
+void occluded_range_w(const Batch& b, size_t begin, size_t end) {
   const Scene* s = b.scene;
   const EmbreeApi& A = s->dev->api;
   QueryCtx ctx;
@@ -1135,12 +1171,12 @@ void occluded_range(const Batch& b, size_t begin, size_t end) {
   RTCOccludedArguments args;
   rtcInitOccludedArguments(&args);
   args.context = &ctx.base;
-  alignas(64) RTCRay16 r;
-  alignas(64) int valid[16];
-  for (size_t base = begin; base < end; base += 16) {
+  alignas(64) typename Packet<PW>::Ray r;
+  alignas(64) int valid[PW];
+  for (size_t base = begin; base < end; base += PW) {
     int any = 0;
-    const unsigned m = static_cast<unsigned>(end - base < 16 ? end - base : 16);
-    for (unsigned i = 0; i < 16; ++i) {
+    const unsigned m = static_cast<unsigned>(end - base < PW ? end - base : PW);
+    for (unsigned i = 0; i < PW; ++i) {
       size_t j = base + i;
       Prepared p;
       p.live = false;
@@ -1157,9 +1193,26 @@ void occluded_range(const Batch& b, size_t begin, size_t end) {
       r.tnear[i] = 0.0f; r.time[i] = 0.0f; r.tfar[i] = p.tfar;
       r.mask[i] = 0xFFFFFFFFu; r.id[i] = static_cast<unsigned>(j); r.flags[i] = 0;
     }
-    if (any) A.rtcOccluded16(valid, s->top, &r, &args);
+    if (any) Packet<PW>::occluded(A, valid, s->top, &r, &args);
     for (unsigned i = 0; i < m; ++i)
       b.occluded[base + i] = (valid[i] != 0 && r.tfar[i] == -std::numeric_limits<float>::infinity()) ? 1 : 0;
+  }
+}
+
+// The ranges at the device's packet width.
+void intersect_range(const Batch& b, size_t begin, size_t end) {
+  switch (b.scene->dev->packet) {
+    case 4: intersect_range_w<4>(b, begin, end); break;
+    case 8: intersect_range_w<8>(b, begin, end); break;
+    default: intersect_range_w<16>(b, begin, end);
+  }
+}
+
+void occluded_range(const Batch& b, size_t begin, size_t end) {
+  switch (b.scene->dev->packet) {
+    case 4: occluded_range_w<4>(b, begin, end); break;
+    case 8: occluded_range_w<8>(b, begin, end); break;
+    default: occluded_range_w<16>(b, begin, end);
   }
 }
 
@@ -1204,7 +1257,7 @@ RTCScene new_scene(Device* d) {
 
 INL_EXPORT const char* inl_last_error() { return t_error.c_str(); }
 
-INL_EXPORT int inl_abi_version() { return 4; }  // runtime/native.py ABI_VERSION
+INL_EXPORT int inl_abi_version() { return 5; }  // runtime/native.py ABI_VERSION
 
 // Open ``lib_path`` (a libembree4), create a device with ``config``, verify the ABI; nullptr on failure.
 INL_EXPORT void* inl_device_new(const char* lib_path, const char* config) {
@@ -1219,8 +1272,20 @@ INL_EXPORT void* inl_device_new(const char* lib_path, const char* config) {
     delete d;
     return nullptr;
   }
+  const char* forced = std::getenv("INSTLOD_PACKET");
+  if (forced && (std::strcmp(forced, "4") == 0 || std::strcmp(forced, "8") == 0 || std::strcmp(forced, "16") == 0)) {
+    d->packet = static_cast<unsigned>(std::atoi(forced));
+  } else {
+    const RTCDevice e = d->dev.dev;
+    d->packet = d->api.rtcGetDeviceProperty(e, RTC_DEVICE_PROPERTY_NATIVE_RAY16_SUPPORTED) ? 16
+                : d->api.rtcGetDeviceProperty(e, RTC_DEVICE_PROPERTY_NATIVE_RAY8_SUPPORTED) ? 8
+                : d->api.rtcGetDeviceProperty(e, RTC_DEVICE_PROPERTY_NATIVE_RAY4_SUPPORTED) ? 4 : 16;
+  }
   return d;
 }
+
+// Rays a packet the device traces (4, 8 or 16).
+INL_EXPORT int inl_device_packet(void* dev) { return static_cast<int>(static_cast<Device*>(dev)->packet); }
 
 INL_EXPORT long inl_device_version(void* dev) {
   Device* d = static_cast<Device*>(dev);
