@@ -1,7 +1,8 @@
 """The compiled tracer against the embreex one and Mitsuba 3 (true instancing), same rays, one run.
 
     .venv/bin/python benchmarks/bench_tracer.py [--scenes masts,demo,mixed] [--scaling 1e3,1e4,1e5,1e6]
-        [--threads 2] [--repeat 7] [--no-mitsuba] [--no-embreex] [--json out/bench_tracer.json]
+        [--threads 2] [--repeat 7] [--paired-rounds 15] [--no-mitsuba] [--no-embreex]
+        [--json out/bench_tracer.json]
 
 Every configuration is measured in a fresh spawned process (first frame and peak memory are its own).
 Per scene and configuration, 640 x 360 primary rays, 1 sample a pixel:
@@ -17,6 +18,15 @@ Per scene and configuration, 640 x 360 primary rays, 1 sample a pixel:
 * ``nothing drawn`` (compiled tracer): the same scene and rays with no instance drawn
   (``Scene.set_levels`` all -1): ray generation, the top level's instance boxes, the terrain, the
   outputs.  No choice of levels can trace below it: it bounds what LOD can buy on the scene.
+* ``every instance the imposter`` (compiled tracer): the relief imposter for every instance that
+  has one, and the same with flat cards (``INSTLOD_FLAT_CARDS=1``: one plane and one texel a ray, the
+  least any imposter met in a user-geometry callback can cost): what an imposter costs a ray
+  against a mesh level, on the same boxes.
+* ``same process`` (``--paired-rounds``): per scene, LOD0, 1 px / 16 px, nothing drawn and every
+  instance the relief imposter (``Scene.set_levels`` between them) and Mitsuba on the same rays, all
+  in one process, interleaved in a rotating order: median times and the median over rounds of each
+  one's ratio to LOD0 in the same round (a process here can run up to 1.5x faster or slower than the
+  one before it; within one process the ratios hold).
 
 Hits are compared ray by ray with the compiled tracer at full detail: the same instance (or both
 nothing) on the fraction reported; Mitsuba does not alpha-test, so rays it ends on a MASK or BLEND
@@ -133,11 +143,15 @@ def measure_instlod(kind, tracer, mode, threads, repeat):
     base = _rss()
     t0 = time.perf_counter()
     sc, cam, lod = build(kind, tracer, threads)
+    if mode == "flat":  # this process's imposters are flat cards (read when the first instance shows one)
+        os.environ["INSTLOD_FLAT_CARDS"] = "1"
     if mode == "full":
         lod = LodSettings(mode="full")
     upd = sc.update(cam, lod)
     if mode == "none":
         sc.set_levels([np.full(g.n, -1) for g in sc.groups])
+    if mode in ("relief", "flat"):
+        sc.set_levels([np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0) for g in sc.groups])
     arr = sc.arrangement_snapshot()
     trace_camera(arr, cam, threads=threads, attributes=False)
     first = time.perf_counter() - t0
@@ -208,6 +222,64 @@ def measure_mitsuba(kind, threads, repeat):
             "instance": inst.tolist(), "alpha_hit": None}
 
 
+PAIRED = ("full", "lod", "none", "relief")
+
+
+def measure_paired(kind, threads, rounds, mitsuba):
+    """Trace times of one scene at LOD0, 1 px / 16 px, nothing drawn and every instance the relief
+    imposter (``Scene.set_levels`` between them) and of Mitsuba on the same rays, all in this one
+    process, the configurations interleaved ``rounds`` times in a rotating order: per configuration the
+    median time and the median over rounds of its ratio to LOD0 in the same round (robust to a machine
+    whose speed drifts between processes or minutes)."""
+    from instlod.runtime.trace import trace_camera
+    sc, cam, lod = build(kind, "native", threads)
+    sc.update(cam, lod)
+    levels = {"lod": [g.level.copy() for g in sc.groups], "full": [np.zeros(g.n, np.int16) for g in sc.groups],
+              "none": [np.full(g.n, -1, np.int16) for g in sc.groups],
+              "relief": [np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0, np.int16)
+                         for g in sc.groups]}
+    go = {}
+    for name in PAIRED:
+        def run(name=name):
+            sc.set_levels(levels[name])
+            arr = sc.arrangement_snapshot()
+            t = time.perf_counter()
+            trace_camera(arr, cam, threads=threads, attributes=False)
+            return time.perf_counter() - t
+        go[name] = run
+    if mitsuba:
+        import drjit as dr
+        import mitsuba as mi
+        mi.set_variant("llvm_ad_rgb")
+        dr.set_thread_count(threads)
+        msc, table = mitsuba_scene(_Placements(sc))
+        o, d = cam.rays()
+        o32, d32 = (o - sc.origin).astype(np.float32), d.astype(np.float32)
+        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o32[:, k])) for k in range(3)]),
+                       mi.Vector3f(*[mi.Float(np.ascontiguousarray(d32[:, k])) for k in range(3)]))
+        dr.eval(ray)
+
+        def run_mi():
+            t = time.perf_counter()
+            si = msc.ray_intersect_preliminary(ray)
+            inst = dr.reinterpret_array(mi.UInt32, si.instance)
+            dr.eval(si.t, si.prim_index, inst)
+            np.array(si.t), np.array(inst)  # as measure_mitsuba: the results in hand (waits for the kernel)
+            return time.perf_counter() - t
+        go["mitsuba"] = run_mi
+    names = list(go)
+    for name in names:  # warm: first builds, kernels compiled
+        go[name]()
+        go[name]()
+    times = {n: [] for n in names}
+    for r in range(rounds):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            times[name].append(go[name]())
+    return {"kind": kind, "rounds": rounds,
+            "median_s": {n: statistics.median(v) for n, v in times.items()},
+            "vs_lod0": {n: statistics.median([a / b for a, b in zip(v, times["full"])]) for n, v in times.items()}}
+
+
 def measure_scaling(n, tracer, threads):
     from instlod.runtime import Camera, LodSettings, Scene, load_pack
     from instlod.runtime.trace import trace_camera
@@ -271,6 +343,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--no-mitsuba", action="store_true")
     ap.add_argument("--no-embreex", action="store_true")
+    ap.add_argument("--paired-rounds", type=int, default=15,
+                    help="rounds of the same-process comparison per scene (0: none) [15]")
     ap.add_argument("--json", default=str(OUT / "bench_tracer.json"))
     a = ap.parse_args(argv)
     from instlod.runtime import native
@@ -282,7 +356,8 @@ def main(argv=None) -> int:
     rows, scaling = [], []
     for kind in [s for s in a.scenes.split(",") if s]:
         ref = None
-        for tracer, mode in [("native", "full"), ("native", "lod"), ("native", "none")] + (
+        for tracer, mode in [("native", "full"), ("native", "lod"), ("native", "none"), ("native", "relief"),
+                             ("native", "flat")] + (
                 [] if a.no_embreex else [("combined", "full"), ("combined", "lod")]):
             print(f"{kind}: instlod {tracer} {mode}", file=sys.stderr, flush=True)
             r = run_isolated(measure_instlod, kind, tracer, mode, a.threads, a.repeat)
@@ -299,21 +374,29 @@ def main(argv=None) -> int:
             else:
                 r["same_hits"] = agreement(r["instance"], ref["instance"], skip=ref["alpha_hit"])
                 rows.append(r)
+    paired = []
+    for kind in [s for s in a.scenes.split(",") if s] if a.paired_rounds > 0 else []:
+        print(f"{kind}: paired, one process", file=sys.stderr, flush=True)
+        try:
+            paired.append(run_isolated(measure_paired, kind, a.threads, a.paired_rounds, not a.no_mitsuba))
+        except Exception as err:  # noqa: BLE001 (Mitsuba missing: without it)
+            print(f"  with Mitsuba failed ({type(err).__name__}: {err}); without", file=sys.stderr)
+            paired.append(run_isolated(measure_paired, kind, a.threads, a.paired_rounds, False))
     for n in [int(float(x)) for x in a.scaling.split(",") if x]:
         for tracer in ["native"] + ([] if a.no_embreex or n > a.embreex_scaling_max else ["combined"]):
             print(f"scaling {n:g}: {tracer}", file=sys.stderr, flush=True)
             scaling.append(run_isolated(measure_scaling, n, tracer, a.threads))
-    print(report(rows, scaling, a, load))
+    print(report(rows, scaling, a, load, paired))
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     for r in rows:
         r.pop("instance", None)
         r.pop("alpha_hit", None)
-    Path(a.json).write_text(json.dumps({"rows": rows, "scaling": scaling, "threads": a.threads,
+    Path(a.json).write_text(json.dumps({"rows": rows, "scaling": scaling, "paired": paired, "threads": a.threads,
                                         "load_before": load, "load_after": os.getloadavg()[0]}, indent=1))
     return 0
 
 
-def report(rows, scaling, a, load) -> str:
+def report(rows, scaling, a, load, paired=()) -> str:
     out = [f"{a.threads} threads, {W} x {H} rays, 1 sample a pixel; load average {load:.2f} before, "
            f"{os.getloadavg()[0]:.2f} after.", ""]
     for kind in dict.fromkeys(r["kind"] for r in rows):
@@ -326,7 +409,8 @@ def report(rows, scaling, a, load) -> str:
         for r in rs:
             own = next(x for x in rs if x["who"] == r["who"] and x["mode"] == "full")
             vs_mi = f"{r['trace_s'] / mi['trace_s']:.2f}x" if mi else "-"
-            lv = {"full": "LOD0", "none": "nothing drawn (the floor)"}.get(
+            lv = {"full": "LOD0", "none": "nothing drawn (the floor)", "relief": "every instance the imposter",
+                  "flat": "every instance the imposter, flat cards"}.get(
                 r["mode"], "1 px / 16 px " + str(r["instances_per_level"]))
             same = "-" if r["mode"] == "none" else f"{100 * r['same_hits']:.2f} %"
             out.append(f"| {r['who']} | {lv} | {r['triangles']:,} | {r['first_frame_s']:.2f} | "
@@ -340,6 +424,27 @@ def report(rows, scaling, a, load) -> str:
                        f"{'below' if full['trace_s'] / 3 < floor['trace_s'] else 'above'} that floor"
                        + (f", half Mitsuba's ({mi['trace_s'] * 1e3 / 2:.1f} ms) "
                           f"{'below' if mi['trace_s'] / 2 < floor['trace_s'] else 'above'} it." if mi else "."))
+        relief = next((r for r in rs if r["mode"] == "relief"), None)
+        flat = next((r for r in rs if r["mode"] == "flat"), None)
+        if floor and relief and flat:
+            above = lambda r: (r["trace_s"] - floor["trace_s"]) * 1e3  # noqa: E731
+            out.append(f"Above that floor: LOD0 {above(full):.1f} ms, every instance the relief imposter "
+                       f"{above(relief):.1f} ms, flat cards {above(flat):.1f} ms (the least an imposter met "
+                       "in a callback costs).")
+        out.append("")
+    if paired:
+        labels = {"full": "LOD0", "lod": "1 px / 16 px", "none": "nothing drawn", "relief": "every instance the imposter",
+                  "mitsuba": "Mitsuba LOD0"}
+        names = [n for n in labels if any(n in p["median_s"] for p in paired)]
+        out += [f"**Same process** (every configuration of a scene traced in one process, interleaved "
+                f"{paired[0]['rounds']} rounds; median ms, and in brackets the median over rounds of the ratio to "
+                "LOD0 traced in the same round)", "",
+                "| scene | " + " | ".join(labels[n] for n in names) + " | LOD0 vs Mitsuba (target <= 1.5x) |",
+                "|---|" + "---|" * (len(names) + 1)]
+        for p in paired:
+            cells = [f"{p['median_s'][n] * 1e3:.1f} ({p['vs_lod0'][n]:.2f})" if n in p["median_s"] else "-" for n in names]
+            vs_mi = f"{1.0 / p['vs_lod0']['mitsuba']:.2f}x" if "mitsuba" in p["vs_lod0"] else "-"
+            out.append(f"| {p['kind']} | " + " | ".join(cells) + f" | {vs_mi} |")
         out.append("")
     if scaling:
         out += ["**Scaling** (towers ~30 m apart, 1 px / 16 px)", "",
