@@ -165,10 +165,24 @@ def _load() -> dict:
         config = f"threads={int(threads)}" if threads else ""
         dev = lib.inl_device_new(str(emb).encode(), config.encode())
         if not dev:
-            _state["reason"] = f"Embree at {emb}: {lib.inl_last_error().decode(errors='replace')}"
+            _state["reason"] = f"Embree at {emb}: {_one_line(lib.inl_last_error().decode(errors='replace'))}"
             return _state
         _state.update(lib=lib, device=dev, embree=str(emb), version=int(lib.inl_device_version(dev)))
         return _state
+
+
+#: Words of a line of the compiled library's ABI self-test report that say a check failed.
+_REPORT_FAILS = ("MISMATCH", "FAIL", "OVERWRITTEN", "errors:", "untouched: NO", "untouched: no")
+
+
+def _one_line(message: str) -> str:
+    """``message`` as one line: a multi-line report (the ABI self-test's: a heading, then one line a
+    check) becomes its heading and the lines of the checks that failed (all its lines if none says so)."""
+    lines = [line.strip() for line in message.splitlines() if line.strip()]
+    if len(lines) <= 1:
+        return lines[0] if lines else message
+    failed = [line for line in lines[1:] if any(w in line for w in _REPORT_FAILS)] or lines[1:]
+    return lines[0].rstrip(":") + ": " + "; ".join(failed)
 
 
 def quantized_decoder():

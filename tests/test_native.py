@@ -582,3 +582,18 @@ def test_compiled_selection_decides_ties_as_numpy(kind, on_distance):
     if kind == "scale":  # x = d rising: the ties are where they are meant to be (fresh: no hysteresis)
         fresh = apply_level_rule(rule, d, x, None).tolist()
         assert fresh[10:12] == [0, 1] and fresh[29:31] == [1, 2] and fresh[50:52] == [2, 3]
+
+
+def test_a_failed_abi_self_test_is_one_line_naming_the_checks_that_failed():
+    """The compiled library's self-test report (a heading, one line a check) becomes the one line of the
+    fallback note: its heading and the checks that failed."""
+    report = ("the Embree library does not have the layout this build expects:\nversion=40400\n"
+              "rtcIntersect1: tfar=5 geomID=3 primID=0\n"
+              "  -> MAX_INSTANCE_LEVEL_COUNT==1 && INSTANCE_ARRAY layout: CONFIRMED; bytes past sizeof(RTCRayHit) untouched: yes\n"
+              "rtcIntersect16 lane3: tfar=4.99999952 geomID=3 instID=5 instPrimID=1 (SOA words 6/7/8 *16+3) -> MISMATCH; guard ok\n"
+              "ABI VERIFICATION FAILED\n")
+    assert native._one_line(report) == (
+        "the Embree library does not have the layout this build expects: rtcIntersect16 lane3: tfar=4.99999952 "
+        "geomID=3 instID=5 instPrimID=1 (SOA words 6/7/8 *16+3) -> MISMATCH; guard ok; ABI VERIFICATION FAILED")
+    assert native._one_line("no libembree4 found") == "no libembree4 found"
+    assert native._one_line("heading:\nfirst\nsecond") == "heading: first; second"
