@@ -70,6 +70,7 @@ CLASS_TESTS = {
     "camera": ["tests/test_camera.py"],
     "plan": ["tests/test_plan.py", "tests/test_plan_runtime.py"],
     "calibrate": ["tests/test_calibrate.py", "tests/test_native.py"],
+    "native": ["tests/test_native.py"],
 }
 
 M = Mutant
@@ -494,6 +495,11 @@ MUTANTS = [
       "if calibration is not None and calibration.alpha_scale is None:", "the fitted alpha scale not written"),
     M("AS9", "calibrate", "runtime/pack_write.py", "    if isinstance(imp, Mapping) and \"alpha_scale\" in imp:",
       "    if isinstance(imp, Mapping) and \"alpha_scale\" in imp and False:", "a pack with an alpha scale labelled below 1.6"),
+    M("NT1", "native", "runtime/native.py", "    return int(lib.inl_device_packet(dev))", "    return 16",
+      "the packet width reported as 16 whatever the device traces"),
+    M("NT2", "native", "runtime/native.py",
+      "    failed = [line for line in lines[1:] if any(w in line for w in _REPORT_FAILS)] or lines[1:]",
+      "    failed = lines[1:]", "a failed self-test's note keeps every line of the report"),
 ]
 
 
