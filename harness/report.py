@@ -123,7 +123,8 @@ def run_bench(scene_file, *, budgets, imposters, hysteresis=None, width: int = 3
             "warnings": bias_warnings(rows, [g.name for g in sf.scene.groups]),
             "width": width, "height": height, "samples": samples, "frames": frames,
             "accuracy_frames": acc_idx, "step": step, "yaw_deg": yaw_deg, "threads": threads,
-            "arrangement": ref["arrangement"], "isolated": isolate, "budgets": list(budgets),
+            "arrangement": ref["arrangement"], "packet_rays": _packet_rays(ref["arrangement"]),
+            "isolated": isolate, "budgets": list(budgets),
             "imposter_px": list(imposters), "hysteresis": hyst, "peer_notes": peer_notes,
             "seconds": time.perf_counter() - t_start}
     return rows, meta
@@ -211,12 +212,24 @@ def fmt(x, fmt="{:.3f}", none="-"):
     return fmt.format(x)
 
 
+def _packet_rays(arrangement: str) -> int | None:
+    """Rays a packet of the compiled tracer (the CPU's widest native width: speed differs by it between
+    machines), or None for the embreex arrangements."""
+    if arrangement != "native":
+        return None
+    from instlod.runtime import native  # noqa: PLC0415
+
+    return native.packet_width()
+
+
 def markdown(rows: list, meta: dict) -> str:
     """The trade table (and the peers', and the targets) as markdown."""
+    packets = "" if meta.get("packet_rays") is None else f" ({meta['packet_rays']}-ray packets)"
     lines = [f"Scene `{meta['scene']}`: {meta['width']}x{meta['height']} px, path of {meta['frames']} frames "
              f"(step {meta['step']:.4g} world units and {meta['yaw_deg']:g} deg a frame), accuracy on frames "
              f"{meta['accuracy_frames']} at {meta['samples']} spp; {meta['threads']} threads, arrangement "
-             f"{meta['arrangement']}{'' if meta['isolated'] else ', not isolated (memory not measured)'}.", ""]
+             f"{meta['arrangement']}{packets}"
+             f"{'' if meta['isolated'] else ', not isolated (memory not measured)'}.", ""]
     head = ("| error_px | imposter_px | hyst | levels (LOD0.., imposter) | triangles | embree tris | scene MB | peak RSS MB | "
             "first frame s | frame ms | update ms | trace ms | Mrays/s | hit-ray trace ms | coverage_error | "
             "coverage_bias | PSNR dB | depth error |")

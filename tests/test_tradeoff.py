@@ -257,6 +257,12 @@ def test_bench_writes_the_table_the_rows_and_the_plot(scene_file, tmp_path):
     assert "Targets" not in md  # the project's targets are for benchmarks/bench_tradeoff.py, not users
     meta = json.loads((out / "run.json").read_text())
     assert meta["samples"] == 16 and meta["accuracy_frames"] == [0, 2] and meta["width"] == 48
+    from instlod.runtime import native
+    if meta["arrangement"] == "native":  # the packet width speed depends on, in the table's heading
+        assert meta["packet_rays"] == native.packet_width() and meta["packet_rays"] in (4, 8, 16)
+        assert f"arrangement native ({meta['packet_rays']}-ray packets)" in md
+    else:
+        assert meta["packet_rays"] is None and "-ray packets" not in md
 
 
 def test_a_setting_that_draws_lod0_has_no_bias_and_the_floor_s_error(scene_file):
