@@ -30,6 +30,7 @@ from instlod.runtime.errors import InstlodError
 from instlod.runtime.hits import RawHits
 from instlod.runtime.lod import traceable_box
 from instlod.runtime.materials import ALPHA_CODES, pack_look
+from instlod.runtime.sharing import BufferPool, RWLock
 
 #: Where ``setup.py`` puts the compiled library: ``instlod/runtime/_native<EXT_SUFFIX>``.
 _LIB_STEM = "_native"
@@ -244,68 +245,6 @@ def _check(lib, status: int, what: str) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# A readers-writer lock: traces share a scene, changes to it are exclusive
-# ----------------------------------------------------------------------------------------------
-
-class _RWLock:
-    def __init__(self):
-        self._cond = threading.Condition()
-        self._readers = 0
-        self._writer = False
-
-    def read(self):
-        lock = self
-
-        class _R:
-            def __enter__(self_):
-                with lock._cond:
-                    while lock._writer:
-                        lock._cond.wait()
-                    lock._readers += 1
-
-            def __exit__(self_, *exc):
-                with lock._cond:
-                    lock._readers -= 1
-                    lock._cond.notify_all()
-        return _R()
-
-    def write(self):
-        lock = self
-
-        class _W:
-            def __enter__(self_):
-                with lock._cond:
-                    while lock._writer or lock._readers:
-                        lock._cond.wait()
-                    lock._writer = True
-
-            def __exit__(self_, *exc):
-                with lock._cond:
-                    lock._writer = False
-                    lock._cond.notify_all()
-        return _W()
-
-
-class _BufferPool:
-    """Arrays handed out again once their last user dropped them (``sys.getrefcount``: only the pool
-    and the call hold one).  Thread-safe: an array taken is held by its taker, so never handed twice."""
-
-    def __init__(self):
-        self._lock = threading.Lock()
-        self._arrays: dict[str, np.ndarray] = {}
-
-    def take(self, name: str, shape: tuple, dtype) -> np.ndarray:
-        with self._lock:
-            a = self._arrays.get(name)
-            # 3 = the dict, ``a`` and getrefcount's argument: nobody else holds it (nor a view of it).
-            if a is not None and a.shape == shape and a.dtype == dtype and sys.getrefcount(a) <= 3:
-                return a
-            a = np.empty(shape, dtype)
-            self._arrays[name] = a
-            return a
-
-
-# ----------------------------------------------------------------------------------------------
 # The scene held by the compiled tracer
 # ----------------------------------------------------------------------------------------------
 
@@ -324,8 +263,8 @@ class NativeScene:
         if not h:
             raise NativeError(f"cannot create a scene: {self.lib.inl_last_error().decode(errors='replace')}")
         self.handle = h
-        self.lock = _RWLock()
-        self._pool = _BufferPool()
+        self.lock = RWLock()
+        self._pool = BufferPool()
 
     def _outputs(self, n: int, attributes: bool) -> RawHits:
         """Output arrays of a trace of ``n`` rays (those of an earlier call nobody holds any more are
