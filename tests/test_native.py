@@ -597,3 +597,20 @@ def test_a_failed_abi_self_test_is_one_line_naming_the_checks_that_failed():
         "geomID=3 instID=5 instPrimID=1 (SOA words 6/7/8 *16+3) -> MISMATCH; guard ok; ABI VERIFICATION FAILED")
     assert native._one_line("no libembree4 found") == "no libembree4 found"
     assert native._one_line("heading:\nfirst\nsecond") == "heading: first; second"
+
+
+def test_an_imposter_gives_a_ray_the_same_hit_alone_or_in_a_packet(tmp_path):
+    """The lanes of a packet inside one instance take their nearest views from each other where their
+    directions are close enough to prove them the same (ViewHint): every ray's hit is the one it gets
+    traced alone, bit for bit, over a range of directions near and across the views' boundaries."""
+    sc, pack, pos = grid_scene(tmp_path, "native", levels=1, yaw_step_deg=22.5)
+    sc.set_levels([np.ones(len(pos), np.int16)])  # every instance the imposter
+    cam = Camera.look_at([-4.0, -5.0, 3.0], [8.0, 8.0, 0.0], width=40, height=30, fov_y_deg=60.0)
+    o, d = cam.rays()
+    seeds = np.arange(len(o))
+    together = sc.trace(o, d, seeds=seeds)
+    assert (together.level == 1).sum() > 100
+    for i in np.flatnonzero(together.level == 1)[::3]:
+        alone = sc.trace(o[i:i + 1], d[i:i + 1], seeds=seeds[i:i + 1])
+        assert alone.instance[0] == together.instance[i] and alone.distance[0] == together.distance[i], i
+        np.testing.assert_array_equal(alone.normal_geometric[0], together.normal_geometric[i])

@@ -572,6 +572,45 @@ inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, 
   else { *k2 = k; *c2 = dots[k]; }
 }
 
+// The views nearest to directions close to one another (the lanes of a packet inside one instance):
+// the two nearest to the last direction computed, and by how much they lead (the smaller of the first
+// over the second and the second over the third).  A direction within ``reach`` of it (largest
+// component difference) has the same two, in the same order, whenever the lead exceeds 2 (3 reach +
+// 1e-6): a view's exact dot product moves by at most 3 x reach between the two directions, and each
+// computed one is within 5e-7 of the exact (three float32 products and two sums of unit vectors).
+struct ViewHint {
+  bool known = false;
+  float w[3];
+  int k1, k2;
+  float lead;
+};
+
+inline void two_nearest_views_hinted(const Imposter& im, float wx, float wy, float wz, int* k1, int* k2, ViewHint* h) {
+  if (h->known) {
+    const float reach = std::max(std::max(std::fabs(wx - h->w[0]), std::fabs(wy - h->w[1])), std::fabs(wz - h->w[2]));
+    if (2.0f * (3.0f * reach + 1e-6f) < h->lead) {
+      *k1 = h->k1;
+      *k2 = h->k2;
+      return;
+    }
+  }
+  float c1, c2;
+  two_nearest_views(im, wx, wy, wz, k1, &c1, k2, &c2);
+  h->known = false;
+  if (im.n_views < 3 || *k2 == *k1) return;
+  // the third: the largest dot product of the views other than k1 and k2
+  float c3 = -std::numeric_limits<float>::infinity();
+  for (int v = 0; v < im.n_views; ++v) {
+    if (v == *k1 || v == *k2) continue;
+    const float d = wx * im.vx[v] + wy * im.vy[v] + wz * im.vz[v];
+    if (d > c3) c3 = d;
+  }
+  h->known = true;
+  h->w[0] = wx; h->w[1] = wy; h->w[2] = wz;
+  h->k1 = *k1; h->k2 = *k2;
+  h->lead = std::min(c1 - c2, c2 - c3);
+}
+
 // The relief imposter (docs/imposters.md, "Relief"): the ray against the view nearest to it, and where
 // that view has nothing, against the second nearest's opaque interior texels (an opaque texel whose 4
 // neighbours are opaque too: the inside of a solid surface, never a strut or a leaf's edge), and for a
@@ -581,7 +620,8 @@ inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, 
 // parts, whose coverage only the nearest view gets right, are taken from it alone.
 __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float ox, float oy, float oz, float dx,
                                                             float dy, float dz, float tnear, float tfar,
-                                                            uint64_t seed, int64_t instance, CardHit* out) {
+                                                            uint64_t seed, int64_t instance, CardHit* out,
+                                                            ViewHint* hint) {
   const Imposter& im = p->imp;
   const float dd = dx * dx + dy * dy + dz * dz;
   if (!(dd > 0.0f)) return false;
@@ -591,8 +631,7 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
   // per texel would cover a ray that crosses n texels of alpha a with 1 - (1 - a)^n).
   const double draw = hash_uniform3(seed, static_cast<uint64_t>(instance), CARD_KEY);
   int k1, k2;
-  float c1, c2;
-  two_nearest_views(im, -dx * il, -dy * il, -dz * il, &k1, &c1, &k2, &c2);
+  two_nearest_views_hinted(im, -dx * il, -dy * il, -dz * il, &k1, &k2, hint);
   CardHit h1, h2;
   const bool far_side = -dy * il > im.far_side_sin;
   int set = 0;
@@ -637,11 +676,11 @@ __attribute__((always_inline)) inline bool relief_intersect(const Pack* p, float
 // Lane i of an N-wide ray (object space) against pack p's imposter: the relief, or the flat card
 // (INSTLOD_FLAT_CARDS); the same for intersect and occluded queries.
 __attribute__((always_inline)) inline bool imposter_hit(const Pack* p, RTCRayN* ray, unsigned N, unsigned i,
-                                                        uint64_t seed, int64_t inst, CardHit* c) {
+                                                        uint64_t seed, int64_t inst, CardHit* c, ViewHint* hint) {
   const float ox = RTCRayN_org_x(ray, N, i), oy = RTCRayN_org_y(ray, N, i), oz = RTCRayN_org_z(ray, N, i);
   const float dx = RTCRayN_dir_x(ray, N, i), dy = RTCRayN_dir_y(ray, N, i), dz = RTCRayN_dir_z(ray, N, i);
   const float tnear = RTCRayN_tnear(ray, N, i), tfar = RTCRayN_tfar(ray, N, i);
-  return p->imp.relief ? relief_intersect(p, ox, oy, oz, dx, dy, dz, tnear, tfar, seed, inst, c)
+  return p->imp.relief ? relief_intersect(p, ox, oy, oz, dx, dy, dz, tnear, tfar, seed, inst, c, hint)
                        : card_intersect(p, ox, oy, oz, dx, dy, dz, tnear, tfar, seed, inst, c);
 }
 
@@ -714,11 +753,12 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
   RTCHitN* hit = RTCRayHitN_HitN(a->rayhit, N);
   if (lv >= p->n_levels) {  // the imposter card
     if (!p->has_imp) return;
+    ViewHint hint;  // the lanes' directions are close: their nearest views are found once where they agree
     for (unsigned i = 0; i < N; ++i) {
       if (a->valid[i] == 0) continue;
       unsigned rid = RTCRayN_id(ray, N, i);
       CardHit c;
-      const bool found = imposter_hit(p, ray, N, i, ctx->seeds[rid], inst, &c);
+      const bool found = imposter_hit(p, ray, N, i, ctx->seeds[rid], inst, &c, &hint);
       if (!found) continue;
       RTCRayN_tfar(ray, N, i) = c.t;
       RTCHitN_Ng_x(hit, N, i) = c.nx; RTCHitN_Ng_y(hit, N, i) = c.ny; RTCHitN_Ng_z(hit, N, i) = c.nz;
@@ -779,11 +819,12 @@ void proxy_occluded(const RTCOccludedFunctionNArguments* a) {
   RTCRayN* ray = a->ray;
   if (lv >= p->n_levels) {
     if (!p->has_imp) return;
+    ViewHint hint;
     for (unsigned i = 0; i < N; ++i) {
       if (a->valid[i] == 0) continue;
       CardHit c;
       unsigned rid = RTCRayN_id(ray, N, i);
-      const bool found = imposter_hit(p, ray, N, i, ctx->seeds[rid], inst, &c);
+      const bool found = imposter_hit(p, ray, N, i, ctx->seeds[rid], inst, &c, &hint);
       if (found) RTCRayN_tfar(ray, N, i) = -std::numeric_limits<float>::infinity();
     }
     return;
