@@ -204,7 +204,7 @@ def packet_width() -> int:
     """Rays an Embree packet holds in the compiled tracer: the widest Embree traces natively on this CPU
     (16 with AVX-512, 8 with AVX2, 4 with SSE only), or ``INSTLOD_PACKET`` (4, 8 or 16) where set when
     the library is first loaded.  Hits do not depend on it; speed does (Embree emulates a width the CPU
-    lacks ray by ray)."""
+    lacks, several times slower)."""
     lib, dev = _lib()
     return int(lib.inl_device_packet(dev))
 
