@@ -53,8 +53,7 @@ for kind in scenes:
     sc.update(cam, lod)
     o, d = cam.rays()
     levels = {{"lod": [g.level.copy() for g in sc.groups],
-              "imposter": [np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0, np.int16)
-                           for g in sc.groups]}}
+              "imposter": bt.imposter_levels(sc)}}
     for name, lv in levels.items():
         sc.set_levels(lv)
         h = sc.trace(o, d, threads=threads, attributes=True)
@@ -73,8 +72,7 @@ for kind in scenes:
     sc.update(cam, lod)
     lv = {{"full": [np.zeros(g.n, np.int16) for g in sc.groups],
           "none": [np.full(g.n, -1, np.int16) for g in sc.groups],
-          "imposter": [np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0, np.int16)
-                       for g in sc.groups]}}
+          "imposter": bt.imposter_levels(sc)}}
 
     def run(name):
         sc.set_levels(lv[name])

@@ -132,6 +132,34 @@ def build(kind: str, tracer: str | None, threads: int):
     raise ValueError(kind)
 
 
+def imposter_levels(sc) -> list:
+    """Per group (n,) int16 levels: every instance the imposter (LOD0 for a pack without one)."""
+    return [np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0, np.int16) for g in sc.groups]
+
+
+def mitsuba_trace(sc, cam, threads):
+    """(Mitsuba's instanced LOD0 scene's table, ``go``): ``go()`` traces ``cam``'s rays (built once,
+    scene-relative float32) with ``ray_intersect_preliminary`` and returns (t, registry ids) as numpy,
+    so the kernel has finished when it returns.  ``mi.set_variant`` and the thread count set here."""
+    import drjit as dr
+    import mitsuba as mi
+    mi.set_variant("llvm_ad_rgb")
+    dr.set_thread_count(threads)
+    scene, table = mitsuba_scene(_Placements(sc))
+    o, d = cam.rays()
+    o32, d32 = (o - sc.origin).astype(np.float32), d.astype(np.float32)
+    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o32[:, k])) for k in range(3)]),
+                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d32[:, k])) for k in range(3)]))
+    dr.eval(ray)
+
+    def go():
+        si = scene.ray_intersect_preliminary(ray)
+        inst = dr.reinterpret_array(mi.UInt32, si.instance)
+        dr.eval(si.t, si.prim_index, inst)
+        return np.array(si.t), np.array(inst, dtype=np.int64)
+    return table, go
+
+
 # ----------------------------------------------------------------------------------------------
 # Measurements (each in a fresh process)
 # ----------------------------------------------------------------------------------------------
@@ -151,7 +179,7 @@ def measure_instlod(kind, tracer, mode, threads, repeat):
     if mode == "none":
         sc.set_levels([np.full(g.n, -1) for g in sc.groups])
     if mode in ("relief", "flat"):
-        sc.set_levels([np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0) for g in sc.groups])
+        sc.set_levels(imposter_levels(sc))
     arr = sc.arrangement_snapshot()
     trace_camera(arr, cam, threads=threads, attributes=False)
     first = time.perf_counter() - t0
@@ -187,28 +215,12 @@ def _alpha_hits(sc, h) -> np.ndarray:
 
 
 def measure_mitsuba(kind, threads, repeat):
-    import drjit as dr
     import mitsuba as mi
-    mi.set_variant("llvm_ad_rgb")
-    dr.set_thread_count(threads)
+    mi.set_variant("llvm_ad_rgb")  # before the baseline, as the imports
     base = _rss()
     t0 = time.perf_counter()
     sc, cam, _ = build(kind, "combined", threads)
-    origin = sc.origin
-    scene, table = mitsuba_scene(_Placements(sc))
-    o, d = cam.rays()
-    o32 = (o - origin).astype(np.float32)
-    d32 = d.astype(np.float32)
-    ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o32[:, k])) for k in range(3)]),
-                   mi.Vector3f(*[mi.Float(np.ascontiguousarray(d32[:, k])) for k in range(3)]))
-    dr.eval(ray)
-
-    def go():
-        si = scene.ray_intersect_preliminary(ray)
-        inst = dr.reinterpret_array(mi.UInt32, si.instance)
-        dr.eval(si.t, si.prim_index, inst)
-        return np.array(si.t), np.array(inst, dtype=np.int64)
-
+    table, go = mitsuba_trace(sc, cam, threads)
     go()
     first = time.perf_counter() - t0
     trace = _median_time(go, repeat)
@@ -236,8 +248,7 @@ def measure_paired(kind, threads, rounds, mitsuba):
     sc.update(cam, lod)
     levels = {"lod": [g.level.copy() for g in sc.groups], "full": [np.zeros(g.n, np.int16) for g in sc.groups],
               "none": [np.full(g.n, -1, np.int16) for g in sc.groups],
-              "relief": [np.full(g.n, len(g.pack.levels) if g.pack.imposter is not None else 0, np.int16)
-                         for g in sc.groups]}
+              "relief": imposter_levels(sc)}
     go = {}
     for name in PAIRED:
         def run(name=name):
@@ -248,23 +259,11 @@ def measure_paired(kind, threads, rounds, mitsuba):
             return time.perf_counter() - t
         go[name] = run
     if mitsuba:
-        import drjit as dr
-        import mitsuba as mi
-        mi.set_variant("llvm_ad_rgb")
-        dr.set_thread_count(threads)
-        msc, table = mitsuba_scene(_Placements(sc))
-        o, d = cam.rays()
-        o32, d32 = (o - sc.origin).astype(np.float32), d.astype(np.float32)
-        ray = mi.Ray3f(mi.Point3f(*[mi.Float(np.ascontiguousarray(o32[:, k])) for k in range(3)]),
-                       mi.Vector3f(*[mi.Float(np.ascontiguousarray(d32[:, k])) for k in range(3)]))
-        dr.eval(ray)
+        _, mi_go = mitsuba_trace(sc, cam, threads)
 
         def run_mi():
             t = time.perf_counter()
-            si = msc.ray_intersect_preliminary(ray)
-            inst = dr.reinterpret_array(mi.UInt32, si.instance)
-            dr.eval(si.t, si.prim_index, inst)
-            np.array(si.t), np.array(inst)  # as measure_mitsuba: the results in hand (waits for the kernel)
+            mi_go()
             return time.perf_counter() - t
         go["mitsuba"] = run_mi
     names = list(go)

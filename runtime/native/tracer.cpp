@@ -37,6 +37,7 @@
 #include <mutex>
 #include <string>
 #include <thread>
+#include <type_traits>
 #include <vector>
 #include <xmmintrin.h>
 
@@ -123,6 +124,14 @@ template <> struct Packet<16> {
   static void intersect(const EmbreeApi& A, const int* v, RTCScene s, RayHit* r, RTCIntersectArguments* a) { A.rtcIntersect16(v, s, r, a); }
   static void occluded(const EmbreeApi& A, const int* v, RTCScene s, Ray* r, RTCOccludedArguments* a) { A.rtcOccluded16(v, s, r, a); }
 };
+
+// ``f(std::integral_constant<unsigned, W>)`` for packet width ``width`` (4, 8, anything else 16).
+template <class F>
+inline void with_width(unsigned width, F f) {
+  if (width == 4) f(std::integral_constant<unsigned, 4>{});
+  else if (width == 8) f(std::integral_constant<unsigned, 8>{});
+  else f(std::integral_constant<unsigned, 16>{});
+}
 
 struct Texture {
   int w = 0, h = 0;
@@ -552,37 +561,45 @@ inline bool relief_view(const Imposter& im, int k, float ox, float oy, float oz,
 }
 
 
-// The two views nearest to direction w (unit): indices and cosines (k2 = k1 when there is one view).
-inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, int* k1, float* c1, int* k2,
-                              float* c2) {
+// The two views nearest to direction w (unit) (k2 = k1 when there is one view), and by how much they
+// lead: the smaller of the first's dot product over the second's and the second's over the third's
+// (-1 with fewer than three views: no lead to trust).
+inline void two_nearest_views(const Imposter& im, float wx, float wy, float wz, int* k1, int* k2, float* lead) {
   // As a loop over the views keeping the two largest dot products would (the first of equal ones
   // wins; k2 = k1 for a single view): the largest and the first view that holds it, then the largest
-  // of the others and the first view that holds that.
+  // of the others and the first view that holds that; then the largest of the rest.
+  constexpr float NONE = -std::numeric_limits<float>::infinity();
   alignas(16) float dots[64];
   __m128 best;
   const int groups = view_dots(im, wx, wy, wz, dots, &best);
   *k1 = first_equal(dots, groups, best);
   if (*k1 < 0) *k1 = 0;
-  *c1 = dots[*k1];
-  dots[*k1] = -std::numeric_limits<float>::infinity();
-  __m128 second = _mm_set1_ps(-std::numeric_limits<float>::infinity());
-  for (int gi = 0; gi < groups; ++gi) second = _mm_max_ps(second, _mm_load_ps(&dots[4 * gi]));
-  const int k = im.n_views > 1 ? first_equal(dots, groups, lanes_max(second)) : -1;
-  if (k < 0) { *k2 = *k1; *c2 = *c1; }
-  else { *k2 = k; *c2 = dots[k]; }
+  const float c1 = dots[*k1];
+  dots[*k1] = NONE;
+  auto largest = [&]() {
+    __m128 m = _mm_set1_ps(NONE);
+    for (int gi = 0; gi < groups; ++gi) m = _mm_max_ps(m, _mm_load_ps(&dots[4 * gi]));
+    return lanes_max(m);
+  };
+  const int k = im.n_views > 1 ? first_equal(dots, groups, largest()) : -1;
+  *k2 = k < 0 ? *k1 : k;
+  *lead = -1.0f;
+  if (k < 0 || im.n_views < 3) return;
+  const float c2 = dots[k];
+  dots[k] = NONE;
+  *lead = std::min(c1 - c2, c2 - _mm_cvtss_f32(largest()));
 }
 
-// The views nearest to directions close to one another (the lanes of a packet inside one instance):
-// the two nearest to the last direction computed, and by how much they lead (the smaller of the first
-// over the second and the second over the third).  A direction within ``reach`` of it (largest
-// component difference) has the same two, in the same order, whenever the lead exceeds 2 (3 reach +
-// 1e-6): a view's exact dot product moves by at most 3 x reach between the two directions, and each
-// computed one is within 5e-7 of the exact (three float32 products and two sums of unit vectors).
+// The two nearest views of the lanes of a packet inside one instance, whose directions are close: those
+// of the last direction searched, reused for a direction within ``reach`` of it (largest component
+// difference) whenever their lead exceeds 2 (3 reach + 1e-6): a view's exact dot product moves by at
+// most 3 x reach between the two directions, and each computed one is within 5e-7 of the exact (three
+// float32 products and two sums of unit vectors), so the same two views lead, in the same order.
 struct ViewHint {
   bool known = false;
-  float w[3];
-  int k1, k2;
-  float lead;
+  float w[3] = {0.0f, 0.0f, 0.0f};
+  int k1 = 0, k2 = 0;
+  float lead = -1.0f;
 };
 
 inline void two_nearest_views_hinted(const Imposter& im, float wx, float wy, float wz, int* k1, int* k2, ViewHint* h) {
@@ -594,21 +611,12 @@ inline void two_nearest_views_hinted(const Imposter& im, float wx, float wy, flo
       return;
     }
   }
-  float c1, c2;
-  two_nearest_views(im, wx, wy, wz, k1, &c1, k2, &c2);
-  h->known = false;
-  if (im.n_views < 3 || *k2 == *k1) return;
-  // the third: the largest dot product of the views other than k1 and k2
-  float c3 = -std::numeric_limits<float>::infinity();
-  for (int v = 0; v < im.n_views; ++v) {
-    if (v == *k1 || v == *k2) continue;
-    const float d = wx * im.vx[v] + wy * im.vy[v] + wz * im.vz[v];
-    if (d > c3) c3 = d;
-  }
-  h->known = true;
+  float lead;
+  two_nearest_views(im, wx, wy, wz, k1, k2, &lead);
+  h->known = lead > 0.0f;
   h->w[0] = wx; h->w[1] = wy; h->w[2] = wz;
   h->k1 = *k1; h->k2 = *k2;
-  h->lead = std::min(c1 - c2, c2 - c3);
+  h->lead = lead;
 }
 
 // The relief imposter (docs/imposters.md, "Relief"): the ray against the view nearest to it, and where
@@ -802,9 +810,8 @@ void proxy_intersect(const RTCIntersectFunctionNArguments* a) {
   }
   // A packet: all its lanes are inside this one instance, so they share the level; trace them together,
   // as a packet of the narrowest width that holds them.
-  if (N <= 4) nested_packet<4>(a, A, L, args, ray, hit, N, gid, ip);
-  else if (N <= 8) nested_packet<8>(a, A, L, args, ray, hit, N, gid, ip);
-  else nested_packet<16>(a, A, L, args, ray, hit, N, gid, ip);
+  with_width(N <= 4 ? 4 : N <= 8 ? 8 : 16,
+             [&](auto pw) { nested_packet<decltype(pw)::value>(a, A, L, args, ray, hit, N, gid, ip); });
 }
 
 void proxy_occluded(const RTCOccludedFunctionNArguments* a) {
@@ -1242,19 +1249,11 @@ void occluded_range_w(const Batch& b, size_t begin, size_t end) {
 
 // The ranges at the device's packet width.
 void intersect_range(const Batch& b, size_t begin, size_t end) {
-  switch (b.scene->dev->packet) {
-    case 4: intersect_range_w<4>(b, begin, end); break;
-    case 8: intersect_range_w<8>(b, begin, end); break;
-    default: intersect_range_w<16>(b, begin, end);
-  }
+  with_width(b.scene->dev->packet, [&](auto pw) { intersect_range_w<decltype(pw)::value>(b, begin, end); });
 }
 
 void occluded_range(const Batch& b, size_t begin, size_t end) {
-  switch (b.scene->dev->packet) {
-    case 4: occluded_range_w<4>(b, begin, end); break;
-    case 8: occluded_range_w<8>(b, begin, end); break;
-    default: occluded_range_w<16>(b, begin, end);
-  }
+  with_width(b.scene->dev->packet, [&](auto pw) { occluded_range_w<decltype(pw)::value>(b, begin, end); });
 }
 
 // Run ``fn(batch, begin, end)`` over [0, n) in chunks shared by ``threads`` threads (the caller is one).
